@@ -1,0 +1,25 @@
+"""Errors a user can act on: each one renders as a single line naming the file and the place."""
+
+from __future__ import annotations
+
+
+class CerlError(Exception):
+    """Base of every error the CLIs report as one line with exit code 2 (no traceback)."""
+
+
+class TreeError(CerlError):
+    """A behavior-tree file that cannot be used: bad JSON, an unknown type, a missing field."""
+
+    def __init__(self, source: str, path: str, message: str):
+        self.source = source
+        self.path = path
+        self.message = message
+        super().__init__(f"{source}: {path}: {message}" if path else f"{source}: {message}")
+
+
+class TickError(CerlError):
+    """A tick that did not end at exactly one action (the paper's no-dead-end assumption broke)."""
+
+
+class UnknownQueryError(CerlError):
+    """A condition query that an oracle (or a model's vocabulary) cannot answer."""
