@@ -1,0 +1,210 @@
+"""RandomFrozenLakeEnv: gymnasium API, determinism, the oracle on hand-made maps, and the tree."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.envs.toy_text.frozen_lake import FrozenLakeEnv
+from gymnasium.utils.env_checker import check_env
+
+import cerl_deploy.envs  # noqa: F401  (registers the ids)
+from cerl_deploy.envs.base import resize_frame
+from cerl_deploy.envs.frozenlake import DOWN, LEFT, RIGHT, UP, RandomFrozenLakeEnv, valid_path_query
+from cerl_deploy.errors import CerlError
+from cerl_deploy.executor import Executor
+from cerl_deploy.tree import TreeSpec
+
+TREE = Path(__file__).resolve().parents[2] / "examples" / "trees" / "frozenlake.json"
+IDS = {4: "cerl/FrozenLake4x4-v0", 8: "cerl/FrozenLake8x8-v0"}
+CLASSIC_4X4 = ["SFFF", "FHFH", "FFFH", "HFFG"]
+NAMES = ("LEFT", "DOWN", "RIGHT", "UP")
+OPPOSITE = {"LEFT": "RIGHT", "RIGHT": "LEFT", "UP": "DOWN", "DOWN": "UP"}
+
+
+def tree_strings(key: str) -> set[str]:
+    """Every condition query ("condition") or action label ("action") in the tree file."""
+    found, stack = set(), [json.loads(TREE.read_text())]
+    while stack:
+        node = stack.pop()
+        if node["type"] == key:
+            found.add(node["function"])
+        stack.extend(node.get("children", []))
+    return found
+
+
+def answers(env: RandomFrozenLakeEnv) -> dict[str, tuple[bool, bool]]:
+    """(non-hole, valid path) for each move, from the oracle's query texts."""
+    return {m: (env.answer(f"Does moving {m} lead to a non-hole tile?"), env.answer(valid_path_query(m, OPPOSITE[m])))
+            for m in NAMES}
+
+
+def hand_map(desc: list[str], position: tuple[int, int] | None = None) -> RandomFrozenLakeEnv:
+    env = RandomFrozenLakeEnv(size=len(desc))
+    env.reset(seed=0)
+    env.set_map(desc)
+    if position is not None:
+        env.lake.s = position[0] * len(desc) + position[1]
+    return env
+
+
+@pytest.mark.parametrize("size", [4, 8])
+def test_check_env_passes_without_warnings(size):
+    env = gym.make(IDS[size], disable_env_checker=True).unwrapped
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env)
+
+
+def test_tree_queries_and_actions_are_known():
+    assert tree_strings("condition") <= set(RandomFrozenLakeEnv.ORACLE)
+    assert len(tree_strings("condition")) == 8
+    assert tree_strings("action") <= set(RandomFrozenLakeEnv.action_names)
+    assert RandomFrozenLakeEnv.action_names == NAMES  # gymnasium's 0..3
+
+
+@pytest.mark.parametrize("size", [4, 8])
+@pytest.mark.parametrize("image_size", [64, 128])
+def test_observation_shape_and_dtype(size, image_size):
+    env = RandomFrozenLakeEnv(size=size, image_size=image_size)
+    obs, info = env.reset(seed=1)
+    assert obs.shape == (image_size, image_size, 3) and obs.dtype == np.uint8
+    assert obs in env.observation_space
+    obs, *_ = env.step(RIGHT)
+    assert obs.shape == (image_size, image_size, 3) and obs.dtype == np.uint8
+
+
+@pytest.mark.parametrize("size", [4, 8])
+def test_same_seed_same_episodes(size):
+    def run() -> list:
+        env, rng, out = RandomFrozenLakeEnv(size=size), np.random.default_rng(7), []
+        out.append(env.reset(seed=123))
+        for _ in range(40):
+            step = env.step(int(rng.integers(4)))
+            out.append(step)
+            if step[2] or step[3]:
+                out.append(env.reset())  # continues the seeded RNG: a new, reproducible map
+        return out
+
+    for a, b in zip(run(), run(), strict=True):
+        assert len(a) == len(b)
+        for x, y in zip(a, b):
+            assert np.array_equal(x, y) if isinstance(x, np.ndarray) else x == y
+
+
+def test_each_reset_draws_a_new_valid_map():
+    env = RandomFrozenLakeEnv(size=8)
+    env.reset(seed=5)
+    maps = set()
+    for _ in range(10):
+        env.reset()
+        desc = env.lake.desc
+        assert desc[0, 0] == b"S" and desc[-1, -1] == b"G"
+        assert env._dist[0, 0] > 0  # generate_random_map guarantees a path
+        maps.add(desc.tobytes())
+    assert len(maps) == 10
+
+
+def test_frame_is_gymnasiums_render():
+    # The sprites handed over between maps (and stored as opaque copies) must not change a pixel.
+    env = RandomFrozenLakeEnv(size=8, image_size=128)
+    env.reset(seed=3)
+    obs, *_ = env.step(DOWN)
+    desc = [b"".join(row).decode() for row in env.lake.desc]
+    reference = FrozenLakeEnv(desc=desc, is_slippery=False, render_mode="rgb_array")
+    reference.reset(seed=0)
+    reference.step(DOWN)
+    assert np.array_equal(obs, resize_frame(reference.render(), 128))
+
+
+def test_oracle_at_start_of_classic_map():
+    env = hand_map(CLASSIC_4X4)
+    # LEFT and UP bump into the border: safe, but no progress. RIGHT and DOWN both shorten the path.
+    assert answers(env) == {"LEFT": (True, False), "UP": (True, False), "RIGHT": (True, True), "DOWN": (True, True)}
+
+
+def test_oracle_next_to_a_hole():
+    env = hand_map(CLASSIC_4X4, (0, 1))
+    assert answers(env) == {
+        "DOWN": (False, False),  # (1,1) is a hole
+        "RIGHT": (True, True),  # (0,2): distance 4 < 5
+        "LEFT": (True, False),  # back to the start: farther
+        "UP": (True, False),  # border
+    }
+    env = hand_map(CLASSIC_4X4, (0, 2))
+    assert answers(env) == {
+        "DOWN": (True, True),  # (1,2): distance 3
+        "RIGHT": (True, False),  # (0,3) is a dead end, distance 5
+        "LEFT": (True, False),
+        "UP": (True, False),
+    }
+
+
+def test_oracle_beside_the_goal_and_on_it():
+    env = hand_map(CLASSIC_4X4, (3, 2))
+    assert answers(env) == {"RIGHT": (True, True), "UP": (True, False), "LEFT": (True, False), "DOWN": (True, False)}
+    env = hand_map(CLASSIC_4X4, (3, 3))
+    assert not any(valid for _, valid in answers(env).values())  # at the goal nothing is progress
+
+
+def test_oracle_where_the_goal_is_unreachable():
+    # (0,3) is cut off by holes: every move is "no valid path"; the non-hole answers still hold.
+    env = hand_map(["SFHF", "FFHH", "FFFF", "HFFG"], (0, 3))
+    assert answers(env) == {"LEFT": (False, False), "DOWN": (False, False), "RIGHT": (True, False), "UP": (True, False)}
+
+
+def test_rewards_and_episode_end():
+    env = hand_map(CLASSIC_4X4)
+    _, reward, terminated, truncated, info = env.step(RIGHT)
+    assert (reward, terminated, truncated, info["success"]) == (0.0, False, False, False)
+    _, reward, terminated, _, info = env.step(DOWN)  # into the hole at (1,1)
+    assert (reward, terminated, info["success"]) == (0.0, True, False)
+
+    env = hand_map(CLASSIC_4X4, (3, 2))
+    _, reward, terminated, _, info = env.step(RIGHT)
+    assert (reward, terminated, info["success"]) == (1.0, True, True)
+
+    env = RandomFrozenLakeEnv(size=4, max_steps=3)
+    env.reset(seed=0)
+    ends = [env.step(UP)[2:4] for _ in range(3)]
+    assert ends == [(False, False), (False, False), (False, True)]
+
+
+def test_text_describes_grid_agent_and_last_four_actions():
+    env = hand_map(CLASSIC_4X4)
+    text = env.describe()
+    assert "FrozenLake-v1 on a 4x4 grid (goal at (3,3))" in text
+    assert "- (1,0)=F, (1,1)=H, (1,2)=F, (1,3)=H" in text
+    assert "Agent is currently at (row 0, column 0), standing on tile 'S'." in text
+    assert "Previous Actions:\n- none" in text
+    for action in (UP, LEFT, UP, RIGHT, RIGHT):
+        _, _, _, _, info = env.step(action)
+    assert "Previous Actions:\n- LEFT, UP, RIGHT, RIGHT" in info["text"]
+    assert "Agent is currently at (row 0, column 2), standing on tile 'F'." in info["text"]
+
+
+def test_invalid_size_is_rejected():
+    with pytest.raises(CerlError):
+        RandomFrozenLakeEnv(size=5)
+
+
+# 8x8 episodes are longer and its frames 4x larger: about 5-6 s for the 100 episodes, hence slow.
+@pytest.mark.parametrize("size", [4, pytest.param(8, marks=pytest.mark.slow)])
+def test_oracle_driven_tree_always_reaches_the_goal(size):
+    spec = TreeSpec.load(TREE)
+    ex = Executor(spec)
+    env = RandomFrozenLakeEnv(size=size)
+    successes = 0
+    for i in range(100):
+        env.reset(seed=1_000_000 + i)
+        done = False
+        while not done:
+            res = ex.tick(lambda qid: env.answer(spec.vocabulary[qid]))
+            _, _, terminated, truncated, info = env.step(env.action_index(res.action))
+            done = terminated or truncated
+        successes += info["success"]
+    assert successes == 100
