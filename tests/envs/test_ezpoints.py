@@ -1,0 +1,239 @@
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from cerl_deploy.envs import make_env
+from cerl_deploy.envs.cards import Card
+from cerl_deploy.envs.ezpoints import EZPointsEnv
+from cerl_deploy.executor import Executor
+from cerl_deploy.tree import TreeSpec
+
+TREE = Path(__file__).resolve().parents[2] / "examples" / "trees" / "ezpoints.json"
+
+COMPLETE = "Is the formula complete and does it evaluate to 12?"
+NEEDS_OP = "Does the formula end with a number and not yet have an operator?"
+PLUS = "Is '+' a better choice based on remaining values?"
+NEEDS_NUMBER = "Is the formula empty or ends with an operator?"
+AT_LIMIT = "Is the formula at 5 tokens and not yet evaluated?"
+
+
+def unused(k):
+    return f"Is '{k}' visible in cards and not in the formula?"
+
+
+def tree_functions(kind):
+    """The ``function`` strings of every node of type ``kind`` in the task's tree."""
+    found, stack = set(), [json.loads(TREE.read_text())]
+    while stack:
+        node = stack.pop()
+        if node["type"] == kind:
+            found.add(node["function"])
+        stack.extend(node.get("children", []))
+    return found
+
+
+def checker_warnings(env):
+    """Warnings from gymnasium's env checker, less the one about a direct instantiation having no spec."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env)
+    return [str(w.message) for w in caught if "spec" not in str(w.message)]
+
+
+def play_tree(env, seed):
+    """One episode with the task's tree, its conditions answered by the oracle; returns info."""
+    spec = TreeSpec.load(TREE)
+    ex = Executor(spec)
+    env.reset(seed=seed)
+    while True:
+        result = ex.tick(lambda qid: env.answer(spec.vocabulary[qid]))
+        _, _, terminated, truncated, info = env.step(env.action_index(result.action))
+        if terminated or truncated:
+            return info
+
+
+def with_cards(env, *values):
+    """Replace the env's cards by cards of the given values."""
+    env.cards = [Card(v, str(v), "HS"[i % 2]) for i, v in enumerate(values)]
+
+
+def press(env, *labels):
+    """Step the given action labels; return the last step's (reward, terminated, truncated, info)."""
+    for label in labels:
+        _, reward, terminated, truncated, info = env.step(env.action_index(label))
+    return reward, terminated, truncated, info
+
+
+def test_check_env_passes_without_warnings():
+    assert checker_warnings(EZPointsEnv()) == []
+
+
+def test_same_seed_same_trajectory():
+    a, b = EZPointsEnv(), EZPointsEnv()
+    actions = np.random.default_rng(0).integers(0, 13, size=80)
+    obs_a, info_a = a.reset(seed=5)
+    obs_b, info_b = b.reset(seed=5)
+    assert np.array_equal(obs_a, obs_b) and info_a == info_b
+    for i, action in enumerate(actions):
+        out_a, out_b = a.step(action), b.step(action)
+        assert np.array_equal(out_a[0], out_b[0])
+        assert out_a[1:] == out_b[1:]
+        if out_a[2] or out_a[3]:
+            a.reset(seed=300 + i)
+            b.reset(seed=300 + i)
+
+
+def test_cards_always_admit_a_solution():
+    env = EZPointsEnv()
+    seen_pairs, ten_faces = set(), set()
+    for seed in range(400):
+        env.reset(seed=seed)
+        x, y = (c.value for c in env.cards)
+        assert 2 <= x <= 10 and 2 <= y <= 10
+        assert x + y == 12 or x * y == 12
+        seen_pairs.add((x, y))
+        ten_faces.update(c.rank for c in env.cards if c.value == 10)
+    assert (3, 4) in seen_pairs and (4, 3) in seen_pairs  # both orders occur
+    assert ten_faces == {"10", "J", "Q", "K"}
+
+
+def test_invalid_number_is_penalised_and_changes_nothing():
+    env = EZPointsEnv()
+    env.reset(seed=0)
+    with_cards(env, 3, 4)
+    reward, terminated, truncated, _ = press(env, "5")
+    assert (reward, terminated, truncated, env.formula) == (-1.0, False, False, [])
+    press(env, "3")
+    reward, terminated, _, _ = press(env, "3")  # the only 3 is used already
+    assert (reward, terminated, env.formula) == (-1.0, False, ["3"])
+
+
+def test_three_times_four_scores():
+    env = EZPointsEnv()
+    env.reset(seed=0)
+    with_cards(env, 3, 4)
+    assert press(env, "3", "*", "4")[0] == 0.0
+    reward, terminated, truncated, info = press(env, "=")
+    assert (reward, terminated, truncated, info["success"]) == (10.0, True, False, True)
+
+
+@pytest.mark.parametrize("cards,labels", [
+    ((3, 4), ("3", "+", "4")),       # wrong value
+    ((3, 4), ("3", "*")),            # does not parse
+    ((3, 4), ("3",)),                # one card unused
+    ((3, 9), ("3", "9")),            # a number after a number concatenates: 39
+    ((3, 4), ()),                    # '=' on the empty formula
+])
+def test_wrong_formula_fails(cards, labels):
+    env = EZPointsEnv()
+    env.reset(seed=0)
+    with_cards(env, *cards)
+    for label in labels:
+        env.step(env.action_index(label))
+    assert env.formula == list(labels)
+    reward, terminated, _, info = press(env, "=")
+    assert (reward, terminated, info["success"]) == (-1.0, True, False)
+
+
+def test_operators_are_accepted_anywhere_like_gymcards():
+    env = EZPointsEnv()
+    env.reset(seed=0)
+    with_cards(env, 3, 4)
+    press(env, "+", "3", "*", "4")  # GymCards' eval reads "+3*4" = 12
+    assert env.formula == ["+", "3", "*", "4"]
+    reward, _, _, info = press(env, "=")
+    assert (reward, info["success"]) == (10.0, True)
+
+
+def test_more_than_five_tokens_truncates():
+    env = EZPointsEnv()
+    env.reset(seed=0)
+    with_cards(env, 3, 4)
+    for _ in range(6):  # the formula may grow to 6 tokens
+        reward, terminated, truncated, _ = press(env, "+")
+        assert (reward, terminated, truncated) == (0.0, False, False)
+    reward, terminated, truncated, info = press(env, "=")  # the next step is refused
+    assert (reward, terminated, truncated, info["success"]) == (-1.0, False, True, False)
+
+
+def test_max_steps_safety_net():
+    env = EZPointsEnv(max_steps=20)
+    env.reset(seed=0)
+    with_cards(env, 3, 4)
+    for step in range(1, 21):
+        _, reward, terminated, truncated, _ = env.step(env.action_index("9"))
+        assert (reward, terminated, truncated) == (-1.0, False, step == 20)
+
+
+def test_oracle_answers_from_state():
+    env = EZPointsEnv()
+    env.reset(seed=0)
+    with_cards(env, 5, 7)
+    expect = {COMPLETE: False, NEEDS_OP: False, PLUS: True, NEEDS_NUMBER: True, AT_LIMIT: False}
+    assert {q: env.answer(q) for q in expect} == expect
+    assert [k for k in range(1, 11) if env.answer(unused(k))] == [5, 7]
+    press(env, "7")
+    assert env.answer(NEEDS_OP) and not env.answer(NEEDS_NUMBER)
+    assert [k for k in range(1, 11) if env.answer(unused(k))] == [5]
+    press(env, "+")
+    assert env.answer(NEEDS_NUMBER) and not env.answer(NEEDS_OP) and not env.answer(COMPLETE)
+    press(env, "5")
+    assert env.answer(COMPLETE) and not env.answer(NEEDS_NUMBER) and not env.answer(NEEDS_OP)
+    assert not any(env.answer(unused(k)) for k in range(1, 11))
+    with_cards(env, 6, 6)  # a pair of equal values: both can be used
+    env.formula = ["6"]
+    assert env.answer(unused(6))
+    with_cards(env, 6, 2)
+    env.formula = []
+    assert not env.answer(PLUS)
+    env.formula = ["+", "+", "+", "+", "+"]
+    assert env.answer(AT_LIMIT) and env.answer(NEEDS_NUMBER)
+
+
+def test_describe_lists_cards_and_formula():
+    env = EZPointsEnv()
+    env.reset(seed=0)
+    env.cards = [Card(10, "K", "S"), Card(2, "2", "H")]
+    env.formula = ["10", "+"]
+    text = env.describe()
+    assert "K of Spades (value 10)" in text and "2 of Hearts" in text and "10 +" in text
+
+
+def test_tree_queries_and_actions_are_known():
+    assert len(tree_functions("condition")) == 15
+    assert tree_functions("condition") <= set(EZPointsEnv.ORACLE)
+    assert tree_functions("action") <= set(EZPointsEnv.action_names)
+    assert EZPointsEnv.action_names == tuple(str(k) for k in range(1, 11)) + ("+", "*", "=")
+
+
+@pytest.mark.parametrize("size", [64, 128])
+def test_observation_shape_and_dtype(size):
+    env = EZPointsEnv(image_size=size)
+    obs, _ = env.reset(seed=1)
+    assert obs.shape == (size, size, 3) and obs.dtype == np.uint8
+    assert env.observation_space.contains(obs)
+    env.formula = ["10", "*", "*", "+", "10", "+"]  # the longest formula still fits
+    assert env._observe().shape == (size, size, 3)
+
+
+def test_frame_shows_the_formula():
+    env = EZPointsEnv()
+    env.reset(seed=0)
+    before = env._observe().copy()
+    env.formula = ["3"]
+    assert not np.array_equal(before, env._observe())
+
+
+def test_registered_and_made_by_name():
+    env = make_env("ezpoints", image_size=64)
+    assert isinstance(env, EZPointsEnv) and env.image_size == 64
+
+
+def test_oracle_driven_tree_success_rate():
+    env = EZPointsEnv()
+    wins = sum(play_tree(env, 1_000_000 + i)["success"] for i in range(100))
+    assert wins >= 97
