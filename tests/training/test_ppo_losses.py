@@ -1,0 +1,89 @@
+import copy
+
+import numpy as np
+import torch
+
+from training.buffers import FactorizedBatch
+from training.model import ClassifierConfig, ConditionClassifier
+from training.ppo import PPOConfig, clipped_surrogate, factorized_log_prob, node_entropy, update_factorized
+from training.supervised import LabeledPairs, pair_cross_entropy
+
+
+def _model(vocab=4, size=16, seed=0):
+    torch.manual_seed(seed)
+    model = ConditionClassifier(ClassifierConfig(vocab_size=vocab, image_size=size))
+    with torch.no_grad():
+        model.actor[-1].weight.mul_(100)  # away from p = 0.5 so the terms are not degenerate
+    return model
+
+
+def test_tick_log_prob_sums_exactly_the_visited_nodes():
+    logits = torch.randn(2, 4, 2)
+    decisions = torch.tensor([[1, 0, 1, 1], [0, 0, 1, 0]], dtype=torch.bool)
+    visited = torch.tensor([[1, 1, 0, 0], [0, 1, 1, 1]], dtype=torch.float)
+    log_p = torch.log_softmax(logits, -1)
+    expected = [log_p[0, 0, 1] + log_p[0, 1, 0], log_p[1, 1, 0] + log_p[1, 2, 1] + log_p[1, 3, 0]]
+    torch.testing.assert_close(factorized_log_prob(logits, decisions, visited), torch.stack(expected))
+
+
+def test_ppo_ratio_is_the_product_over_visited_nodes():
+    old, new = torch.randn(1, 5, 2), torch.randn(1, 5, 2)
+    decisions = torch.tensor([[1, 0, 1, 0, 1]], dtype=torch.bool)
+    visited = torch.tensor([[1, 0, 1, 1, 0]], dtype=torch.float)
+    ratio = (factorized_log_prob(new, decisions, visited) - factorized_log_prob(old, decisions, visited)).exp()
+    p_new, p_old = torch.softmax(new, -1), torch.softmax(old, -1)
+    product = 1.0
+    for i in (0, 2, 3):
+        y = int(decisions[0, i])
+        product *= p_new[0, i, y] / p_old[0, i, y]
+    torch.testing.assert_close(ratio[0], product)
+
+
+def test_clipped_surrogate_clips_both_sides():
+    adv = torch.tensor([1.0, -1.0])
+    loss, _, clipfrac = clipped_surrogate(torch.log(torch.tensor([2.0, 0.5])), torch.zeros(2), adv, 0.2)
+    # positive advantage: min(2 * 1, 1.2 * 1) = 1.2; negative: min(0.5 * -1, 0.8 * -1) = -0.8
+    torch.testing.assert_close(loss, -(1.2 - 0.8) / 2 * torch.ones(()))
+    assert clipfrac == 1.0
+
+
+def test_entropy_averages_over_visited_nodes_only():
+    logits = torch.zeros(1, 3, 2)
+    logits[0, 2] = torch.tensor([0.0, 50.0])  # certain, entropy ~0
+    visited = torch.tensor([[1.0, 0.0, 1.0]])
+    torch.testing.assert_close(node_entropy(logits, visited), torch.tensor(np.log(2) / 2, dtype=torch.float32))
+
+
+def _batch(n=8, vocab=4, size=16, seed=1):
+    rng = np.random.default_rng(seed)
+    return FactorizedBatch(
+        images=rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8),
+        decisions=rng.random((n, vocab)) < 0.5, visited=rng.random((n, vocab)) < 0.7,
+        log_probs=rng.normal(-1.5, 0.1, n).astype(np.float32), values=np.zeros(n, np.float32),
+        advantages=rng.normal(size=n).astype(np.float32), returns=rng.normal(size=n).astype(np.float32))
+
+
+def test_er_term_adds_lambda_times_the_expert_cross_entropy_gradient():
+    lam, lr = 0.7, 1e-3
+    batch = _batch()
+    rng = np.random.default_rng(5)
+    expert = LabeledPairs(rng.integers(0, 256, (32, 16, 16, 3), dtype=np.uint8), rng.integers(0, 4, 32),
+                          rng.random(32) < 0.5)
+    cfg = PPOConfig(epochs=1, minibatch_size=len(batch), max_grad_norm=1e9, er_batch_size=64)
+    base = _model()
+
+    def one_step(er_coef):
+        model = copy.deepcopy(base)
+        update_factorized(model, torch.optim.SGD(model.parameters(), lr=lr), batch,
+                          PPOConfig(**{**vars(cfg), "er_coef": er_coef}), np.random.default_rng(3), "fp32", expert)
+        return torch.cat([p.detach().flatten() for p in model.parameters()])
+
+    with_er, without = one_step(lam), one_step(0.0)
+    # Expected: the same draw of expert rows (the rng draws the permutation first), one SGD step.
+    draw = np.random.default_rng(3)
+    draw.permutation(len(batch))
+    index = draw.integers(0, len(expert), size=min(64, len(expert)))
+    model = copy.deepcopy(base)
+    pair_cross_entropy(model, expert.take(index)).backward()
+    grad = torch.cat([p.grad.flatten() if p.grad is not None else torch.zeros(p.numel()) for p in model.parameters()])
+    torch.testing.assert_close(with_er - without, -lr * lam * grad, atol=1e-6, rtol=1e-3)

@@ -1,0 +1,108 @@
+import json
+
+import pytest
+import torch
+from click.testing import CliRunner
+
+from training.checkpoint import Checkpoint
+from training.cli import main
+
+TINY = ["--image-size", "16", "--num-envs", "2", "--rollout-steps", "16", "--eval-episodes", "3", "--eval-interval", "1",
+        "--sup-epochs", "2", "--precision", "fp32", "--quiet"]
+
+
+def train(out, *extra):
+    return CliRunner().invoke(main, ["--out", str(out), *TINY, *extra])
+
+
+def test_small_cerl_run_through_the_cli(tmp_path):
+    result = train(tmp_path / "run", "--task", "numberline", "--method", "cerl", "--budget", "40", "--iterations", "2")
+    assert result.exit_code == 0, result.output
+    assert "cerl on numberline" in result.output and "decision accuracy" in result.output
+    for name in ("model.pt", "metrics.jsonl", "report.json", "learning_curve.png", "config.json", "labels.sqlite",
+                 "init.pt", "dsup.npz", "state.pt"):
+        assert (tmp_path / "run" / name).exists(), name
+    rows = [json.loads(l) for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    rl = [r for r in rows if r.get("phase") == "rl"]
+    assert [r["iteration"] for r in rl] == [1, 2] and all("eval/success_rate" in r and "sps" in r for r in rl)
+    ckpt = Checkpoint.load(tmp_path / "run" / "model.pt")
+    assert ckpt.method == "cerl" and ckpt.task == "numberline" and 0 <= ckpt.metrics["success_rate"] <= 1
+    assert torch.load(tmp_path / "run" / "model.pt", weights_only=True)["format"] == "cerl-checkpoint"
+
+
+def test_same_seed_same_run(tmp_path):
+    args = ["--task", "frozenlake-4x4", "--method", "rl_f", "--er-coef", "0.1", "--budget", "30", "--iterations", "2"]
+    for name in ("a", "b"):
+        assert train(tmp_path / name, *args).exit_code == 0
+    a, b = (Checkpoint.load(tmp_path / n / "model.pt") for n in ("a", "b"))
+    for key, value in a.model.state_dict().items():
+        assert torch.equal(value, b.model.state_dict()[key]), key
+    strip = lambda p: [{k: v for k, v in json.loads(l).items() if k not in ("wall_time_s", "sps", "eval/inference_s_per_episode")}  # noqa: E731
+                       for l in p.read_text().splitlines()]
+    assert strip(tmp_path / "a" / "metrics.jsonl") == strip(tmp_path / "b" / "metrics.jsonl")
+
+
+def test_rl_b_runs(tmp_path):
+    result = train(tmp_path / "b", "--task", "frozenlake-4x4", "--method", "rl_b", "--iterations", "1")
+    assert result.exit_code == 0, result.output
+    assert Checkpoint.load(tmp_path / "b" / "model.pt").model.config.critic == "image_query"
+
+
+def test_resume_continues_without_buying_labels(tmp_path, monkeypatch):
+    import training.train as train_module
+
+    out = tmp_path / "run"
+    args = ["--task", "frozenlake-4x4", "--method", "cerl", "--budget", "30", "--iterations", "3"]
+    real_evaluate, calls = train_module.evaluate, []
+
+    def crash_on_second_eval(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise _Killed  # the process dies during iteration 2
+        return real_evaluate(*a, **k)
+
+    monkeypatch.setattr(train_module, "evaluate", crash_on_second_eval)
+    assert isinstance(train(out, *args).exception, _Killed)
+    monkeypatch.setattr(train_module, "evaluate", real_evaluate)
+    stored = (out / "labels.sqlite").stat().st_size
+    result = train(out, *args, "--resume")
+    assert result.exit_code == 0, result.output
+    rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows if r.get("phase") == "rl"] == [1, 2, 3]
+    assert all(r["labels_spent"] == 30 for r in rows if "labels_spent" in r)
+    assert (out / "labels.sqlite").stat().st_size == stored
+
+
+def test_resume_refuses_other_settings_and_fresh_runs_refuse_old_folders(tmp_path):
+    args = ["--task", "numberline", "--method", "bc", "--budget", "10"]
+    assert train(tmp_path / "r", *args).exit_code == 0
+    again = train(tmp_path / "r", *args)
+    assert again.exit_code == 2 and "already holds a run" in again.output
+    changed = train(tmp_path / "r", "--task", "numberline", "--method", "bc", "--budget", "11", "--resume")
+    assert changed.exit_code == 2 and "different settings (budget)" in changed.output
+
+
+@pytest.mark.parametrize("content,message", [
+    (b"hello", "not a torch checkpoint file"),
+    (None, "holds pickled Python objects, not plain weights"),
+])
+def test_checkpoint_errors_are_one_line(tmp_path, content, message):
+    from cerl_deploy.errors import CerlError
+
+    path = tmp_path / "m.pt"
+    if content is None:
+        torch.save({"format": "cerl-checkpoint", "evil": _Evil()}, path)
+    else:
+        path.write_bytes(content)
+    with pytest.raises(CerlError, match=message) as err:
+        Checkpoint.load(path)
+    assert "\n" not in str(err.value)
+
+
+class _Killed(Exception):
+    pass
+
+
+class _Evil:
+    def __reduce__(self):
+        return (print, ("this must never run",))

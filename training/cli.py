@@ -1,0 +1,67 @@
+"""``cerl-train``: train a condition classifier for a built-in task with CERL or a baseline."""
+
+from __future__ import annotations
+
+import click
+
+from cerl_deploy.cli import reports_errors
+from cerl_deploy.envs import TASKS
+from training.config import INITS, METHODS, PROFILES, TrainArgs
+from training.precision import PRECISIONS
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--task", required=True, type=click.Choice(list(TASKS)), help="Built-in task.")
+@click.option("--method", type=click.Choice(METHODS), default="cerl", show_default=True,
+              help="cerl = rl_f with --init bc and --er-coef 0.1.")
+@click.option("--init", type=click.Choice(INITS), default=None, help="Initialisation before RL (default: none; cerl: bc).")
+@click.option("--er-coef", type=float, default=None, help="lambda_ER of expert regularization (default 0; cerl: 0.1).")
+@click.option("--budget", type=click.IntRange(min=0), default=None, help="Expert labels to buy (default: the profile's).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--out", type=click.Path(file_okay=False), required=True, help="Run folder.")
+@click.option("--tree", "tree_path", type=click.Path(dir_okay=False), default=None,
+              help="Behavior tree (default: the paper's tree for the task).")
+@click.option("--profile", type=click.Choice(list(PROFILES)), default="cpu", show_default=True,
+              help="paper = Table 5; cpu = minutes on a 2-core CPU.")
+@click.option("--iterations", type=click.IntRange(min=1), default=None, help="PPO iterations.")
+@click.option("--rollout-steps", type=click.IntRange(min=1), default=None, help="Env steps per PPO iteration.")
+@click.option("--num-envs", type=click.IntRange(min=1), default=None)
+@click.option("--image-size", type=click.IntRange(min=6), default=None)
+@click.option("--eval-interval", type=click.IntRange(min=1), default=None, help="PPO iterations between evaluations.")
+@click.option("--eval-episodes", type=click.IntRange(min=1), default=None)
+@click.option("--sup-epochs", type=click.IntRange(min=1), default=None, help="Maximum supervised epochs.")
+@click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True)
+@click.option("--threads", type=click.IntRange(min=1), default=None, help="torch intra-op threads.")
+@click.option("--expert", type=click.Choice(["oracle"]), default="oracle", show_default=True)
+@click.option("--expert-noise", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Flip probability of the oracle's answers.")
+@click.option("--resume", is_flag=True, help="Continue the run in --out without buying labels again.")
+@click.option("--quiet", is_flag=True, help="No progress bars.")
+@reports_errors
+def main(tree_path, quiet, **options) -> None:
+    """Buy expert labels, train, evaluate on the fixed evaluation episodes, write model.pt."""
+    from training.train import train  # torch loads here, after the arguments are checked
+
+    try:
+        args = TrainArgs(**options)
+        args.resolved()
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
+    report = train(args, tree_path=tree_path, progress=not quiet)
+    click.echo(format_report(report))
+    click.echo(f"wrote {args.out}/model.pt, metrics.jsonl, report.json, learning_curve.png")
+
+
+def format_report(report: dict) -> str:
+    return "\n".join([
+        f"{report['method']} on {report['task']} (seed {report['seed']}, profile {report['profile']})",
+        f"  success rate         {100 * report['success_rate']:6.2f} %   ({report['eval_episodes']} evaluation episodes)",
+        f"  decision accuracy    {100 * report['decision_accuracy']:6.2f} %",
+        f"  inference / episode  {1e3 * report['inference_s_per_episode']:6.2f} ms",
+        f"  parameters           {report['parameter_count']:,}",
+        f"  labels spent         {report['labels_spent']}",
+    ])
+
+
+if __name__ == "__main__":
+    main()

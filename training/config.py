@@ -1,0 +1,205 @@
+"""Training arguments, the methods of the paper's Table 1, and the two profiles.
+
+Methods (``--method``), each row of Table 1 being one command:
+
+| Table 1 row | command |
+|---|---|
+| BC | ``--method bc`` |
+| DAgger | ``--method dagger`` |
+| RL_b | ``--method rl_b`` |
+| RL_f | ``--method rl_f`` |
+| init_BC + RL_f + ER 1.0 | ``--method rl_f --init bc --er-coef 1.0`` |
+| init_BC + RL_f + ER 0.1 (CERL) | ``--method cerl`` (= ``rl_f --init bc --er-coef 0.1``) |
+| RL_f + ER 0.1 (no init) | ``--method rl_f --er-coef 0.1`` |
+| init_BC + RL_f (no ER) | ``--method rl_f --init bc`` |
+| init_DA + RL_f + ER 0.1 | ``--method rl_f --init dagger --er-coef 0.1`` |
+
+Profiles: ``paper`` is Table 5 exactly; ``cpu`` is what trains each task in minutes on a 2-core
+CPU (smaller images, shorter rollouts, a larger learning rate, fewer iterations).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+
+from training.imitation import DaggerConfig
+from training.ppo import PPOConfig
+from training.supervised import SupervisedConfig
+
+METHODS = ("bc", "dagger", "rl_f", "rl_b", "cerl")
+INITS = ("none", "bc", "dagger")
+SMALL_TASKS = ("numberline", "frozenlake-4x4")  # Table 5: budget 1,000 and DAgger quota 100
+SHORT_TASKS = ("numberline", "blackjack")  # Table 5: 200 PPO iterations instead of 500
+
+
+@dataclass(frozen=True)
+class Profile:
+    """Everything a profile fixes; per-task values are resolved by :meth:`for_task`."""
+
+    name: str
+    image_size: int
+    """Side of the square observation."""
+    rl_iterations_short: int
+    """PPO iterations for NumberLine and BlackJack."""
+    rl_iterations_long: int
+    """PPO iterations for the other tasks."""
+    rollout_steps: int
+    """Env steps per PPO iteration (T), across all envs."""
+    num_envs: int
+    """Envs stepped together (one batched forward per vector step)."""
+    lr: float
+    """PPO learning rate (Adam), linearly annealed to 0 when ``anneal_lr``."""
+    anneal_lr: bool
+    eval_interval: int
+    """Greedy evaluation every this many PPO iterations."""
+    eval_episodes: int
+    ppo: PPOConfig
+    supervised: SupervisedConfig
+    budget_small: int
+    """Expert label budget for NumberLine and FrozenLake 4x4."""
+    budget_large: int
+    dagger_quota_small: int
+    dagger_quota_large: int
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+
+    def budget(self, task: str) -> int:
+        return self.budget_small if task in SMALL_TASKS else self.budget_large
+
+    def dagger(self, task: str) -> DaggerConfig:
+        return DaggerConfig(quota=self.dagger_quota_small if task in SMALL_TASKS else self.dagger_quota_large)
+
+    def rl_iterations(self, task: str) -> int:
+        return self.rl_iterations_short if task in SHORT_TASKS else self.rl_iterations_long
+
+
+PROFILES = {
+    "paper": Profile(
+        name="paper", image_size=128, rl_iterations_short=200, rl_iterations_long=500, rollout_steps=2000,
+        num_envs=8, lr=5e-5, anneal_lr=True, eval_interval=10, eval_episodes=100,
+        ppo=PPOConfig(epochs=4, minibatch_size=256, clip=0.2, value_coef=0.5, entropy_coef=0.05),
+        supervised=SupervisedConfig(batch_size=64, epochs=100, patience=30, lr=1e-4),
+        budget_small=1000, budget_large=10000, dagger_quota_small=100, dagger_quota_large=1000,
+    ),
+    "cpu": Profile(
+        name="cpu", image_size=64, rl_iterations_short=30, rl_iterations_long=60, rollout_steps=512,
+        num_envs=16, lr=2.5e-4, anneal_lr=True, eval_interval=5, eval_episodes=100,
+        ppo=PPOConfig(epochs=4, minibatch_size=256, clip=0.2, value_coef=0.5, entropy_coef=0.05),
+        supervised=SupervisedConfig(batch_size=64, epochs=100, patience=30, lr=1e-3),
+        budget_small=1000, budget_large=10000, dagger_quota_small=100, dagger_quota_large=1000,
+    ),
+}
+
+
+@dataclass
+class TrainArgs:
+    """One training run (``cerl-train``); ``None`` fields take the profile's per-task value."""
+
+    task: str
+    """Built-in task name, e.g. ``frozenlake-4x4``."""
+    method: str = "cerl"
+    """``bc``, ``dagger``, ``rl_f``, ``rl_b`` or ``cerl`` (= ``rl_f`` + ``--init bc`` + ``--er-coef 0.1``)."""
+    init: str | None = None
+    """Initialisation before RL: ``none``, ``bc`` or ``dagger`` (RL methods only)."""
+    er_coef: float | None = None
+    """lambda_ER, the weight of the expert cross-entropy in every PPO update (RL methods only)."""
+    budget: int | None = None
+    """Expert labels to buy (exactly; fewer only if the task has fewer distinct pairs)."""
+    seed: int = 0
+    """Seeds torch, numpy and the training episodes (never the evaluation episodes)."""
+    out: str = "runs/run"
+    """Run folder: labels, metrics, checkpoints, plot, report."""
+    profile: str = "cpu"
+    """``cpu`` or ``paper`` (Table 5)."""
+    iterations: int | None = None
+    """PPO iterations."""
+    rollout_steps: int | None = None
+    """Env steps per PPO iteration."""
+    num_envs: int | None = None
+    image_size: int | None = None
+    eval_interval: int | None = None
+    eval_episodes: int | None = None
+    sup_epochs: int | None = None
+    """Maximum supervised epochs (BC, DAgger updates)."""
+    precision: str = "auto"
+    """``auto`` (bf16 where the CPU runs it natively), ``bf16`` or ``fp32``."""
+    threads: int | None = None
+    """torch intra-op threads (default: torch's choice)."""
+    expert: str = "oracle"
+    """Who labels: ``oracle`` (the env's ground truth)."""
+    expert_noise: float = 0.0
+    """Probability that the oracle's answer is flipped (emulates an imperfect VLM)."""
+    resume: bool = False
+    """Continue the run in ``out`` from its last checkpoint (labels already bought are reused)."""
+
+    def resolved(self) -> "ResolvedArgs":
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        profile = PROFILES[self.profile]
+        method, init, er = self.method, self.init, self.er_coef
+        if method == "cerl":
+            method, init, er = "rl_f", init or "bc", 0.1 if er is None else er
+        if method in ("bc", "dagger"):
+            if init not in (None, "none") or er not in (None, 0.0):
+                raise ValueError(f"--init and --er-coef apply to RL methods, not {method}")
+            init, er = "none", 0.0
+        init, er = init or "none", 0.0 if er is None else er
+        if init not in INITS:
+            raise ValueError(f"init must be one of {INITS}, got {init!r}")
+        pick = lambda mine, default: default if mine is None else mine  # noqa: E731
+        sup = replace(profile.supervised, epochs=pick(self.sup_epochs, profile.supervised.epochs))
+        return ResolvedArgs(
+            task=self.task, method=method, requested_method=self.method, init=init, er_coef=er,
+            budget=pick(self.budget, profile.budget(self.task)), seed=self.seed, out=self.out, profile=profile.name,
+            iterations=pick(self.iterations, profile.rl_iterations(self.task)),
+            rollout_steps=pick(self.rollout_steps, profile.rollout_steps), num_envs=pick(self.num_envs, profile.num_envs),
+            image_size=pick(self.image_size, profile.image_size),
+            eval_interval=pick(self.eval_interval, profile.eval_interval),
+            eval_episodes=pick(self.eval_episodes, profile.eval_episodes), lr=profile.lr, anneal_lr=profile.anneal_lr,
+            gamma=profile.gamma, gae_lambda=profile.gae_lambda, ppo=replace(profile.ppo, er_coef=er),
+            supervised=sup, dagger=profile.dagger(self.task), precision=self.precision, threads=self.threads,
+            expert=self.expert, expert_noise=self.expert_noise,
+        )
+
+
+@dataclass(frozen=True)
+class ResolvedArgs:
+    """Every setting of a run, with the profile applied; written to ``config.json``."""
+
+    task: str
+    method: str
+    requested_method: str
+    init: str
+    er_coef: float
+    budget: int
+    seed: int
+    out: str
+    profile: str
+    iterations: int
+    rollout_steps: int
+    num_envs: int
+    image_size: int
+    eval_interval: int
+    eval_episodes: int
+    lr: float
+    anneal_lr: bool
+    gamma: float
+    gae_lambda: float
+    ppo: PPOConfig
+    supervised: SupervisedConfig
+    dagger: DaggerConfig
+    precision: str
+    threads: int | None
+    expert: str
+    expert_noise: float
+
+    @property
+    def uses_rl(self) -> bool:
+        return self.method in ("rl_f", "rl_b")
+
+    @property
+    def needs_labels(self) -> bool:
+        return not self.uses_rl or self.init != "none" or self.er_coef > 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)

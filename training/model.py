@@ -1,0 +1,138 @@
+"""The shared condition classifier of the paper (Table 3; RL_b's critic per Table 4).
+
+One network answers every condition query of a tree: the image encoder runs once per image,
+each query is one token id of a small text encoder, and an actor head gives logits
+(FAILURE, SUCCESS) for every (image, query) pair. Preprocessing lives in the model, so it takes
+raw uint8 HWC images (and the exported ONNX graph does too).
+
+| part | layers |
+|---|---|
+| image encoder | Conv2d(3,64,k3,s3)+ReLU, Conv2d(64,64,k3,s1)+ReLU, Flatten, Linear(d_flat,64) |
+| text encoder | Embedding(V,32) -> Linear(32,32) |
+| actor | Linear(96,64)+ReLU -> Linear(64,2) |
+| critic | Linear(64,64)+ReLU -> Linear(64,1) on the image feature (``critic="image"``, RL_f) or Linear(96,64)+ReLU -> Linear(64,1) on image+query (``critic="image_query"``, RL_b) |
+
+All linear layers and the embedding get orthogonal initialisation, as in the paper.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class ClassifierConfig:
+    """Architecture of :class:`ConditionClassifier`; stored in every checkpoint."""
+
+    vocab_size: int
+    """Number of distinct condition queries (the tree's vocabulary)."""
+    image_size: int = 128
+    """Side of the square uint8 RGB input image."""
+    image_dim: int = 64
+    """Image feature size."""
+    text_dim: int = 32
+    """Query feature size."""
+    hidden_dim: int = 64
+    """Hidden width of the actor and critic heads."""
+    critic: str = "image"
+    """``image``: V(s) on the image feature (RL_f); ``image_query``: V(s, q) (RL_b)."""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _conv_out(size: int) -> int:
+    after_stride3 = (size - 3) // 3 + 1
+    return after_stride3 - 2
+
+
+class ConditionClassifier(nn.Module):
+    """``forward(images) -> logits [B, V, 2]`` for uint8 images ``[B, H, W, 3]``."""
+
+    def __init__(self, config: ClassifierConfig):
+        super().__init__()
+        if config.critic not in ("image", "image_query"):
+            raise ValueError(f"critic must be 'image' or 'image_query', got {config.critic!r}")
+        side = _conv_out(config.image_size)
+        if side < 1:
+            raise ValueError(f"image_size {config.image_size} is too small for the encoder (minimum 6)")
+        self.config = config
+        self.image_encoder = nn.Sequential(
+            nn.Conv2d(3, 64, kernel_size=3, stride=3), nn.ReLU(),
+            nn.Conv2d(64, 64, kernel_size=3, stride=1), nn.ReLU(),
+            nn.Flatten(),
+            nn.Linear(64 * side * side, config.image_dim),
+        )
+        self.query_embedding = nn.Embedding(config.vocab_size, config.text_dim)
+        self.query_proj = nn.Linear(config.text_dim, config.text_dim)
+        joint = config.image_dim + config.text_dim
+        self.actor = nn.Sequential(nn.Linear(joint, config.hidden_dim), nn.ReLU(), nn.Linear(config.hidden_dim, 2))
+        critic_in = config.image_dim if config.critic == "image" else joint
+        self.critic = nn.Sequential(nn.Linear(critic_in, config.hidden_dim), nn.ReLU(), nn.Linear(config.hidden_dim, 1))
+        self.register_buffer("query_ids", torch.arange(config.vocab_size), persistent=False)
+        self._init_orthogonal()
+
+    def _init_orthogonal(self) -> None:
+        for module in self.modules():
+            if isinstance(module, (nn.Linear, nn.Conv2d)):
+                nn.init.orthogonal_(module.weight, gain=nn.init.calculate_gain("relu"))
+                nn.init.zeros_(module.bias)
+            elif isinstance(module, nn.Embedding):
+                nn.init.orthogonal_(module.weight)
+        # Small final layers: near-uniform decisions and values at the start (as in CleanRL).
+        nn.init.orthogonal_(self.actor[-1].weight, gain=0.01)
+        nn.init.orthogonal_(self.critic[-1].weight, gain=1.0)
+
+    # --- pieces ------------------------------------------------------------------------------
+    def encode_images(self, images: torch.Tensor) -> torch.Tensor:
+        """uint8 ``[B, H, W, 3]`` -> features ``[B, image_dim]``. Scaling happens here."""
+        x = images.permute(0, 3, 1, 2).float().div(255.0)
+        x = x.contiguous(memory_format=torch.channels_last)
+        return self.image_encoder(x)
+
+    def encode_queries(self, query_ids: torch.Tensor | None = None) -> torch.Tensor:
+        """Query ids ``[...]`` (default: the whole vocabulary) -> features ``[..., text_dim]``."""
+        ids = self.query_ids if query_ids is None else query_ids
+        return self.query_proj(self.query_embedding(ids))
+
+    @staticmethod
+    def pair_up(image_features: torch.Tensor, query_features: torch.Tensor) -> torch.Tensor:
+        """Every image against every query: ``[B, D_img] x [Q, D_txt] -> [B, Q, D_img + D_txt]``."""
+        b, q = image_features.shape[0], query_features.shape[0]
+        return torch.cat([image_features[:, None, :].expand(b, q, -1), query_features.expand(b, q, -1)], dim=-1)
+
+    # --- what callers use --------------------------------------------------------------------
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """Logits ``[B, V, 2]`` (index 1 = SUCCESS / true) for every vocabulary query."""
+        return self.actor(self.pair_up(self.encode_images(images), self.encode_queries()))
+
+    def logits_and_value(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """RL_f: logits ``[B, V, 2]`` and V(s) ``[B]`` from one pass of the image encoder."""
+        features = self.encode_images(images)
+        return self.actor(self.pair_up(features, self.encode_queries())), self.critic(features).squeeze(-1)
+
+    def pair_logits_and_value(self, images: torch.Tensor, query_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """RL_b: logits ``[B, 2]`` and V(s, q) ``[B]`` for one query per image."""
+        features = self.encode_images(images)
+        queries = self.encode_queries(query_ids)
+        joint = torch.cat([features, queries], dim=-1)
+        critic_in = joint if self.config.critic == "image_query" else features
+        return self.actor(joint), self.critic(critic_in).squeeze(-1)
+
+    def logits_and_query_values(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """RL_b rollouts: logits ``[B, V, 2]`` and V(s, q) ``[B, V]`` for every query at once."""
+        features = self.encode_images(images)
+        joint = self.pair_up(features, self.encode_queries())
+        critic_in = joint if self.config.critic == "image_query" else features[:, None, :].expand(*joint.shape[:2], -1)
+        return self.actor(joint), self.critic(critic_in).squeeze(-1)
+
+    def probs(self, images: torch.Tensor) -> torch.Tensor:
+        """p(true) ``[B, V]``: the ConditionModel contract shared with the ONNX runtime."""
+        return torch.softmax(self.forward(images).float(), dim=-1)[..., 1]
+
+
+def parameter_count(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

@@ -1,0 +1,145 @@
+"""PPO updates for the two RL methods of the paper, with optional expert regularization (ER).
+
+RL_f (factorized, Theorem 1): one transition per env step. The step's log-probability is the
+sum over the visited condition nodes of log q(y_i | s, q_i), so the PPO ratio is
+``exp(sum_i new_i - sum_i old_i) = prod_i q_new / q_old`` and every visited node shares the one
+advantage A_t. Entropy is that of the node-level Bernoullis, averaged over visited nodes.
+
+RL_b (expanded baseline): one transition per decision, ratio per node, critic V(s, q).
+
+ER: each minibatch update adds ``er_coef`` times the mean cross-entropy on a minibatch drawn from
+the expert dataset D_sup.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from training.buffers import DecisionBatch, FactorizedBatch
+from training.model import ConditionClassifier
+from training.precision import autocast
+from training.supervised import LabeledPairs, pair_cross_entropy
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyperparameters (Table 5 defaults)."""
+
+    epochs: int = 4
+    """Passes over each rollout."""
+    minibatch_size: int = 256
+    """Transitions per gradient step."""
+    clip: float = 0.2
+    """Clip range of the probability ratio."""
+    value_coef: float = 0.5
+    """Weight of the value loss."""
+    entropy_coef: float = 0.05
+    """Weight of the node-level entropy bonus."""
+    max_grad_norm: float = 0.5
+    """Global gradient-norm clip (CleanRL's default)."""
+    er_coef: float = 0.0
+    """lambda_ER: weight of the expert cross-entropy term (0 disables ER)."""
+    er_batch_size: int = 64
+    """Expert pairs drawn per minibatch for the ER term."""
+
+
+def factorized_log_prob(logits: torch.Tensor, decisions: torch.Tensor, visited: torch.Tensor) -> torch.Tensor:
+    """Sum over visited nodes of log q(y_i): ``logits [B, V, 2]``, ``decisions``/``visited [B, V]`` -> ``[B]``."""
+    log_p = torch.log_softmax(logits.float(), dim=-1)
+    node = log_p.gather(-1, decisions.long().unsqueeze(-1)).squeeze(-1)
+    return (node * visited).sum(-1)
+
+
+def node_entropy(logits: torch.Tensor, visited: torch.Tensor) -> torch.Tensor:
+    """Mean Bernoulli entropy over the visited nodes (``visited`` may be all-ones for RL_b rows)."""
+    log_p = torch.log_softmax(logits.float(), dim=-1)
+    entropy = -(log_p.exp() * log_p).sum(-1)
+    return (entropy * visited).sum() / visited.sum().clamp(min=1)
+
+
+def clipped_surrogate(new_log_p: torch.Tensor, old_log_p: torch.Tensor, advantages: torch.Tensor, clip: float):
+    """PPO's clipped policy loss, plus approx-KL and the clipped fraction for logging."""
+    log_ratio = new_log_p - old_log_p
+    ratio = log_ratio.exp()
+    loss = -torch.min(ratio * advantages, ratio.clamp(1 - clip, 1 + clip) * advantages).mean()
+    with torch.no_grad():
+        approx_kl = ((ratio - 1) - log_ratio).mean().item()
+        clipfrac = ((ratio - 1).abs() > clip).float().mean().item()
+    return loss, approx_kl, clipfrac
+
+
+def _normalize(adv: torch.Tensor) -> torch.Tensor:
+    return (adv - adv.mean()) / (adv.std() + 1e-8) if adv.numel() > 1 else adv
+
+
+def _er_term(model, expert: LabeledPairs | None, cfg: PPOConfig, rng: np.random.Generator) -> torch.Tensor:
+    if expert is None or cfg.er_coef == 0 or len(expert) == 0:
+        return torch.zeros(())
+    index = rng.integers(0, len(expert), size=min(cfg.er_batch_size, len(expert)))
+    return pair_cross_entropy(model, expert.take(index))
+
+
+def _step(model, optimizer, loss: torch.Tensor, cfg: PPOConfig) -> None:
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
+    optimizer.step()
+
+
+def _run_epochs(model, optimizer, batch, cfg: PPOConfig, rng: np.random.Generator, precision: str,
+                expert: LabeledPairs | None, forward) -> dict[str, float]:
+    """The PPO epochs shared by both methods. ``forward(mb) -> (new_log_p, entropy, values)``."""
+    model.train()
+    logs: dict[str, list[float]] = {k: [] for k in METRICS}
+    for _ in range(cfg.epochs):
+        order = rng.permutation(len(batch))
+        for start in range(0, len(batch), cfg.minibatch_size):
+            mb = order[start:start + cfg.minibatch_size]
+            with autocast(precision):
+                new_log_p, entropy, values = forward(mb)
+                er = _er_term(model, expert, cfg, rng).float()
+            pg, kl, clipfrac = clipped_surrogate(new_log_p, torch.from_numpy(batch.log_probs[mb]),
+                                                 _normalize(torch.from_numpy(batch.advantages[mb])), cfg.clip)
+            v_loss = 0.5 * (values.float() - torch.from_numpy(batch.returns[mb])).pow(2).mean()
+            loss = pg + cfg.value_coef * v_loss - cfg.entropy_coef * entropy + cfg.er_coef * er
+            _step(model, optimizer, loss, cfg)
+            for key, value in zip(METRICS, (pg.item(), v_loss.item(), entropy.item(), er.item(), kl, clipfrac)):
+                logs[key].append(value)
+    return {key: float(np.mean(values)) for key, values in logs.items()}
+
+
+METRICS = ("loss/policy", "loss/value", "loss/entropy", "loss/er", "ppo/approx_kl", "ppo/clipfrac")
+
+
+def update_factorized(model: ConditionClassifier, optimizer: torch.optim.Optimizer, batch: FactorizedBatch,
+                      cfg: PPOConfig, rng: np.random.Generator, precision: str,
+                      expert: LabeledPairs | None = None) -> dict[str, float]:
+    """RL_f: one rollout, ``cfg.epochs`` passes; the ratio is over the visited nodes of each step."""
+
+    def forward(mb):
+        visited = torch.from_numpy(batch.visited[mb]).float()
+        logits, values = model.logits_and_value(torch.from_numpy(batch.images[mb]))
+        new_log_p = factorized_log_prob(logits, torch.from_numpy(batch.decisions[mb]), visited)
+        return new_log_p, node_entropy(logits, visited), values
+
+    return _run_epochs(model, optimizer, batch, cfg, rng, precision, expert, forward)
+
+
+def update_expanded(model: ConditionClassifier, optimizer: torch.optim.Optimizer, batch: DecisionBatch,
+                    cfg: PPOConfig, rng: np.random.Generator, precision: str,
+                    expert: LabeledPairs | None = None) -> dict[str, float]:
+    """RL_b: the same loss with one row per decision and the critic V(s, q)."""
+
+    def forward(mb):
+        logits, values = model.pair_logits_and_value(torch.from_numpy(batch.images[mb]),
+                                                     torch.from_numpy(batch.query_ids[mb]))
+        logits = logits.unsqueeze(1)  # one "node" per row
+        decisions = torch.from_numpy(batch.decisions[mb]).unsqueeze(1)
+        ones = torch.ones(decisions.shape)
+        return factorized_log_prob(logits, decisions, ones), node_entropy(logits, ones), values
+
+    return _run_epochs(model, optimizer, batch, cfg, rng, precision, expert, forward)

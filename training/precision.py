@@ -1,0 +1,58 @@
+"""Compute settings: bf16 autocast for gradient steps, and single-threaded small-batch inference.
+
+Measured on this project's 2-core Xeon: a training step of the Table-3 network at batch 256 went
+from about 2.3 s (fp32) to 0.7 s with bf16 autocast and channels_last weights. At batch 1, bf16
+was slower than fp32, and two intra-op threads were 40x slower than one while the other core was
+busy (OpenMP threads spin and wait for each other): rollouts and evaluation run on one thread.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from functools import lru_cache
+from pathlib import Path
+
+import torch
+
+PRECISIONS = ("auto", "bf16", "fp32")
+
+
+@lru_cache(maxsize=1)
+def cpu_has_native_bf16() -> bool:
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def resolve_precision(precision: str) -> str:
+    """``auto`` -> ``bf16`` where the CPU has native bf16, else ``fp32``."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if precision == "auto":
+        return "bf16" if cpu_has_native_bf16() else "fp32"
+    return precision
+
+
+def autocast(precision: str) -> contextlib.AbstractContextManager:
+    """The autocast context for a resolved precision (a no-op for fp32)."""
+    if precision == "bf16":
+        return torch.autocast("cpu", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+@contextlib.contextmanager
+def inference_threads(n: int = 1):
+    """Run small-batch forwards on ``n`` intra-op threads, restoring the setting afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def prepare_model(model: torch.nn.Module) -> torch.nn.Module:
+    """channels_last conv weights: the layout oneDNN's fast conv kernels want."""
+    return model.to(memory_format=torch.channels_last)

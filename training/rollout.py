@@ -1,0 +1,151 @@
+"""Rollouts of the tree policy on a vector of envs: one batched model call per vector step.
+
+Rollouts run in fp32: at these batch sizes (one observation per env) bf16 autocast measured
+slower than fp32 here; it pays off only in the large-batch gradient steps.
+
+At each step the classifier gives p(true) for every vocabulary query of every env in one forward
+pass; all decisions are sampled up front and each env's executor reads only the ones its
+traversal visits. That is the same distribution as sampling lazily, since node decisions are
+independent given the state (the paper's Eq. 4), and it keeps model calls out of the tree loop.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import partial
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from cerl_deploy.envs import make_env
+from cerl_deploy.executor import Executor, TickResult
+from cerl_deploy.tree import TreeSpec
+from training.buffers import DecisionBuffer, FactorizedBuffer
+from training.model import ConditionClassifier
+from training.precision import inference_threads
+
+
+def make_vector_env(task: str, num_envs: int, image_size: int) -> gym.vector.SyncVectorEnv:
+    """SAME_STEP autoreset: a finished episode's last observation arrives in ``info["final_obs"]``."""
+    return gym.vector.SyncVectorEnv([partial(make_env, task, image_size=image_size) for _ in range(num_envs)],
+                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
+class TreeDriver:
+    """One executor per env and the label -> action index map; ticks all envs from a decision matrix."""
+
+    def __init__(self, spec: TreeSpec, env: gym.Env, num_envs: int):
+        self.spec = spec
+        self.executors = [Executor(spec) for _ in range(num_envs)]
+        self.action_index = {label: env.unwrapped.action_index(label) for label in spec.actions}
+        # The first leaf is ticked first on every tick: RL_b bootstraps truncations with V(s, q_first).
+        first_leaf = next(n for n in spec.nodes if not n.children)
+        self.first_query = first_leaf.query_id if first_leaf.type == "condition" else 0
+
+    def tick_all(self, decisions: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[TickResult]]:
+        """``decisions [N, V] bool`` -> actions ``[N]``, visited mask ``[N, V]`` and the tick results."""
+        results = [ex.tick(row.__getitem__) for ex, row in zip(self.executors, decisions)]
+        visited = np.zeros(decisions.shape, dtype=bool)
+        for i, result in enumerate(results):
+            for v in result.visits:
+                visited[i, v.query_id] = True
+        actions = np.array([self.action_index[r.action] for r in results], dtype=np.int64)
+        return actions, visited, results
+
+
+@dataclass
+class EpisodeStats:
+    """Episodes that ended during a rollout."""
+
+    returns: list[float] = field(default_factory=list)
+    lengths: list[int] = field(default_factory=list)
+    successes: list[bool] = field(default_factory=list)
+
+    def summary(self) -> dict[str, float]:
+        if not self.returns:
+            return {"rollout/episodes": 0}
+        return {"rollout/episodes": len(self.returns), "rollout/return": float(np.mean(self.returns)),
+                "rollout/length": float(np.mean(self.lengths)), "rollout/success_rate": float(np.mean(self.successes))}
+
+
+class RolloutRunner:
+    """Keeps the vector env's current observations between iterations and fills the buffers."""
+
+    def __init__(self, vec: gym.vector.SyncVectorEnv, spec: TreeSpec, seed: int, gamma: float):
+        self.vec = vec
+        self.spec = spec
+        self.num_envs = vec.num_envs
+        self.driver = TreeDriver(spec, vec.envs[0], self.num_envs)
+        self.gamma = gamma
+        self.generator = torch.Generator().manual_seed(seed)
+        self.obs, _ = vec.reset(seed=seed)
+        self._returns = np.zeros(self.num_envs)
+        self._lengths = np.zeros(self.num_envs, dtype=np.int64)
+
+    def _sample(self, logits: torch.Tensor) -> tuple[np.ndarray, torch.Tensor]:
+        log_p = torch.log_softmax(logits.float(), dim=-1)
+        decisions = torch.bernoulli(log_p[..., 1].exp(), generator=self.generator).bool()
+        node_log_p = log_p.gather(-1, decisions.long().unsqueeze(-1)).squeeze(-1)
+        return decisions.numpy(), node_log_p
+
+    def _step_envs(self, actions: np.ndarray, stats: EpisodeStats):
+        obs, rewards, terminated, truncated, info = self.vec.step(actions)
+        done = terminated | truncated
+        self._returns += rewards
+        self._lengths += 1
+        for i in np.flatnonzero(done):
+            stats.returns.append(float(self._returns[i]))
+            stats.lengths.append(int(self._lengths[i]))
+            stats.successes.append(bool(info["final_info"]["success"][i]))
+            self._returns[i], self._lengths[i] = 0.0, 0
+        time_limited = truncated & ~terminated
+        final_obs = np.stack([info["final_obs"][i] for i in np.flatnonzero(time_limited)]) if time_limited.any() else None
+        self.obs = obs
+        return rewards.astype(np.float32), done, time_limited, final_obs
+
+    @torch.no_grad()
+    @inference_threads()
+    def collect_factorized(self, model: ConditionClassifier, steps: int, lam: float):
+        """RL_f: ``steps`` vector steps -> (FactorizedBatch, EpisodeStats)."""
+        buf = FactorizedBuffer(steps, self.num_envs, self.obs.shape[1:], len(self.spec.vocabulary))
+        stats = EpisodeStats()
+        for t in range(steps):
+            logits, values = model.logits_and_value(torch.from_numpy(self.obs))
+            decisions, node_log_p = self._sample(logits)
+            actions, visited, _ = self.driver.tick_all(decisions)
+            buf.images[t], buf.decisions[t], buf.visited[t] = self.obs, decisions, visited
+            buf.log_probs[t] = (node_log_p * torch.from_numpy(visited)).sum(-1).numpy()
+            buf.values[t] = values.float().numpy()
+            rewards, done, time_limited, final_obs = self._step_envs(actions, stats)
+            if final_obs is not None:  # bootstrap time limits: the state after them still has value
+                _, final_values = model.logits_and_value(torch.from_numpy(final_obs))
+                rewards[time_limited] += self.gamma * final_values.float().numpy()
+            buf.rewards[t], buf.dones[t] = rewards, done
+        _, last_values = model.logits_and_value(torch.from_numpy(self.obs))
+        return buf.finish(last_values.float().numpy(), self.gamma, lam), stats
+
+    @torch.no_grad()
+    @inference_threads()
+    def collect_expanded(self, model: ConditionClassifier, steps: int, lam: float):
+        """RL_b: ``steps`` vector steps expanded into one transition per decision."""
+        buf = DecisionBuffer(self.num_envs)
+        stats = EpisodeStats()
+        q_first = self.driver.first_query
+        for _ in range(steps):
+            logits, values = model.logits_and_query_values(torch.from_numpy(self.obs))
+            decisions, node_log_p = self._sample(logits)
+            values = values.float().numpy()
+            actions, _, results = self.driver.tick_all(decisions)
+            for i, result in enumerate(results):
+                for v in result.visits:
+                    buf.add(i, self.obs[i], v.query_id, v.decision, float(node_log_p[i, v.query_id]), float(values[i, v.query_id]))
+            rewards, done, time_limited, final_obs = self._step_envs(actions, stats)
+            if final_obs is not None:
+                _, final_values = model.logits_and_query_values(torch.from_numpy(final_obs))
+                rewards[time_limited] += self.gamma * final_values[:, q_first].float().numpy()
+            for i in range(self.num_envs):
+                if buf.rows[i]:  # a tick that visits no condition has no decision to credit
+                    buf.end_step(i, float(rewards[i]), bool(done[i]))
+        _, last_values = model.logits_and_query_values(torch.from_numpy(self.obs))
+        return buf.finish(last_values[:, q_first].float().numpy(), self.gamma, lam), stats

@@ -1,0 +1,131 @@
+"""Supervised learning on expert labels: the BC fit, DAgger's update and the ER loss term.
+
+The data are (image, query, label) triples (the expert dataset D_sup). The loss is the mean
+cross-entropy of the classifier's (FAILURE, SUCCESS) logits for that query against the label.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from training.model import ConditionClassifier
+from training.precision import autocast
+
+
+@dataclass
+class LabeledPairs:
+    """(image, query id, label) rows; all arrays share the first axis."""
+
+    images: np.ndarray  # uint8 [N, H, W, 3]
+    query_ids: np.ndarray  # int64 [N]
+    labels: np.ndarray  # bool [N]
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+    def take(self, index: np.ndarray) -> "LabeledPairs":
+        return LabeledPairs(self.images[index], self.query_ids[index], self.labels[index])
+
+    @classmethod
+    def concat(cls, parts: list["LabeledPairs"]) -> "LabeledPairs":
+        return cls(np.concatenate([p.images for p in parts]), np.concatenate([p.query_ids for p in parts]),
+                   np.concatenate([p.labels for p in parts]))
+
+
+@dataclass(frozen=True)
+class SupervisedConfig:
+    """The paper's supervised settings (Table 5)."""
+
+    batch_size: int = 64
+    """Minibatch size."""
+    epochs: int = 100
+    """Maximum number of epochs."""
+    patience: int = 30
+    """Stop after this many epochs without a better validation loss; the best weights are kept."""
+    lr: float = 1e-4
+    """Adam learning rate."""
+
+
+def pair_logits(model: ConditionClassifier, images: np.ndarray | torch.Tensor, query_ids: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """Logits ``[B, 2]`` of each image for its own query."""
+    logits, _ = model.pair_logits_and_value(torch.as_tensor(images), torch.as_tensor(query_ids))
+    return logits.float()
+
+
+def pair_cross_entropy(model: ConditionClassifier, pairs: LabeledPairs) -> torch.Tensor:
+    """Mean cross-entropy against the expert labels (the L_ER term of CERL, and BC's loss)."""
+    return F.cross_entropy(pair_logits(model, pairs.images, pairs.query_ids), torch.as_tensor(pairs.labels).long())
+
+
+def split_811(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Shuffled train/validation/test indices in 8:1:1 proportions (validation and test >= 1 when n >= 3)."""
+    order = rng.permutation(n)
+    n_val = n_test = max(1, n // 10) if n >= 3 else 0
+    return order[n_val + n_test:], order[:n_val], order[n_val:n_val + n_test]
+
+
+@torch.no_grad()
+def evaluate_pairs(model: ConditionClassifier, pairs: LabeledPairs, precision: str, batch_size: int = 256) -> tuple[float, float]:
+    """(mean cross-entropy, accuracy) of greedy decisions on ``pairs``."""
+    if len(pairs) == 0:
+        return float("nan"), float("nan")
+    model.eval()
+    loss, correct = 0.0, 0
+    for start in range(0, len(pairs), batch_size):
+        part = pairs.take(np.arange(start, min(start + batch_size, len(pairs))))
+        with autocast(precision):
+            logits = pair_logits(model, part.images, part.query_ids)
+        labels = torch.as_tensor(part.labels).long()
+        loss += F.cross_entropy(logits, labels, reduction="sum").item()
+        correct += int((logits.argmax(-1) == labels).sum())
+    return loss / len(pairs), correct / len(pairs)
+
+
+@dataclass
+class FitResult:
+    """Outcome of :func:`fit_supervised`."""
+
+    epochs_run: int
+    best_epoch: int
+    best_val_loss: float
+    val_accuracy: float
+    test_accuracy: float
+    sizes: tuple[int, int, int]
+    history: list[dict[str, float]] = field(default_factory=list)
+
+
+def fit_supervised(model: ConditionClassifier, pairs: LabeledPairs, cfg: SupervisedConfig, rng: np.random.Generator,
+                   precision: str, on_epoch=None) -> FitResult:
+    """Train on an 8:1:1 split with early stopping on validation loss; leaves the best weights in ``model``."""
+    train_idx, val_idx, test_idx = split_811(len(pairs), rng)
+    train, val, test = pairs.take(train_idx), pairs.take(val_idx), pairs.take(test_idx)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    best_loss, best_epoch, best_state, history = float("inf"), 0, copy.deepcopy(model.state_dict()), []
+    epoch = 0
+    for epoch in range(1, cfg.epochs + 1):
+        model.train()
+        order = rng.permutation(len(train))
+        for start in range(0, len(train), cfg.batch_size):
+            batch = train.take(order[start:start + cfg.batch_size])
+            with autocast(precision):
+                loss = pair_cross_entropy(model, batch)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+        val_loss, val_acc = evaluate_pairs(model, val if len(val) else train, precision)
+        history.append({"epoch": epoch, "val_loss": val_loss, "val_accuracy": val_acc})
+        if on_epoch is not None:
+            on_epoch(history[-1])
+        if val_loss < best_loss:
+            best_loss, best_epoch, best_state = val_loss, epoch, copy.deepcopy(model.state_dict())
+        elif epoch - best_epoch >= cfg.patience:
+            break
+    model.load_state_dict(best_state)
+    _, val_acc = evaluate_pairs(model, val if len(val) else train, precision)
+    _, test_acc = evaluate_pairs(model, test, precision)
+    return FitResult(epoch, best_epoch, best_loss, val_acc, test_acc, (len(train), len(val), len(test)), history)

@@ -1,0 +1,247 @@
+"""One training run, top to bottom: labels -> imitation -> PPO over the tree -> report.
+
+Run folder (``--out``)::
+
+    config.json          every resolved setting
+    labels.sqlite        the label store (D_sup); every label bought, committed before use
+    metrics.jsonl        one JSON object per line; names below
+    init.pt              the model after the imitation phase (BC / DAgger), when there is one
+    dsup.npz             the expert pairs kept by that phase (D_sup for ER), plain numpy arrays
+    state.pt             the latest RL state (model + optimizer + iteration) for --resume
+    model.pt             the final checkpoint (training.checkpoint format)
+    report.json          the final metrics; learning_curve.png the evaluation curve
+
+Metric names (fixed): ``phase`` (``bc``, ``dagger``, ``rl``, ``final``), ``iteration``,
+``env_steps``, ``wall_time_s``, ``sps`` (env steps per second of the iteration), ``lr``,
+``labels_spent``, ``loss/policy``, ``loss/value``, ``loss/entropy``, ``loss/er``, ``ppo/approx_kl``,
+``ppo/clipfrac``, ``rollout/episodes``, ``rollout/return``, ``rollout/length``,
+``rollout/success_rate``, ``sup/val_loss``, ``sup/val_accuracy`` (per supervised epoch),
+``eval/success_rate``, ``eval/decision_accuracy``, ``eval/mean_return``, ``eval/mean_length``,
+``eval/inference_s_per_episode``, ``eval/episodes``.
+
+Resume: a finished imitation phase is loaded from ``init.pt`` and ``dsup.npz``; an unfinished one
+is replayed with the same seeds, finding its labels in the store, so nothing is bought twice (a
+DAgger phase continues from the labels in the store). The RL phase restarts from ``state.pt``.
+Each PPO iteration draws its randomness from (seed, iteration), so a resumed run samples like an
+uninterrupted one, except that the envs are reset at the resume point.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from cerl_deploy.envs import get_task
+from cerl_deploy.errors import CerlError
+from cerl_deploy.tree import TreeSpec
+from training.checkpoint import Checkpoint
+from training.config import ResolvedArgs, TrainArgs
+from training.evaluate import EvalResult, evaluate
+from training.experts import LabelingSession, OracleExpert
+from training.imitation import collect_expert_episodes, run_dagger
+from training.label_store import LabelStore
+from training.model import ClassifierConfig, ConditionClassifier, parameter_count
+from training.ppo import update_expanded, update_factorized
+from training.precision import prepare_model, resolve_precision
+from training.rollout import RolloutRunner, make_vector_env
+from training.supervised import LabeledPairs, fit_supervised
+
+TREES_DIR = Path(__file__).resolve().parents[1] / "examples" / "trees"
+
+
+class MetricsLog:
+    """Appends one JSON object per line and flushes it (a killed run keeps its metrics)."""
+
+    def __init__(self, path: Path, start: float):
+        self.path, self.start = path, start
+        self._fh = path.open("a", encoding="utf-8")
+
+    def write(self, **row) -> None:
+        row = {"wall_time_s": round(time.time() - self.start, 3), **row}
+        self._fh.write(json.dumps(row) + "\n")
+        self._fh.flush()
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+def default_tree(task: str) -> Path:
+    return TREES_DIR / get_task(task).tree
+
+
+def _write_config(cfg: ResolvedArgs, tree: TreeSpec, out: Path, resume: bool) -> None:
+    config = {**cfg.to_dict(), "tree_sha256": tree.sha256}
+    path = out / "config.json"
+    if resume and path.exists():
+        before = json.loads(path.read_text())
+        changed = sorted(k for k in config if k not in ("out", "threads") and before.get(k) != json.loads(json.dumps(config[k])))
+        if changed:
+            raise CerlError(f"{path}: --resume with different settings ({', '.join(changed)}); use a new --out")
+    elif not resume and (out / "metrics.jsonl").exists():
+        raise CerlError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    path.write_text(json.dumps(config, indent=2) + "\n")
+
+
+def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool = True) -> dict:
+    cfg = args.resolved()
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    spec = TreeSpec.load(tree_path or default_tree(cfg.task))
+    _write_config(cfg, spec, out, args.resume)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    precision = resolve_precision(cfg.precision)
+    model = prepare_model(ConditionClassifier(ClassifierConfig(
+        vocab_size=len(spec.vocabulary), image_size=cfg.image_size,
+        critic="image_query" if cfg.method == "rl_b" else "image")))
+    log = MetricsLog(out / "metrics.jsonl", time.time())
+    store = LabelStore.open(out / "labels.sqlite")
+    try:
+        session = LabelingSession(OracleExpert(cfg.expert_noise, seed=cfg.seed), store, cfg.budget)
+        expert_pairs = _imitation_phase(cfg, spec, model, session, log, out, precision, progress) if cfg.needs_labels else None
+        if cfg.uses_rl:
+            _rl_phase(cfg, spec, model, expert_pairs, session, log, out, precision, progress, args.resume)
+        result = evaluate(model, spec, cfg.task, cfg.image_size, cfg.eval_episodes, pool=1)
+        report = _final_report(cfg, model, result, session)
+        log.write(phase="final", labels_spent=session.spent, **result.metrics())
+    finally:
+        store.close()
+        log.close()
+    Checkpoint(model, spec.vocabulary, spec, cfg.task, cfg.requested_method, report).save(out / "model.pt")
+    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    from training.plots import plot_learning_curve  # matplotlib only when a run finishes
+    plot_learning_curve(out / "metrics.jsonl", out / "learning_curve.png", f"{cfg.requested_method} on {cfg.task}")
+    return report
+
+
+def _final_report(cfg: ResolvedArgs, model, result: EvalResult, session: LabelingSession) -> dict:
+    return {"task": cfg.task, "method": cfg.requested_method, "init": cfg.init, "er_coef": cfg.er_coef,
+            "seed": cfg.seed, "profile": cfg.profile, "success_rate": result.success_rate,
+            "decision_accuracy": result.decision_accuracy, "inference_s_per_episode": result.inference_s_per_episode,
+            "mean_return": result.mean_return, "mean_length": result.mean_length,
+            "parameter_count": parameter_count(model), "labels_spent": session.spent, "eval_episodes": result.episodes}
+
+
+# --- imitation: buy labels, BC or DAgger --------------------------------------------------------
+def _imitation_phase(cfg: ResolvedArgs, spec, model, session, log: MetricsLog, out: Path, precision: str,
+                     progress: bool) -> LabeledPairs | None:
+    """Buy the labels; BC or DAgger trains ``model`` on them. Returns D_sup (for ER)."""
+    init_path, dsup_path = out / "init.pt", out / "dsup.npz"
+    dagger = cfg.method == "dagger" or cfg.init == "dagger"
+    fit = cfg.method == "bc" or cfg.init == "bc"
+    if dsup_path.exists():  # a resumed run whose imitation phase had finished
+        if init_path.exists():
+            model.load_state_dict(Checkpoint.load(init_path).model.state_dict())
+        return _load_pairs(dsup_path)
+    if dagger:
+        bar = tqdm(total=cfg.budget, initial=session.spent, desc="dagger labels", disable=not progress, unit="label")
+
+        def on_iteration(rec: dict) -> None:
+            bar.update(rec["labels_spent"] - bar.n)
+            log.write(phase="dagger", **rec)
+
+        # DAgger keeps every label it bought, so a resumed run starts from the whole store.
+        pairs, _ = run_dagger(model, cfg.task, spec, session, cfg.dagger, cfg.supervised, cfg.image_size, cfg.seed,
+                              precision, on_iteration=on_iteration, initial=_store_pairs(session, spec))
+        bar.close()
+    else:
+        pairs, stats = collect_expert_episodes(cfg.task, spec, session, cfg.image_size, cfg.seed)
+        log.write(phase="bc", labels_spent=session.spent, collect_episodes=stats.episodes,
+                  collect_successful_episodes=stats.successful_episodes, pairs_kept=stats.pairs_kept,
+                  stopped_idle=stats.stopped_idle)
+        if progress:
+            print(f"expert labels: {session.spent} bought, {stats.pairs_kept} kept from "
+                  f"{stats.successful_episodes}/{stats.episodes} successful episodes"
+                  + (" (the task has no more distinct pairs)" if stats.stopped_idle else ""))
+        if fit and pairs is not None:
+            _fit_bc(cfg, model, pairs, log, precision, progress)
+    if dagger or fit:
+        Checkpoint(model, spec.vocabulary, spec, cfg.task, f"init_{'dagger' if dagger else 'bc'}").save(init_path)
+    if pairs is not None:
+        _save_pairs(dsup_path, pairs)  # written last: its presence marks the phase as done
+    return pairs
+
+
+def _save_pairs(path: Path, pairs: LabeledPairs) -> None:
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, images=pairs.images, query_ids=pairs.query_ids, labels=pairs.labels)
+    tmp.replace(path)
+
+
+def _load_pairs(path: Path) -> LabeledPairs:
+    with np.load(path, allow_pickle=False) as data:
+        return LabeledPairs(data["images"], data["query_ids"], data["labels"])
+
+
+def _fit_bc(cfg: ResolvedArgs, model, pairs: LabeledPairs, log: MetricsLog, precision: str, progress: bool) -> None:
+    bar = tqdm(total=cfg.supervised.epochs, desc="bc epochs", disable=not progress)
+
+    def on_epoch(row: dict) -> None:
+        bar.update(1)
+        bar.set_postfix(val_loss=f"{row['val_loss']:.4f}", val_acc=f"{row['val_accuracy']:.3f}")
+        log.write(phase="bc", epoch=row["epoch"], **{"sup/val_loss": row["val_loss"], "sup/val_accuracy": row["val_accuracy"]})
+
+    result = fit_supervised(model, pairs, cfg.supervised, np.random.default_rng([cfg.seed, 0xB0]), precision, on_epoch)
+    bar.close()
+    log.write(phase="bc", bc_best_epoch=result.best_epoch, bc_epochs_run=result.epochs_run,
+              bc_val_accuracy=result.val_accuracy, bc_test_accuracy=result.test_accuracy, bc_split=list(result.sizes))
+
+
+def _store_pairs(session: LabelingSession, spec: TreeSpec) -> LabeledPairs | None:
+    images, queries, labels = session.store.dataset(session.expert.name)
+    if len(labels) == 0:
+        return None
+    return LabeledPairs(images, np.array([spec.query_id(q) for q in queries], dtype=np.int64), labels.astype(bool))
+
+
+# --- RL: PPO over the factorized policy (rl_f) or the expanded baseline (rl_b) ----------------------
+def _rl_phase(cfg: ResolvedArgs, spec, model, expert_pairs, session, log: MetricsLog, out: Path, precision: str,
+              progress: bool, resume: bool) -> None:
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, eps=1e-5)
+    start, env_steps = 0, 0
+    state_path = out / "state.pt"
+    if resume and state_path.exists():
+        state = Checkpoint.load(state_path)
+        model.load_state_dict(state.model.state_dict())
+        optimizer.load_state_dict(state.extra["optimizer"])
+        start, env_steps = int(state.extra["iteration"]), int(state.extra["env_steps"])
+    steps_per_env = max(1, cfg.rollout_steps // cfg.num_envs)
+    vec = make_vector_env(cfg.task, cfg.num_envs, cfg.image_size)
+    runner = RolloutRunner(vec, spec, seed=cfg.seed * 1_000_003 + start, gamma=cfg.gamma)
+    collect = runner.collect_expanded if cfg.method == "rl_b" else runner.collect_factorized
+    update = update_expanded if cfg.method == "rl_b" else update_factorized
+    er_pairs = expert_pairs if cfg.er_coef > 0 else None
+    if cfg.er_coef > 0 and er_pairs is None:
+        raise CerlError("expert regularization needs expert labels, but none were kept (budget 0?)")
+    bar = tqdm(total=cfg.iterations, initial=start, desc=f"{cfg.method} iterations", disable=not progress)
+    try:
+        for iteration in range(start, cfg.iterations):
+            lr = cfg.lr * (1 - iteration / cfg.iterations) if cfg.anneal_lr else cfg.lr
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            runner.generator.manual_seed(cfg.seed * 1_000_003 + iteration)
+            t0 = time.perf_counter()
+            batch, episodes = collect(model, steps_per_env, cfg.gae_lambda)
+            env_steps += steps_per_env * cfg.num_envs
+            sps = steps_per_env * cfg.num_envs / (time.perf_counter() - t0)
+            losses = update(model, optimizer, batch, cfg.ppo, np.random.default_rng([cfg.seed, iteration]), precision, er_pairs)
+            row = {"phase": "rl", "iteration": iteration + 1, "env_steps": env_steps, "sps": round(sps, 1), "lr": lr,
+                   "labels_spent": session.spent, **losses, **episodes.summary()}
+            if (iteration + 1) % cfg.eval_interval == 0 or iteration + 1 == cfg.iterations:
+                row.update(evaluate(model, spec, cfg.task, cfg.image_size, cfg.eval_episodes).metrics())
+                bar.set_postfix(sps=f"{sps:.0f}", success=f"{row['eval/success_rate']:.2f}",
+                                acc=f"{row['eval/decision_accuracy']:.3f}")
+                Checkpoint(model, spec.vocabulary, spec, cfg.task, cfg.requested_method,
+                           extra={"optimizer": optimizer.state_dict(), "iteration": iteration + 1,
+                                  "env_steps": env_steps}).save(state_path)
+            log.write(**row)
+            bar.update(1)
+    finally:
+        bar.close()
+        vec.close()
