@@ -1,0 +1,324 @@
+"""The ``.cerl`` bundle: one zip file holding everything the runtime needs to run a tree.
+
+Members (exactly these, flat, nothing else)::
+
+    manifest.json   {"format": "cerl-bundle", "format_version": 1,
+                     "members": {"tree.json": sha256, "vocab.json": sha256, "model.onnx": sha256},
+                     "info": {...}}                      # plain provenance data (precision, task, ...)
+    tree.json       the behavior tree (canonical JSON text)
+    vocab.json      the model's query vocabulary: a JSON list of strings, position = column of probs
+    model.onnx      the self-contained ONNX classifier (see :mod:`cerl_deploy.condition_model`)
+
+:func:`read_bundle` trusts nothing in the file: it refuses absolute paths, ``..`` (or ``.``,
+backslash, empty) path components, symlink and directory entries, encrypted entries, duplicate,
+unknown or missing members, members larger than a fixed cap (a zip bomb is read in bounded pieces,
+so a lying header cannot make it allocate more), damaged data and any member whose sha256 differs
+from the manifest. Every refusal is one :class:`BundleError` line naming the file and the member.
+:func:`extract_bundle` verifies first, then writes members only inside the target folder.
+
+Only the standard library (zipfile, json, hashlib); no pickle anywhere; no torch, no onnx.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import os
+import stat
+import tempfile
+import zipfile
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from cerl_deploy.errors import CerlError
+
+FORMAT = "cerl-bundle"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+TREE = "tree.json"
+VOCAB = "vocab.json"
+MODEL = "model.onnx"
+MEMBERS = (TREE, VOCAB, MODEL)
+"""The payload members, each listed with its sha256 in the manifest."""
+
+MiB = 1 << 20
+MAX_MEMBER_BYTES = {MANIFEST: 1 * MiB, TREE: 16 * MiB, VOCAB: 16 * MiB, MODEL: 1024 * MiB}
+"""Uncompressed size caps per member (the Table 3 network is about 26 MiB in fp32)."""
+MAX_ENTRIES = 64
+"""More entries than this is not a bundle (and not worth listing one by one)."""
+
+_ZIP_TIME = (1980, 1, 1, 0, 0, 0)  # fixed timestamps: the same inputs give the same bytes
+_CHUNK = 1 * MiB
+
+
+class BundleError(CerlError):
+    """A ``.cerl`` file that is not a valid, untampered bundle (or inputs that cannot make one)."""
+
+
+@dataclass(frozen=True, eq=False)
+class Bundle:
+    """A verified bundle's contents."""
+
+    tree_json: str
+    vocabulary: list[str]
+    model_onnx: bytes = field(repr=False)
+    manifest: dict[str, Any]
+    source: str
+
+    @property
+    def info(self) -> dict[str, Any]:
+        return dict(self.manifest.get("info", {}))
+
+
+def sha256_hex(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+# --- writing -----------------------------------------------------------------------------------
+def write_bundle(path: str | Path, *, tree_json: str, vocabulary: list[str], model_onnx: bytes,
+                 info: dict | None = None) -> None:
+    """Write a bundle atomically (a temp file in the same folder, then ``os.replace``)."""
+    path = Path(path)
+    source = str(path)
+    if not isinstance(tree_json, str):
+        raise BundleError(f"{source}: {TREE}: the tree must be JSON text (str), got {type(tree_json).__name__}")
+    try:
+        json.loads(tree_json)
+    except json.JSONDecodeError as exc:
+        raise BundleError(f"{source}: {TREE}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    _check_vocabulary(vocabulary, source)
+    if not isinstance(model_onnx, (bytes, bytearray, memoryview)) or not len(model_onnx):
+        raise BundleError(f"{source}: {MODEL}: expected the non-empty bytes of an ONNX model")
+    info = {} if info is None else info
+    if not isinstance(info, dict):
+        raise BundleError(f"{source}: info must be a dict of plain JSON data, got {type(info).__name__}")
+    payload = {
+        TREE: tree_json.encode("utf-8"),
+        VOCAB: json.dumps(list(vocabulary), ensure_ascii=False, indent=1).encode("utf-8"),
+        MODEL: bytes(model_onnx),
+    }
+    manifest = {"format": FORMAT, "format_version": FORMAT_VERSION,
+                "members": {name: sha256_hex(data) for name, data in payload.items()}, "info": info}
+    try:
+        manifest_bytes = json.dumps(manifest, indent=2, sort_keys=True, allow_nan=False).encode("utf-8")
+    except (TypeError, ValueError) as exc:
+        raise BundleError(f"{source}: info is not plain JSON data ({exc})") from None
+    for name, data in ((MANIFEST, manifest_bytes), *payload.items()):
+        if len(data) > MAX_MEMBER_BYTES[name]:
+            raise BundleError(f"{source}: {name}: {len(data)} bytes exceeds the cap of "
+                              f"{MAX_MEMBER_BYTES[name]} bytes that readers enforce")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh, zipfile.ZipFile(fh, "w") as zf:
+            for name, data in ((MANIFEST, manifest_bytes), *payload.items()):
+                entry = zipfile.ZipInfo(name, date_time=_ZIP_TIME)
+                entry.compress_type = zipfile.ZIP_DEFLATED
+                entry.external_attr = (stat.S_IFREG | 0o644) << 16
+                zf.writestr(entry, data)
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a bundle is meant to be shared
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+# --- reading -----------------------------------------------------------------------------------
+def read_bundle(path: str | Path) -> Bundle:
+    """Open and verify a bundle; any problem is a one-line :class:`BundleError`."""
+    source = str(path)
+    p = Path(path)
+    if not p.exists():
+        raise BundleError(f"{source}: no such file")
+    if not p.is_file():
+        raise BundleError(f"{source}: not a file")
+    try:
+        zf = zipfile.ZipFile(p)
+    except zipfile.BadZipFile:
+        raise BundleError(f"{source}: not a cerl bundle (not a zip file)") from None
+    except OSError as exc:
+        raise BundleError(f"{source}: cannot read: {exc.strerror or exc}") from None
+    except Exception as exc:  # zipfile raises assorted errors on malformed directories
+        raise BundleError(f"{source}: not a cerl bundle (damaged zip: {_first_line(exc)})") from None
+    with zf:
+        entries = _checked_entries(zf, source)
+        manifest = _read_manifest(zf, entries, source)
+        data = {name: _read_member(zf, entries[name], source) for name in MEMBERS}
+    for name in MEMBERS:
+        actual = sha256_hex(data[name])
+        expected = manifest["members"][name]
+        if not hmac.compare_digest(actual, expected):
+            raise BundleError(f"{source}: {name}: sha256 mismatch (manifest {expected[:16]}..., "
+                              f"content {actual[:16]}...): the bundle was modified or damaged")
+    try:
+        tree_json = data[TREE].decode("utf-8")
+        json.loads(tree_json)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise BundleError(f"{source}: {TREE}: not valid UTF-8 JSON ({_first_line(exc)})") from None
+    try:
+        vocabulary = json.loads(data[VOCAB].decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise BundleError(f"{source}: {VOCAB}: not valid UTF-8 JSON ({_first_line(exc)})") from None
+    _check_vocabulary(vocabulary, f"{source}: {VOCAB}")
+    if not data[MODEL]:
+        raise BundleError(f"{source}: {MODEL}: empty member")
+    return Bundle(tree_json=tree_json, vocabulary=list(vocabulary), model_onnx=data[MODEL],
+                  manifest=manifest, source=source)
+
+
+def extract_bundle(path: str | Path, target_dir: str | Path) -> dict[str, Path]:
+    """Verify the bundle, then write its four members into ``target_dir`` (created if needed).
+
+    Every destination must lie directly inside the resolved target folder; an existing file of
+    the same name is replaced (a symlink there is replaced itself, never followed). Returns
+    name -> path.
+    """
+    bundle = read_bundle(path)
+    source = str(path)
+    target = Path(target_dir)
+    target.mkdir(parents=True, exist_ok=True)
+    root = target.resolve()
+    contents = {
+        MANIFEST: json.dumps(bundle.manifest, indent=2, sort_keys=True).encode("utf-8"),
+        TREE: bundle.tree_json.encode("utf-8"),
+        VOCAB: json.dumps(bundle.vocabulary, ensure_ascii=False, indent=1).encode("utf-8"),
+        MODEL: bundle.model_onnx,
+    }
+    written: dict[str, Path] = {}
+    for name, data in contents.items():
+        _check_name(name, source)
+        dest = root / name
+        if "/" in name or dest.parent.resolve() != root:
+            raise BundleError(f"{source}: {name}: would be written outside {root}; refusing")
+        fd, tmp = tempfile.mkstemp(dir=root, prefix=f".{name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data)
+            os.replace(tmp, dest)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        written[name] = dest
+    return written
+
+
+# --- checks ------------------------------------------------------------------------------------
+def _checked_entries(zf: zipfile.ZipFile, source: str) -> dict[str, zipfile.ZipInfo]:
+    infos = zf.infolist()
+    if len(infos) > MAX_ENTRIES:
+        raise BundleError(f"{source}: {len(infos)} zip entries; a cerl bundle has {1 + len(MEMBERS)}")
+    entries: dict[str, zipfile.ZipInfo] = {}
+    # Path safety first, for every entry: a hostile name is reported as such, not as "unknown".
+    for info in infos:
+        _check_name(info.filename, source)
+        mode = info.external_attr >> 16
+        if stat.S_ISLNK(mode):
+            raise BundleError(f"{source}: {info.filename}: symlink entry; refusing")
+        if info.is_dir() or stat.S_ISDIR(mode):
+            raise BundleError(f"{source}: {info.filename}: directory entry; a bundle has no folders")
+        if info.flag_bits & 0x1:
+            raise BundleError(f"{source}: {info.filename}: encrypted entry; refusing")
+        if info.filename in entries:
+            raise BundleError(f"{source}: {info.filename}: appears twice in the zip")
+        entries[info.filename] = info
+    allowed = (MANIFEST, *MEMBERS)
+    for name, info in entries.items():
+        if name not in allowed:
+            raise BundleError(f"{source}: {name}: unknown member (a bundle holds exactly {', '.join(allowed)})")
+        if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+            raise BundleError(f"{source}: {name}: unsupported zip compression method {info.compress_type}")
+        if info.file_size > MAX_MEMBER_BYTES[name]:
+            raise BundleError(f"{source}: {name}: {info.file_size} bytes uncompressed exceeds the cap of "
+                              f"{MAX_MEMBER_BYTES[name]} bytes; refusing")
+    for name in allowed:
+        if name not in entries:
+            raise BundleError(f"{source}: {name}: missing member")
+    return entries
+
+
+def _check_name(name: str, source: str) -> None:
+    shown = name if name.isprintable() else repr(name)
+    if not name or "\x00" in name:
+        raise BundleError(f"{source}: {shown!r}: empty or NUL in member name; refusing")
+    if "\\" in name:
+        raise BundleError(f"{source}: {shown}: backslash in member path; refusing")
+    if name.startswith("/") or (len(name) >= 2 and name[1] == ":"):
+        raise BundleError(f"{source}: {shown}: absolute member path; refusing")
+    parts = name.split("/")
+    if ".." in parts:
+        raise BundleError(f"{source}: {shown}: '..' in member path (would escape the target folder); refusing")
+    if any(part in ("", ".") for part in parts[:-1]) or parts[-1] == ".":
+        raise BundleError(f"{source}: {shown}: irregular member path; refusing")
+
+
+def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, source: str) -> bytes:
+    """The member's bytes, read in bounded chunks: never more than its cap, whatever the header says."""
+    cap = MAX_MEMBER_BYTES[info.filename]
+    chunks: list[bytes] = []
+    total = 0
+    try:
+        with zf.open(info) as fh:
+            while True:
+                chunk = fh.read(min(_CHUNK, cap + 1 - total))
+                if not chunk:
+                    break
+                chunks.append(chunk)
+                total += len(chunk)
+                if total > cap:
+                    raise BundleError(f"{source}: {info.filename}: more than {cap} bytes uncompressed; refusing")
+    except BundleError:
+        raise
+    except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, NotImplementedError, OSError) as exc:
+        raise BundleError(f"{source}: {info.filename}: damaged zip data ({_first_line(exc)})") from None
+    return b"".join(chunks)
+
+
+def _read_manifest(zf: zipfile.ZipFile, entries: dict[str, zipfile.ZipInfo], source: str) -> dict[str, Any]:
+    raw = _read_member(zf, entries[MANIFEST], source)
+    where = f"{source}: {MANIFEST}"
+    try:
+        manifest = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise BundleError(f"{where}: not valid UTF-8 JSON ({_first_line(exc)})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise BundleError(f"{where}: not a cerl bundle manifest (no \"format\": \"{FORMAT}\")")
+    version = manifest.get("format_version")
+    if type(version) is not int or version != FORMAT_VERSION:
+        raise BundleError(f"{where}: bundle format version {version!r}, this version reads {FORMAT_VERSION}")
+    members = manifest.get("members")
+    if not isinstance(members, dict):
+        raise BundleError(f"{where}: \"members\" must map member names to sha256 digests")
+    for name in members:
+        if name not in MEMBERS:
+            raise BundleError(f"{where}: lists unknown member {name!r} (expected {', '.join(MEMBERS)})")
+    for name in MEMBERS:
+        digest = members.get(name)
+        if name not in members:
+            raise BundleError(f"{where}: does not list member {name}")
+        if not (isinstance(digest, str) and len(digest) == 64 and all(c in "0123456789abcdef" for c in digest)):
+            raise BundleError(f"{where}: {name}: sha256 must be 64 lowercase hex digits, got {digest!r}")
+    if not isinstance(manifest.get("info", {}), dict):
+        raise BundleError(f"{where}: \"info\" must be an object")
+    manifest.setdefault("info", {})
+    return manifest
+
+
+def _check_vocabulary(vocabulary: Any, where: str) -> None:
+    if (not isinstance(vocabulary, (list, tuple)) or not vocabulary
+            or not all(isinstance(q, str) and q for q in vocabulary)):
+        raise BundleError(f"{where}: the vocabulary must be a non-empty list of query strings")
+    if len(set(vocabulary)) != len(vocabulary):
+        dup = next(q for i, q in enumerate(vocabulary) if q in vocabulary[:i])
+        raise BundleError(f"{where}: the vocabulary lists the query {dup!r} twice")
+
+
+def _first_line(exc: BaseException) -> str:
+    lines = str(exc).strip().splitlines()
+    return lines[0][:300] if lines else type(exc).__name__
+
+
+__all__ = ["Bundle", "BundleError", "FORMAT", "FORMAT_VERSION", "MANIFEST", "MAX_MEMBER_BYTES", "MEMBERS",
+           "MODEL", "TREE", "VOCAB", "extract_bundle", "read_bundle", "sha256_hex", "write_bundle"]

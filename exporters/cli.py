@@ -1,0 +1,241 @@
+"""``cerl-export model.pt``: checkpoint -> verified ONNX (+ int8, + ``.cerl`` bundle).
+
+Steps, each of which must pass before the next runs and before anything is reported as written:
+
+1. load the checkpoint (plain weights only: ``torch.load(weights_only=True)``);
+2. gather real observations: the label store next to the checkpoint (``labels.sqlite``) or
+   seeded rollouts of the checkpoint's task at its image size (seeds below 1_000_000);
+3. export fp32 ONNX (dynamo, opset 18, one file, cerl metadata), ``onnx.checker`` full check,
+   parity against torch (max |dp| <= 1e-5, 100% identical greedy decisions); only then is the
+   file moved to its final path;
+4. ``--quantize int8``: static QDQ int8 calibrated on a disjoint set of observations, checked,
+   compared with fp32 (decision agreement, gated by ``--min-agreement``) and with the expert
+   labels (accuracy), and timed against fp32 one image per call, side by side;
+5. ``--bundle out.cerl``: tree + vocabulary + model (the int8 one when quantized), read back and
+   verified after writing.
+
+``cerl-export --verify-bundle out.cerl`` checks an existing bundle and prints its manifest.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import click
+
+from cerl_deploy.bundle import read_bundle, write_bundle
+from cerl_deploy.cli import reports_errors, write_json
+from cerl_deploy.errors import CerlError
+
+
+def int8_path_for(output: Path) -> Path:
+    """``model.onnx`` -> ``model.int8.onnx``."""
+    if output.suffix == ".onnx":
+        return output.with_name(output.stem + ".int8.onnx")
+    return output.with_name(output.name + ".int8.onnx")
+
+
+def _size(path: Path) -> str:
+    n = path.stat().st_size
+    return f"{n / 2**20:.1f} MiB" if n >= 2**20 else f"{n / 1024:.1f} KiB"
+
+
+def _temp_sibling(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{os.getpid()}.{time.monotonic_ns()}.tmp.onnx")
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.argument("checkpoint", required=False)
+@click.option("-o", "--output", type=click.Path(dir_okay=False),
+              help="fp32 ONNX path [default: model.onnx next to the checkpoint]; int8 goes to NAME.int8.onnx.")
+@click.option("--quantize", type=click.Choice(["int8"]), help="Also write a static QDQ int8 model.")
+@click.option("--bundle", "bundle_path", type=click.Path(dir_okay=False),
+              help="Also write a .cerl bundle (tree, vocabulary, model; the int8 model with --quantize).")
+@click.option("--parity-samples", type=click.IntRange(min=1), default=256, show_default=True,
+              help="Observations for the parity check (and the int8 comparison).")
+@click.option("--calibration-samples", type=click.IntRange(min=1), default=256, show_default=True,
+              help="Observations for int8 calibration (disjoint from the parity ones).")
+@click.option("--env", "env_name", help="Task for the rollouts [default: the checkpoint's task].")
+@click.option("--no-label-store", is_flag=True, help="Use rollouts even if labels.sqlite sits next to the checkpoint.")
+@click.option("--atol", type=click.FloatRange(min=0), default=1e-5, show_default=True,
+              help="Largest allowed |p_onnx - p_torch|.")
+@click.option("--min-agreement", type=click.FloatRange(0, 1), default=0.99, show_default=True,
+              help="Smallest int8-vs-fp32 decision agreement accepted (0 disables the gate).")
+@click.option("--bench-repeats", type=click.IntRange(min=0), default=300, show_default=True,
+              help="Single-image calls per model for the int8/fp32 speed ratio (0: skip).")
+@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
+              help="onnxruntime intra-op threads for the speed measurement.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the report as JSON.")
+@click.option("--verify-bundle", "verify_path", type=click.Path(dir_okay=False),
+              help="Only verify an existing .cerl bundle and print its manifest.")
+@reports_errors
+def main(checkpoint: str | None, output: str | None, quantize: str | None, bundle_path: str | None,
+         parity_samples: int, calibration_samples: int, env_name: str | None, no_label_store: bool,
+         atol: float, min_agreement: float, bench_repeats: int, threads: int, json_path: str | None,
+         verify_path: str | None) -> None:
+    """Export a cerl checkpoint to a verified, self-contained ONNX model."""
+    if verify_path is not None:
+        if checkpoint is not None:
+            raise CerlError("--verify-bundle takes no checkpoint argument")
+        _verify_bundle(verify_path)
+        return
+    if checkpoint is None:
+        raise CerlError("missing the checkpoint argument (cerl-export model.pt)")
+    report = export(checkpoint, output=output, quantize=quantize, bundle_path=bundle_path,
+                    parity_samples=parity_samples, calibration_samples=calibration_samples, env_name=env_name,
+                    use_label_store=not no_label_store, atol=atol, min_agreement=min_agreement,
+                    bench_repeats=bench_repeats, threads=threads, echo=click.echo)
+    if json_path:
+        write_json(json_path, report)
+        click.echo(f"wrote {json_path}")
+
+
+def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize: str | None = None,
+           bundle_path: str | Path | None = None, parity_samples: int = 256, calibration_samples: int = 256,
+           env_name: str | None = None, use_label_store: bool = True, atol: float = 1e-5,
+           min_agreement: float = 0.99, bench_repeats: int = 300, threads: int = 1, echo=print) -> dict:
+    """The whole of ``cerl-export`` as a function; returns the report as plain data."""
+    # Heavy imports here, so `--help` and argument errors stay instant.
+    from exporters.observations import gather_observations
+    from exporters.onnx_export import ExportError, export_onnx, read_metadata
+    from exporters.parity import check_parity
+    from exporters.quantize import QuantConfig, evaluate_int8, op_histogram, quantize_int8
+    from training.checkpoint import Checkpoint
+
+    ckpt_path = Path(checkpoint)
+    if ckpt_path.is_dir():
+        raise CerlError(f"{ckpt_path}: is a directory, expected a checkpoint file (model.pt)")
+    _precheck_checkpoint(ckpt_path)
+    ck = Checkpoint.load(ckpt_path)
+    out = Path(output) if output else ckpt_path.parent / "model.onnx"
+    int8_out = int8_path_for(out) if quantize else None
+    for target in filter(None, (out, int8_out, Path(bundle_path) if bundle_path else None)):
+        if target.resolve() == ckpt_path.resolve():
+            raise CerlError(f"{target}: would overwrite the checkpoint; choose another output path")
+        if target.is_dir():
+            raise CerlError(f"{target}: is a directory, expected a file path")
+    size = ck.model.config.image_size
+    task = env_name or ck.task
+    if env_name:
+        from cerl_deploy.envs import get_task
+
+        get_task(env_name)  # fail now on an unknown name, listing the built-in ones
+    evaluation, calibration, notes = gather_observations(
+        ckpt_path, task=task, image_size=size, vocabulary=ck.vocabulary, tree=ck.tree,
+        parity_count=parity_samples, calibration_count=calibration_samples if quantize else 0,
+        use_store=use_label_store)
+    for note in notes:
+        echo(f"note: {note}")
+    echo(f"{ckpt_path}: {ck.method or 'unknown method'} model for {ck.task or 'no task'}, {size}x{size}, "
+         f"{len(ck.vocabulary)} queries; observations: {len(evaluation)} from {evaluation.source}")
+    report: dict = {"checkpoint": str(ckpt_path), "task": ck.task, "method": ck.method, "image_size": size,
+                    "vocabulary": list(ck.vocabulary), "observations": evaluation.source}
+
+    # --- fp32: export, check, parity, then move into place -------------------------------------
+    tmp = _temp_sibling(out)
+    try:
+        t0 = time.perf_counter()
+        export_onnx(ck, tmp)
+        export_s = time.perf_counter() - t0
+        parity = check_parity(ck.model, tmp, evaluation.images, atol=atol)
+        if not parity.passed:
+            raise ExportError(f"{out}: parity check failed, model not written: {parity.line()}")
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    meta = read_metadata(out)
+    echo(f"wrote {out} ({_size(out)}, fp32, opset {_opset(out)}, exported in {export_s:.1f} s)")
+    echo("onnx.checker (full check): ok; one self-contained file, input images uint8[batch, "
+         f"{size}, {size}, 3] -> probs float32[batch, {len(ck.vocabulary)}]")
+    echo(parity.line())
+    report["onnx"] = {"path": str(out), "bytes": out.stat().st_size, "metadata": meta, "parity": parity.to_dict()}
+    bundle_model, bundle_precision = out, "fp32"
+
+    # --- int8 ----------------------------------------------------------------------------------
+    if quantize:
+        assert int8_out is not None and calibration is not None
+        config = QuantConfig()
+        tmp8 = _temp_sibling(int8_out)
+        try:
+            quantize_int8(out, tmp8, calibration.images, config=config, image_size=size,
+                          vocab_size=len(ck.vocabulary))
+            q = evaluate_int8(out, tmp8, evaluation.images, evaluation.labels, evaluation.mask, config=config,
+                              calibration_samples=len(calibration), bench_repeats=bench_repeats, threads=threads)
+            if q.agreement_vs_fp32 < min_agreement:
+                raise ExportError(f"{int8_out}: int8 decisions agree with fp32 on only {100 * q.agreement_vs_fp32:.2f}%"
+                                  f" ({q.agreeing}/{q.pairs}), below --min-agreement {100 * min_agreement:.2f}%; "
+                                  "int8 model not written")
+            os.replace(tmp8, int8_out)
+        finally:
+            tmp8.unlink(missing_ok=True)
+        ops = op_histogram(int8_out)
+        echo(f"wrote {int8_out} ({_size(int8_out)}, int8: {config.describe()}; calibrated on {len(calibration)} "
+             f"observations from {calibration.source}; {ops.get('QuantizeLinear', 0)} QuantizeLinear nodes)")
+        for line in q.lines():
+            echo(line)
+        if evaluation.source.startswith("label store"):
+            echo("note: these are label-store images, i.e. the model's training data: the accuracies are "
+                 "training accuracies (the int8-vs-fp32 comparison is what they are for)")
+        report["int8"] = {"path": str(int8_out), "bytes": int8_out.stat().st_size,
+                          "calibration": calibration.source, **q.to_dict()}
+        bundle_model, bundle_precision = int8_out, "int8"
+
+    # --- bundle --------------------------------------------------------------------------------
+    if bundle_path:
+        bundle = Path(bundle_path)
+        model_meta = read_metadata(bundle_model)
+        info = {"precision": bundle_precision, "task": ck.task, "method": ck.method, "image_size": size,
+                "tree_sha256": ck.tree.sha256, "package_version": model_meta.get("cerl.package_version", ""),
+                "export_time": model_meta.get("cerl.export_time", ""), "checkpoint": ckpt_path.name}
+        write_bundle(bundle, tree_json=ck.tree.canonical_json(), vocabulary=list(ck.vocabulary),
+                     model_onnx=bundle_model.read_bytes(), info=info)
+        b = read_bundle(bundle)  # verify what was written: hashes, members, sizes
+        echo(f"wrote {bundle} ({_size(bundle)}: manifest.json, tree.json, vocab.json, model.onnx [{bundle_precision}]); "
+             "read back and verified")
+        report["bundle"] = {"path": str(bundle), "bytes": bundle.stat().st_size, "manifest": b.manifest}
+    return report
+
+
+def _precheck_checkpoint(path: Path) -> None:
+    """Name junk as junk: torch.save writes a zip (legacy files start with a pickle opcode)."""
+    import zipfile
+
+    from training.checkpoint import CheckpointError
+
+    if not path.is_file():
+        return  # Checkpoint.load reports a missing file
+    with path.open("rb") as fh:
+        head = fh.read(2)
+    if not zipfile.is_zipfile(path) and head[:1] != b"\x80":
+        raise CheckpointError(f"{path}: not a torch checkpoint file (neither torch's zip format nor a legacy pickle)")
+
+
+def _opset(path: Path) -> int:
+    from exporters.onnx_export import load_onnx
+
+    return max((o.version for o in load_onnx(path).opset_import if o.domain in ("", "ai.onnx")), default=0)
+
+
+def _verify_bundle(path: str) -> None:
+    """Hashes and members (read_bundle), then the model: parseable ONNX whose metadata matches."""
+    from exporters.onnx_export import ExportError, load_onnx
+
+    b = read_bundle(path)
+    model = load_onnx(b.model_onnx, source=f"{path}:model.onnx")
+    meta = {p.key: p.value for p in model.metadata_props}
+    try:
+        vocabulary = json.loads(meta.get("cerl.vocabulary", "null"))
+    except json.JSONDecodeError:
+        vocabulary = None
+    if vocabulary != b.vocabulary:
+        raise ExportError(f"{path}: model.onnx's cerl.vocabulary differs from vocab.json")
+    click.echo(f"{path}: valid cerl bundle (format version {b.manifest['format_version']}), "
+               f"{len(b.vocabulary)} queries, model {len(b.model_onnx) / 2**20:.1f} MiB")
+    click.echo(json.dumps(b.manifest, indent=2, sort_keys=True))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,130 @@
+"""int8: static QDQ quantization of a small model keeps its decisions and its contract."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import onnx
+import pytest
+from click.testing import CliRunner
+from export_fixtures import IMAGE_SIZE, checkpoint_file, real_images, shared_export  # noqa: F401  (fixture)
+
+from exporters.onnx_export import check_onnx, read_metadata
+from exporters.parity import onnx_probs, session
+from exporters.quantize import QuantConfig, evaluate_int8, op_histogram, quantize_int8
+
+
+@pytest.fixture(scope="module")
+def quantized(tmp_path_factory):
+    ck, fp32 = shared_export(tmp_path_factory)
+    out = tmp_path_factory.mktemp("int8") / "model.int8.onnx"
+    quantize_int8(fp32, out, real_images(32, seed_base=940_000), image_size=IMAGE_SIZE,
+                  vocab_size=len(ck.vocabulary))
+    return ck, fp32, out
+
+
+def test_int8_agrees_with_fp32(quantized):
+    ck, fp32, int8 = quantized
+    held_out = real_images(48, seed_base=950_000)
+    p32 = onnx_probs(session(fp32), held_out)
+    p8 = onnx_probs(session(int8), held_out)
+    assert p8.shape == p32.shape and p8.dtype == np.float32
+    assert ((p8 >= 0.5) == (p32 >= 0.5)).mean() >= 0.95
+    assert np.abs(p8 - p32).max() < 0.3  # the test head is deliberately steep (logit std 3)
+
+
+def test_int8_graph_keeps_the_contract(quantized):
+    ck, fp32, int8 = quantized
+    check_onnx(int8, image_size=IMAGE_SIZE, vocab_size=len(ck.vocabulary))  # full check + signature
+    ops = op_histogram(int8)
+    assert ops.get("QuantizeLinear", 0) >= 3 and ops.get("DequantizeLinear", 0) >= 3
+    model = onnx.load(str(int8))
+    producer = next(n for n in model.graph.node if "probs" in n.output)
+    assert producer.op_type != "DequantizeLinear"  # the softmax output stays fp32
+    assert sorted(p.name for p in int8.parent.iterdir()) == ["model.int8.onnx"]
+    assert int8.stat().st_size < fp32.stat().st_size / 2
+
+
+def test_int8_metadata(quantized):
+    ck, fp32, int8 = quantized
+    meta, meta32 = read_metadata(int8), read_metadata(fp32)
+    assert meta["cerl.precision"] == "int8" and meta32["cerl.precision"] == "fp32"
+    for key in ("cerl.vocabulary", "cerl.image_size", "cerl.task", "cerl.tree_sha256", "cerl.method",
+                "cerl.parameter_count", "cerl.package_version", "cerl.format_version"):
+        assert meta[key] == meta32[key], key
+    assert json.loads(meta["cerl.vocabulary"]) == list(ck.vocabulary)
+
+
+def test_runtime_loads_int8(quantized):
+    from cerl_deploy.condition_model import ConditionModel
+
+    _, _, int8 = quantized
+    cm = ConditionModel.load(int8)
+    assert cm.metadata.precision == "int8"
+
+
+def test_evaluate_int8_report(quantized):
+    ck, fp32, int8 = quantized
+    from exporters.observations import rollout_observations
+
+    obs = rollout_observations("frozenlake-4x4", IMAGE_SIZE, ck.vocabulary, 16, seed_base=960_000, tree=ck.tree)
+    report = evaluate_int8(fp32, int8, obs.images, obs.labels, obs.mask, bench_repeats=5)
+    assert report.pairs == 16 * len(ck.vocabulary) and report.labels == report.pairs
+    assert 0 <= report.accuracy_int8 <= 1 and 0 <= report.accuracy_fp32 <= 1
+    assert report.fp32_ms > 0 and report.int8_ms > 0 and report.speedup > 0
+    text = "\n".join(report.lines())
+    assert "decision agreement" in text and "accuracy vs expert labels" in text and "x" in text
+
+
+def test_per_tensor_and_all_ops_variants_run(quantized, tmp_path):
+    ck, fp32, _ = quantized
+    for i, config in enumerate([QuantConfig(per_channel=False), QuantConfig(op_types=None, reduce_range=True)]):
+        out = tmp_path / f"v{i}.onnx"
+        quantize_int8(fp32, out, real_images(8, seed_base=970_000), config=config)
+        assert read_metadata(out)["cerl.precision"] == "int8"
+
+
+def test_cli_quantize_and_bundle(checkpoint_file, tmp_path):  # noqa: F811
+    from cerl_deploy.bundle import read_bundle
+    from exporters.cli import main
+
+    ckpt = tmp_path / "model.pt"
+    ckpt.write_bytes(checkpoint_file.read_bytes())
+    result = CliRunner().invoke(main, [str(ckpt), "--quantize", "int8", "--bundle", str(tmp_path / "m.cerl"),
+                                       "--parity-samples", "24", "--calibration-samples", "24",
+                                       "--bench-repeats", "20", "--min-agreement", "0.9"])
+    assert result.exit_code == 0, result.output
+    out = result.output
+    assert f"wrote {tmp_path / 'model.onnx'}" in out and f"wrote {tmp_path / 'model.int8.onnx'}" in out
+    assert "onnx.checker (full check): ok" in out
+    assert "parity vs torch on 24 observations" in out and "greedy decisions identical 100.00%" in out
+    assert "int8 vs fp32 on 24 held-out observations: decision agreement" in out
+    assert "accuracy vs expert labels" in out and "-> " in out and "x\n" in out
+    b = read_bundle(tmp_path / "m.cerl")
+    assert b.manifest["info"]["precision"] == "int8"
+    assert b.model_onnx == (tmp_path / "model.int8.onnx").read_bytes()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.cerl", "model.int8.onnx", "model.onnx", "model.pt"]
+
+
+@pytest.mark.slow
+def test_cli_int8_gate(checkpoint_file, tmp_path, monkeypatch):  # noqa: F811
+    import exporters.quantize as quantize
+    from exporters.cli import main
+
+    real = quantize.evaluate_int8
+
+    def poor(*args, **kwargs):
+        report = real(*args, **kwargs)
+        report.agreement_vs_fp32, report.agreeing = 0.5, report.pairs // 2
+        return report
+
+    monkeypatch.setattr(quantize, "evaluate_int8", poor)
+    ckpt = tmp_path / "model.pt"
+    ckpt.write_bytes(checkpoint_file.read_bytes())
+    result = CliRunner().invoke(main, [str(ckpt), "--quantize", "int8", "--parity-samples", "8",
+                                       "--calibration-samples", "8", "--bench-repeats", "0"])
+    assert result.exit_code == 2
+    assert "below --min-agreement 99.00%; int8 model not written" in result.output
+    assert not (tmp_path / "model.int8.onnx").exists() and (tmp_path / "model.onnx").exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
