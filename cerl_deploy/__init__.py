@@ -2,7 +2,16 @@
 
 This package is the runtime. It never imports torch: training lives in ``training`` and the
 ONNX exporters in ``exporters``, both behind the ``[train]`` extra.
+
+The deployment API (``Runtime``, ``Decision``, ``ConditionModel``, ``SessionSettings``, ...) is
+imported on first use, so ``import cerl_deploy`` stays light (onnxruntime loads only when needed)::
+
+    from cerl_deploy import Runtime
+    rt = Runtime.load("pickup.cerl")
+    action = rt.act(image)
 """
+
+from typing import Any
 
 from cerl_deploy.errors import CerlError
 from cerl_deploy.tree import Node, TreeSpec
@@ -10,4 +19,32 @@ from cerl_deploy.executor import Executor, TickResult, Visit
 
 __version__ = "0.1.0"
 
-__all__ = ["CerlError", "Executor", "Node", "TickResult", "TreeSpec", "Visit", "__version__"]
+_LAZY = {
+    "Runtime": "cerl_deploy.runtime",
+    "Decision": "cerl_deploy.decision",
+    "TickLatency": "cerl_deploy.decision",
+    "ConditionModel": "cerl_deploy.condition_model",
+    "ModelMetadata": "cerl_deploy.condition_model",
+    "SessionSettings": "cerl_deploy.condition_model",
+    "ModelError": "cerl_deploy.condition_model",
+    "ImageError": "cerl_deploy.condition_model",
+    "RerunLogger": "cerl_deploy.rerun_log",
+    "ChromeTrace": "cerl_deploy.trace",
+}
+
+__all__ = ["CerlError", "Executor", "Node", "TickResult", "TreeSpec", "Visit", "__version__", *_LAZY]
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'cerl_deploy' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))

@@ -2,22 +2,37 @@
 
 Evaluation episodes are a fixed list: episode ``i`` is reset with seed ``EVAL_SEED_BASE + i``.
 Training never draws seeds from ``[EVAL_SEED_BASE, EVAL_SEED_BASE + 10**6)``.
+
+Two kinds of deciders play the episodes:
+
+- a *stepper*, anything with ``step(obs) -> Decision`` (a :class:`~cerl_deploy.runtime.Runtime`);
+- an :class:`Answerer` (``begin_tick(obs) -> decide``), e.g. the env's oracle, which
+  :class:`AnswererStepper` wraps into a stepper with the same latency split.
+
+Per tick the report keeps the latency segments ``total``, ``model`` (the model calls, or the
+oracle's answers in expert mode), ``tree``, ``rest`` (see :class:`TickLatency`) and ``env_step``;
+per condition node its calls (and latency when the decider profiles nodes); and, with
+``check_oracle=True``, the agreement of every visited decision with ``env.answer(query)`` (the
+decision accuracy at deployment), computed outside the timed tick.
 """
 
 from __future__ import annotations
 
 import time
+from collections import defaultdict
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Callable, Iterable, Protocol
 
 import numpy as np
 
+from cerl_deploy.decision import LATENCY_SEGMENTS, Decision, TickLatency
 from cerl_deploy.envs.base import CerlEnv
-from cerl_deploy.executor import Decide, Executor, TickResult
-from cerl_deploy.profiling import LatencyLog
+from cerl_deploy.executor import Decide, Executor
+from cerl_deploy.profiling import LatencyLog, summarize
 from cerl_deploy.tree import TreeSpec
 
 EVAL_SEED_BASE = 1_000_000
+SEGMENTS = LATENCY_SEGMENTS + ("env_step",)
 
 
 class Answerer(Protocol):
@@ -26,6 +41,12 @@ class Answerer(Protocol):
     name: str
 
     def begin_tick(self, obs: np.ndarray) -> Decide: ...
+
+
+class Stepper(Protocol):
+    """Decides one tick from an observation (a :class:`~cerl_deploy.runtime.Runtime` is one)."""
+
+    def step(self, obs: np.ndarray) -> Decision: ...
 
 
 class OracleAnswerer:
@@ -42,6 +63,65 @@ class OracleAnswerer:
         return lambda query_id: env.answer(vocabulary[query_id])
 
 
+class AnswererStepper:
+    """An :class:`Answerer` and an executor as a stepper: ``model`` time = the answering time.
+
+    ``Decision.probs`` holds 1.0 / 0.0 for the answered queries and NaN for the others.
+    """
+
+    def __init__(self, spec: TreeSpec, answerer: Answerer, executor: Executor | None = None,
+                 profile_nodes: bool = True):
+        self.tree = spec
+        self.answerer = answerer
+        self.profile_nodes = profile_nodes
+        self._executor = executor or Executor(spec)
+        self._nan_row = np.full(len(spec.vocabulary), np.nan, dtype=np.float32)
+
+    def step(self, obs: np.ndarray) -> Decision:
+        pc = time.perf_counter
+        t0 = pc()
+        decide = self.answerer.begin_tick(obs)
+        t1 = pc()
+        probs = self._nan_row.copy()
+        times: list[float] = []
+        add = times.append
+        answering = 0.0
+
+        def timed_decide(query_id: int) -> bool:
+            nonlocal answering
+            s = pc()
+            answer = bool(decide(query_id))
+            e = pc()
+            answering += e - s
+            add(s)
+            add(e)
+            probs[query_id] = answer
+            return answer
+
+        result = self._executor.tick(timed_decide)
+        t2 = pc()
+        latency = TickLatency(t0, t2 - t0, (t1 - t0) + answering, (t2 - t1) - answering, 0.0, 1, 1)
+        return Decision(result.action, result, latency, probs, tuple(times) if self.profile_nodes else None)
+
+
+@dataclass
+class TickRecord:
+    """Everything about one tick that the hooks (rerun logger, trace writer) may want."""
+
+    episode: int
+    step: int
+    tick: int
+    obs: np.ndarray
+    decision: Decision
+    oracle: list[bool] | None
+    env_start: float
+    env_time: float
+    reward: float
+
+
+TickHook = Callable[[TickRecord], None]
+
+
 @dataclass
 class EpisodeResult:
     seed: int
@@ -49,14 +129,31 @@ class EpisodeResult:
     episode_return: float
     length: int
     conditions: int
+    decisions_checked: int = 0
+    decisions_agreed: int = 0
+    latency_ms: dict[str, dict[str, float]] = field(default_factory=dict)
+
+    @property
+    def decision_accuracy(self) -> float | None:
+        return self.decisions_agreed / self.decisions_checked if self.decisions_checked else None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"seed": self.seed, "success": self.success, "episode_return": self.episode_return,
+                "length": self.length, "conditions": self.conditions,
+                "decision_accuracy": self.decision_accuracy, "latency_ms": self.latency_ms}
 
 
 @dataclass
 class RunReport:
-    """Aggregates over the episodes, and the latency summaries (ms) per tick segment."""
+    """Aggregates over the episodes, and the latency summaries (ms) per tick segment and node."""
 
     episodes: list[EpisodeResult] = field(default_factory=list)
     latency: LatencyLog = field(default_factory=LatencyLog)
+    node_calls: dict[int, int] = field(default_factory=lambda: defaultdict(int))
+    node_latency: dict[int, list[float]] = field(default_factory=lambda: defaultdict(list))
+    node_checked: dict[int, int] = field(default_factory=lambda: defaultdict(int))
+    node_agreed: dict[int, int] = field(default_factory=lambda: defaultdict(int))
+    spec: TreeSpec | None = None
 
     @property
     def success_rate(self) -> float:
@@ -74,6 +171,38 @@ class RunReport:
     def conditions_per_tick(self) -> float:
         return sum(e.conditions for e in self.episodes) / max(1, sum(e.length for e in self.episodes))
 
+    @property
+    def decision_accuracy(self) -> float | None:
+        """Agreement of the visited decisions with the oracle (None when not checked)."""
+        checked = sum(e.decisions_checked for e in self.episodes)
+        return sum(e.decisions_agreed for e in self.episodes) / checked if checked else None
+
+    def episode_latency_summary(self) -> dict[str, dict[str, float]]:
+        """Percentiles over the episodes of each episode's mean tick latency (ms)."""
+        out = {}
+        for segment in SEGMENTS:
+            means = [e.latency_ms[segment]["mean"] / 1e3 for e in self.episodes
+                     if e.latency_ms.get(segment, {}).get("n")]
+            if means:
+                out[segment] = summarize(means)
+        return out
+
+    def node_table(self) -> list[dict[str, Any]]:
+        """Per condition node: calls, latency summary (ms) and decision accuracy."""
+        rows = []
+        for node_id in sorted(self.node_calls):
+            node = self.spec.nodes[node_id] if self.spec is not None else None
+            checked = self.node_checked.get(node_id, 0)
+            rows.append({
+                "node_id": node_id,
+                "name": node.name if node else "",
+                "query": node.function if node else "",
+                "calls": self.node_calls[node_id],
+                "latency_ms": summarize(self.node_latency[node_id]) if self.node_latency.get(node_id) else {"n": 0},
+                "decision_accuracy": self.node_agreed.get(node_id, 0) / checked if checked else None,
+            })
+        return rows
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "episodes": len(self.episodes),
@@ -81,46 +210,69 @@ class RunReport:
             "mean_return": self.mean_return,
             "mean_length": self.mean_length,
             "conditions_per_tick": self.conditions_per_tick,
+            "decision_accuracy": self.decision_accuracy,
             "latency_ms": self.latency.summary(),
-            "per_episode": [vars(e) for e in self.episodes],
+            "episode_latency_ms": self.episode_latency_summary(),
+            "nodes": self.node_table(),
+            "per_episode": [e.to_dict() for e in self.episodes],
         }
 
 
-def run_episodes(env: CerlEnv, spec: TreeSpec, answerer: Answerer, episodes: int,
-                 seed_base: int = EVAL_SEED_BASE, executor: Executor | None = None) -> RunReport:
-    """Play ``episodes`` greedy episodes; the tree's actions go to the env by label."""
-    executor = executor or Executor(spec)
+def run_episodes(env: CerlEnv, spec: TreeSpec, decider: Answerer | Stepper, episodes: int,
+                 seed_base: int = EVAL_SEED_BASE, executor: Executor | None = None, *,
+                 check_oracle: bool = False, hooks: Iterable[TickHook] = ()) -> RunReport:
+    """Play ``episodes`` greedy episodes; the tree's actions go to the env by label.
+
+    ``decider`` is a stepper (``step(obs) -> Decision``) or an :class:`Answerer`. With
+    ``check_oracle`` every visited decision is compared with ``env.answer(query)`` after the tick.
+    ``hooks`` are called with a :class:`TickRecord` after every env step.
+    """
+    stepper: Stepper = decider if hasattr(decider, "step") else AnswererStepper(spec, decider, executor)  # type: ignore[arg-type]
     action_index = {label: env.action_index(label) for label in spec.actions}
-    report = RunReport()
+    vocabulary = spec.vocabulary
+    hooks = tuple(hooks)
+    report = RunReport(spec=spec)
+    calls, node_latency = report.node_calls, report.node_latency
+    checked, agreed = report.node_checked, report.node_agreed
+    pc = time.perf_counter
+    tick_index = 0
     for i in range(episodes):
         obs, _ = env.reset(seed=seed_base + i)
         done, total, length, conditions, info = False, 0.0, 0, 0, {}
+        n_checked = n_agreed = 0
+        episode_log = LatencyLog()
         while not done:
-            result, obs, reward, done, info = _timed_step(env, executor, answerer, obs, action_index, report.latency)
+            decision = stepper.step(obs)
+            visits = decision.trace.visits
+            oracle = None
+            if check_oracle:
+                oracle = [env.answer(vocabulary[v.query_id]) for v in visits]
+                for v, truth in zip(visits, oracle):
+                    checked[v.node_id] += 1
+                    if v.decision == truth:
+                        agreed[v.node_id] += 1
+                        n_agreed += 1
+                n_checked += len(visits)
+            times = decision.node_times
+            for k, v in enumerate(visits):
+                calls[v.node_id] += 1
+                if times is not None:
+                    node_latency[v.node_id].append(times[2 * k + 1] - times[2 * k])
+            e0 = pc()
+            next_obs, reward, terminated, truncated, info = env.step(action_index[decision.action])
+            env_time = pc() - e0
+            lat = decision.latency
+            segments = dict(total=lat.total, model=lat.model, tree=lat.tree, rest=lat.rest, env_step=env_time)
+            report.latency.add(**segments)
+            episode_log.add(**segments)
+            for hook in hooks:
+                hook(TickRecord(i, length, tick_index, obs, decision, oracle, e0, env_time, float(reward)))
+            obs = next_obs
+            done = terminated or truncated
             total += reward
             length += 1
-            conditions += len(result.visits)
-        report.episodes.append(EpisodeResult(seed_base + i, bool(info.get("success")), total, length, conditions))
+            tick_index += 1
+            conditions += len(visits)
+        report.episodes.append(EpisodeResult(seed_base + i, bool(info.get("success")), total, length, conditions,
+                                             n_checked, n_agreed, episode_log.summary()))
     return report
-
-
-def _timed_step(env, executor, answerer, obs, action_index, latency: LatencyLog):
-    """One tick and one env step, timed as: conditions (answering), tree (the rest), env step."""
-    answering = 0.0
-    t0 = time.perf_counter()
-    decide = answerer.begin_tick(obs)
-    t1 = time.perf_counter()
-
-    def timed_decide(query_id: int) -> bool:
-        nonlocal answering
-        s = time.perf_counter()
-        answer = decide(query_id)
-        answering += time.perf_counter() - s
-        return answer
-
-    result: TickResult = executor.tick(timed_decide)
-    t2 = time.perf_counter()
-    obs, reward, terminated, truncated, info = env.step(action_index[result.action])
-    t3 = time.perf_counter()
-    latency.add(tick=t2 - t0, conditions=(t1 - t0) + answering, tree=(t2 - t1) - answering, env_step=t3 - t2)
-    return result, obs, reward, terminated or truncated, info

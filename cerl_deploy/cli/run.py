@@ -1,60 +1,197 @@
-"""``cerl-run``: greedy episodes of a tree on a built-in environment, with latency profiling."""
+"""``cerl-run``: greedy episodes of a tree on a built-in environment, with latency profiling.
+
+Model mode: ``cerl-run --tree pickup.json --model m.onnx`` (or ``--bundle x.cerl``); the env comes
+from the model's ``cerl.task`` metadata unless ``--env`` names one, and the oracle grades every
+visited decision (the decision accuracy at deployment). Expert mode: ``cerl-run --tree t.json
+--env numberline`` (``--expert oracle``, the default without a model).
+"""
 
 from __future__ import annotations
+
+from contextlib import ExitStack
 
 import click
 
 from cerl_deploy.cli import reports_errors, write_json
-from cerl_deploy.envs import TASKS, make_env
-from cerl_deploy.episodes import EVAL_SEED_BASE, OracleAnswerer, RunReport, run_episodes
+from cerl_deploy.envs import TASKS, get_task, make_env
+from cerl_deploy.episodes import EVAL_SEED_BASE, AnswererStepper, OracleAnswerer, RunReport, run_episodes
 from cerl_deploy.errors import CerlError
-from cerl_deploy.profiling import format_latency_table
+from cerl_deploy.profiling import PERCENTILES, format_latency_table
 from cerl_deploy.tree import TreeSpec
+
+DEFAULT_IMAGE_SIZE = 128
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
-@click.option("--tree", "tree_path", required=True, type=click.Path(dir_okay=False), help="Behavior tree JSON.")
-@click.option("--env", "env_name", type=click.Choice(list(TASKS)), help="Built-in environment.")
-@click.option("--expert", type=click.Choice(["oracle"]), default="oracle", show_default=True,
-              help="Who answers the conditions: the env's ground-truth oracle.")
+@click.option("--tree", "tree_path", type=click.Path(dir_okay=False), help="Behavior tree JSON.")
+@click.option("--model", "model_path", type=click.Path(dir_okay=False), help="Exported ONNX condition model.")
+@click.option("--bundle", "bundle_path", type=click.Path(dir_okay=False), help="A .cerl bundle (tree + model).")
+@click.option("--env", "env_name", type=click.Choice(list(TASKS)),
+              help="Built-in environment (default with a model: the model's cerl.task).")
+@click.option("--expert", type=click.Choice(["oracle"]), default=None,
+              help="Answer the conditions with the env's ground-truth oracle instead of a model "
+                   "(the default without --model/--bundle).")
 @click.option("--episodes", type=click.IntRange(min=1), default=100, show_default=True)
 @click.option("--seed-base", type=int, default=EVAL_SEED_BASE, show_default=True,
               help="Episode i is reset with seed SEED_BASE + i (the fixed evaluation episodes).")
-@click.option("--image-size", type=click.IntRange(min=8), default=128, show_default=True)
+@click.option("--image-size", type=click.IntRange(min=8), default=None,
+              help=f"Env image size (expert mode, default {DEFAULT_IMAGE_SIZE}); a model fixes its own.")
+@click.option("--mode", type=click.Choice(["fused", "lazy"]), default="fused", show_default=True,
+              help="fused: one model call per tick; lazy: one per visited condition.")
+@click.option("--threads", type=click.IntRange(min=0), default=None,
+              help="onnxruntime intra-op threads (default 1; 0 = one per physical core).")
+@click.option("--threshold", type=click.FloatRange(0.0, 1.0), default=0.5, show_default=True,
+              help="A condition is true when p(true) >= THRESHOLD.")
+@click.option("--node-profile/--no-node-profile", default=True, show_default=True,
+              help="Time every condition node (py_trees then runs every tick; without it the runtime "
+                   "reuses remembered traversals, as an embedded runtime does).")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the report as JSON.")
+@click.option("--trace", "trace_path", type=click.Path(dir_okay=False),
+              help="Write Chrome trace events (open in Perfetto).")
+@click.option("--rerun", "rerun_path", type=click.Path(dir_okay=False), help="Log every tick to a rerun .rrd file.")
+@click.option("--rerun-spawn", is_flag=True, help="Log every tick to a live rerun viewer.")
 @reports_errors
-def main(tree_path: str, env_name: str | None, expert: str, episodes: int, seed_base: int,
-         image_size: int, json_path: str | None) -> None:
-    """Run greedy episodes and report success, return, length and per-tick latency."""
-    if env_name is None:
-        raise CerlError("--env is required with --expert (the oracle lives in the environment)")
-    spec = TreeSpec.load(tree_path)
+def main(tree_path: str | None, model_path: str | None, bundle_path: str | None, env_name: str | None,
+         expert: str | None, episodes: int, seed_base: int, image_size: int | None, mode: str,
+         threads: int | None, threshold: float, node_profile: bool, json_path: str | None,
+         trace_path: str | None, rerun_path: str | None, rerun_spawn: bool) -> None:
+    """Run greedy episodes and report success, decision accuracy, return, length and latency."""
+    use_model = model_path is not None or bundle_path is not None
+    if use_model and expert is not None:
+        raise CerlError("--expert answers the conditions instead of a model: give --expert or --model/--bundle, not both")
+    if model_path is not None and bundle_path is not None:
+        raise CerlError("--model and --bundle both give a model: choose one")
+    if bundle_path is not None and tree_path is not None:
+        raise CerlError("--bundle already holds its tree: drop --tree (or use --tree with --model)")
+    if model_path is not None and tree_path is None:
+        raise CerlError("--model needs --tree (or use --bundle, which holds both)")
+    if not use_model and tree_path is None:
+        raise CerlError("give --tree (with --env for the oracle, or with --model), or --bundle")
+
+    if use_model:
+        runtime, spec, env_name, image_size = _load_model(tree_path, model_path, bundle_path, env_name,
+                                                          image_size, mode, threads, threshold, node_profile)
+        decider, who = runtime, f"model {bundle_path or model_path} ({mode})"
+    else:
+        expert = expert or "oracle"
+        if env_name is None:
+            raise CerlError("--env is required with --expert (the oracle lives in the environment)")
+        spec = TreeSpec.load(tree_path)
+        image_size = image_size or DEFAULT_IMAGE_SIZE
+        runtime, decider, who = None, None, f"expert {expert}"
+
     env = make_env(env_name, image_size=image_size)
     for label in spec.actions:
         env.action_index(label)  # fail before the first episode, naming the label
-    for query in spec.vocabulary:
-        if query not in env.ORACLE:
-            raise CerlError(f"{tree_path}: {env_name}'s oracle cannot answer {query!r}")
-    report = run_episodes(env, spec, OracleAnswerer(env, spec), episodes, seed_base)
-    click.echo(f"{env_name} | tree {tree_path} | expert {expert} | {episodes} episodes "
-               f"(seeds {seed_base}..{seed_base + episodes - 1})")
-    click.echo(format_report(report))
+    unanswerable = [q for q in spec.vocabulary if q not in env.ORACLE]
+    if unanswerable and not use_model:
+        raise CerlError(f"{spec.source}: {env_name}'s oracle cannot answer {unanswerable[0]!r}")
+    if decider is None:
+        decider = AnswererStepper(spec, OracleAnswerer(env, spec), profile_nodes=node_profile)
+
+    with ExitStack() as stack:
+        hooks = []
+        tracer = None
+        if trace_path:
+            from cerl_deploy.trace import ChromeTrace
+
+            tracer = ChromeTrace(spec, mode=mode if use_model else "oracle")
+            hooks.append(tracer)
+        if rerun_path or rerun_spawn:
+            from cerl_deploy.rerun_log import RerunLogger
+
+            logger = RerunLogger(spec, save=rerun_path, spawn=rerun_spawn)
+            stack.callback(logger.close)
+            hooks.append(logger)
+        report = run_episodes(env, spec, decider, episodes, seed_base,
+                              check_oracle=use_model and not unanswerable, hooks=hooks)
+
+    click.echo(f"{env_name} | tree {spec.source} | {who} | {episodes} episodes "
+               f"(seeds {seed_base}..{seed_base + episodes - 1}) | image {image_size}x{image_size}")
+    if use_model and unanswerable:
+        click.echo(f"note: {env_name}'s oracle cannot answer {unanswerable[0]!r}: no decision accuracy")
+    if runtime is not None and not runtime.tree_matches_model:
+        click.echo("note: the tree differs from the one the model was exported with (matched by query text)")
+    click.echo(format_report(report, oracle_mode=not use_model))
+    if use_model and mode == "fused":
+        click.echo("(node profiling: py_trees runs every tick; --no-node-profile times the traversal cache)"
+                   if node_profile else "(traversal cache on: py_trees runs once per distinct row of answers)")
+    if trace_path:
+        tracer.write(trace_path)
+        click.echo(f"wrote {trace_path}")
+    if rerun_path:
+        click.echo(f"wrote {rerun_path}")
     if json_path:
-        write_json(json_path, {"env": env_name, "tree": tree_path, "tree_sha256": spec.sha256,
-                               "expert": expert, "seed_base": seed_base, "image_size": image_size,
-                               **report.to_dict()})
+        data = {"env": env_name, "tree": spec.source, "tree_sha256": spec.sha256, "node_profile": node_profile,
+                "expert": None if use_model else expert, "seed_base": seed_base, "image_size": image_size}
+        if runtime is not None:
+            data.update(model=bundle_path or model_path, mode=mode, threshold=threshold,
+                        session=runtime.model.settings.describe(), model_metadata=runtime.model.metadata.to_dict())
+        data.update(report.to_dict())
+        write_json(json_path, data)
         click.echo(f"wrote {json_path}")
 
 
-def format_report(report: RunReport) -> str:
+def _load_model(tree_path, model_path, bundle_path, env_name, image_size, mode, threads, threshold, node_profile):
+    from cerl_deploy.condition_model import SessionSettings
+    from cerl_deploy.runtime import Runtime
+
+    settings = SessionSettings() if threads is None else SessionSettings(threads=threads)
+    kwargs = dict(settings=settings, mode=mode, threshold=threshold, profile_nodes=node_profile)
+    if bundle_path is not None:
+        runtime = Runtime.load(bundle_path, **kwargs)
+    else:
+        runtime = Runtime.from_files(tree=tree_path, model=model_path, **kwargs)
+    meta = runtime.model.metadata
+    if env_name is None:
+        if not meta.task:
+            raise CerlError(f"{runtime.model.source}: the model's metadata names no task (cerl.task); pass --env")
+        env_name = get_task(meta.task).name
+    if image_size is not None and image_size != meta.image_size:
+        raise CerlError(f"--image-size {image_size} does not match the model, which takes "
+                        f"{meta.image_size}x{meta.image_size} images")
+    return runtime, runtime.tree, env_name, meta.image_size
+
+
+def format_report(report: RunReport, oracle_mode: bool = True) -> str:
     lines = [
         f"success rate       {100 * report.success_rate:7.2f} %",
+    ]
+    accuracy = report.decision_accuracy
+    if accuracy is not None:
+        lines.append(f"decision accuracy  {100 * accuracy:7.2f} %   (visited conditions vs the oracle)")
+    lines += [
         f"mean return        {report.mean_return:7.3f}",
         f"mean length        {report.mean_length:7.2f}",
         f"conditions / tick  {report.conditions_per_tick:7.2f}",
         "",
-        format_latency_table(report.latency.summary()),
+        format_latency_table(report.latency.summary(),
+                             "latency per tick (ms)" + (" [model = oracle]" if oracle_mode else "")),
+        "",
+        format_latency_table(report.episode_latency_summary(), "mean tick per episode (ms)"),
+        "",
+        format_node_table(report),
     ]
+    return "\n".join(lines)
+
+
+def format_node_table(report: RunReport) -> str:
+    """Per condition node: calls, latency percentiles (us) and accuracy against the oracle."""
+    cols = [f"p{p}" for p in PERCENTILES] + ["max", "mean"]
+    rows = report.node_table()
+    width = max([len(f"{r['node_id']:>3} {r['name']}") for r in rows] + [24])
+    width = min(width, 48)
+    head = f"{'condition node (us)':<{width}}  {'calls':>7}  " + "  ".join(f"{c:>8}" for c in cols) + "  accuracy"
+    lines = [head]
+    for r in rows:
+        label = f"{r['node_id']:>3} {r['name']}"[:width]
+        stats = r["latency_ms"]
+        if stats.get("n"):
+            cells = "  ".join(f"{stats[c] * 1e3:>8.2f}" for c in cols)
+        else:  # not profiled (--no-node-profile)
+            cells = "  ".join(f"{'-':>8}" for _ in cols)
+        acc = r["decision_accuracy"]
+        lines.append(f"{label:<{width}}  {r['calls']:>7}  {cells}  " + (f"{100 * acc:7.2f}%" if acc is not None else "       -"))
     return "\n".join(lines)
 
 

@@ -1,0 +1,122 @@
+"""``cerl-bench``: latency of a deployed model and tree, variants measured side by side in one run.
+
+Prints, from one interleaved run on the same observations: fused vs lazy ticks and a bare
+``session.run``; the configured thread count vs all cores; batch 1 vs 8 vs 64 per image; an int8
+model vs fp32 (``--int8``); the runtime vs torch eager on the same checkpoint (``--checkpoint``,
+needs torch); the tree overhead per tick; cold start and resident memory (fresh interpreter).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+import numpy as np
+
+from cerl_deploy.cli import reports_errors, write_json
+from cerl_deploy.errors import CerlError
+
+
+def _batch_sizes(ctx, param, value: str) -> tuple[int, ...]:
+    try:
+        sizes = tuple(int(x) for x in value.split(",") if x.strip())
+    except ValueError:
+        raise click.BadParameter("a comma-separated list of positive integers, e.g. 1,8,64") from None
+    if not sizes or min(sizes) < 1:
+        raise click.BadParameter("a comma-separated list of positive integers, e.g. 1,8,64")
+    return sizes
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--bundle", "bundle_path", type=click.Path(dir_okay=False), help="A .cerl bundle (tree + model).")
+@click.option("--tree", "tree_path", type=click.Path(dir_okay=False), help="Behavior tree JSON (with --model).")
+@click.option("--model", "model_path", type=click.Path(dir_okay=False), help="Exported ONNX model (with --tree).")
+@click.option("--int8", "int8_path", type=click.Path(dir_okay=False), help="An int8 export of the same model, to compare.")
+@click.option("--checkpoint", type=click.Path(dir_okay=False),
+              help="The model.pt the ONNX was exported from: adds torch eager (needs torch).")
+@click.option("--observations", "obs_path", type=click.Path(dir_okay=False),
+              help="Recorded observations: .npy uint8 [N,H,W,3] or .npz with 'images'.")
+@click.option("--env", "env_name", help="Generate observations from this env (default: the model's cerl.task).")
+@click.option("--frames", type=click.IntRange(min=1), default=256, show_default=True,
+              help="How many observations to generate.")
+@click.option("--save-observations", "save_obs", type=click.Path(dir_okay=False),
+              help="Save the observations used (.npy), to replay them later.")
+@click.option("--threads", type=click.IntRange(min=0), default=1, show_default=True,
+              help="onnxruntime intra-op threads of the runtime under test (0 = one per physical core).")
+@click.option("--all-threads", type=click.IntRange(min=0), default=0, show_default=True,
+              help="The thread count compared against (0 = onnxruntime's default, all physical cores).")
+@click.option("--batch-sizes", callback=_batch_sizes, default="1,8,64", show_default=True)
+@click.option("--rounds", type=click.IntRange(min=1), default=5, show_default=True)
+@click.option("--round-time", type=click.FloatRange(min=0.0), default=0.2, show_default=True,
+              help="Seconds per variant per round.")
+@click.option("--cold-start/--no-cold-start", default=True, show_default=True,
+              help="Measure Runtime.load -> first action and memory in a fresh interpreter.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the figures as JSON.")
+@reports_errors
+def main(bundle_path, tree_path, model_path, int8_path, checkpoint, obs_path, env_name, frames, save_obs,
+         threads, all_threads, batch_sizes, rounds, round_time, cold_start, json_path) -> None:
+    """Benchmark a model and tree on recorded or generated observations."""
+    from cerl_deploy.benchmark import (format_benchmark, generate_observations, load_observations,
+                                       measure_cold_start, run_benchmark)
+    from cerl_deploy.condition_model import ConditionModel, SessionSettings
+    from cerl_deploy.envs import get_task
+    from cerl_deploy.runtime import Runtime
+
+    if bundle_path is None and (tree_path is None or model_path is None):
+        raise CerlError("give --bundle, or --tree and --model")
+    if bundle_path is not None and (tree_path or model_path):
+        raise CerlError("--bundle holds the tree and the model: drop --tree/--model")
+    settings = SessionSettings(threads=threads)
+    if bundle_path is not None:
+        runtime = Runtime.load(bundle_path, settings=settings)
+        load_args = {"bundle": str(bundle_path)}
+
+        def open_model(s):
+            return Runtime.load(bundle_path, settings=s).model
+    else:
+        runtime = Runtime.from_files(tree=tree_path, model=model_path, settings=settings)
+        load_args = {"tree": str(tree_path), "model": str(model_path)}
+
+        def open_model(s):
+            return ConditionModel.load(model_path, settings=s)
+    int8 = None
+    if int8_path:
+        int8 = ConditionModel.load(int8_path, settings=settings)
+        if int8.vocabulary != runtime.model.vocabulary or int8.image_size != runtime.model.image_size:
+            raise CerlError(f"{int8_path}: not the same model as {runtime.model.source} (vocabulary or image size differ)")
+    if checkpoint:
+        try:
+            import torch  # noqa: F401
+        except ImportError:
+            raise CerlError("--checkpoint compares against torch eager, but torch is not installed "
+                            "(pip install 'cerl-deploy[train]')") from None
+
+    if obs_path:
+        obs, what = load_observations(obs_path, runtime.model), f"{obs_path}"
+        obs_desc = f"{obs.shape[0]} recorded observations from {what}"
+    else:
+        task = env_name or runtime.model.metadata.task
+        name = get_task(task).name if task else None
+        obs, obs_desc = generate_observations(runtime, name, frames)
+    if save_obs:
+        Path(save_obs).parent.mkdir(parents=True, exist_ok=True)
+        np.save(save_obs, obs)
+
+    meta = runtime.model.metadata
+    click.echo(f"cerl-bench | tree {runtime.tree.source} ({len(runtime.tree.vocabulary)} queries) | model "
+               f"{runtime.model.source} ({meta.precision}, {meta.image_size}x{meta.image_size}"
+               + (f", {meta.parameter_count:,} parameters" if meta.parameter_count else "") + ")")
+    click.echo(f"observations: {obs_desc} | session: threads={threads}, spinning off, optimization all")
+    cold = measure_cold_start(load_args, threads) if cold_start else None
+    result = run_benchmark(runtime, obs, int8=int8, checkpoint=checkpoint, batch_sizes=batch_sizes,
+                           rounds=rounds, round_time=round_time, cold_start=cold, all_threads=all_threads,
+                           open_model=open_model)
+    result["observations_source"] = obs_desc
+    click.echo(format_benchmark(result))
+    if json_path:
+        write_json(json_path, result)
+        click.echo(f"wrote {json_path}")
+
+
+if __name__ == "__main__":
+    main()

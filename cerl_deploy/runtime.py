@@ -1,0 +1,316 @@
+"""The deployment runtime: a behavior tree whose conditions one ONNX classifier answers, no torch.
+
+::
+
+    from cerl_deploy import Runtime
+
+    rt = Runtime.load("pickup.cerl")                       # a bundle written by cerl-export
+    rt = Runtime.from_files(tree="pickup.json", model="m.onnx")
+    action = rt.act(image)                                 # uint8 [H, W, 3] -> action label
+    decision = rt.step(image)                              # action, trace, latency
+    actions = rt.act_batch(images)                         # uint8 [N, H, W, 3], one model call
+
+Loading matches every condition query of the tree to the model's vocabulary *by text* (never by
+position): a query the model does not know is an error that lists all of them. Decisions are
+greedy: a condition is true when p(true) >= its threshold (0.5 unless configured per query).
+
+Two modes give identical decisions:
+
+- ``fused`` (default): one ``session.run`` per tick computes every query's probability, then the
+  tree is ticked against the thresholded row (Eq. 4 of the paper: decisions are independent given
+  the image, so reading only the visited ones is the same as asking lazily);
+- ``lazy``: one ``session.run`` per visited condition (the naive deployment, for comparison).
+
+Traversal cache (fused mode): a tick of these trees is a pure function of the condition answers
+(reactive composites, leaves that never return RUNNING, no blackboard), so the runtime keeps the
+:class:`TickResult` py_trees produced for each distinct row of answers and reuses it when the same
+row comes again; py_trees runs once per distinct row. This takes the traversal from tens of
+microseconds to about one. ``cache=False`` runs py_trees on every tick; profiling nodes
+(``profile_nodes=True``) does too, since it times each condition py_trees asks for.
+
+A :class:`Runtime` is not thread-safe (the executor keeps per-tick scratch); :meth:`Runtime.fork`
+gives another one sharing the same onnxruntime session, which is.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from time import perf_counter
+from typing import Any, Mapping
+
+import numpy as np
+
+from cerl_deploy.condition_model import ConditionModel, ImageError, ModelError, SessionSettings
+from cerl_deploy.decision import Decision, TickLatency
+from cerl_deploy.errors import CerlError, UnknownQueryError
+from cerl_deploy.executor import Executor, TickResult
+from cerl_deploy.tree import TreeSpec
+
+MODES = ("fused", "lazy")
+DEFAULT_THRESHOLD = 0.5
+CACHE_LIMIT = 1 << 16
+"""At most this many distinct rows of answers are remembered (then new rows run py_trees uncached)."""
+
+
+class Runtime:
+    """A tree and a condition model, matched by query text; ``step`` / ``act`` / ``act_batch``."""
+
+    def __init__(self, tree: TreeSpec, model: ConditionModel, *, mode: str = "fused",
+                 threshold: float = DEFAULT_THRESHOLD, thresholds: Mapping[str, float] | None = None,
+                 profile_nodes: bool = False, cache: bool = True):
+        if mode not in MODES:
+            raise CerlError(f"unknown runtime mode {mode!r}; expected one of {', '.join(MODES)}")
+        self.tree = tree
+        self.model = model
+        self.mode = mode
+        self.profile_nodes = bool(profile_nodes)
+        self.columns = match_vocabulary(tree, model)
+        self.thresholds = _thresholds(tree, threshold, thresholds)
+        self._threshold_arg = (threshold, dict(thresholds or {}))
+        self._executor = Executor(tree)
+        self.cache = bool(cache)
+        self._cache: dict[tuple[bool, ...], TickResult] = {}
+        self._identity = self.columns.tolist() == list(range(len(model.vocabulary)))
+        self._columns_list = self.columns.tolist()
+        self._thresholds_list = self.thresholds.tolist()
+        self._run = model.run
+        self._check = model.check_images
+        self._nan_row = np.full(len(tree.vocabulary), np.nan, dtype=np.float32)
+
+    # --- construction --------------------------------------------------------------------------
+    @classmethod
+    def load(cls, bundle: str | Path, *, settings: SessionSettings | None = None, **kwargs: Any) -> "Runtime":
+        """Open a ``.cerl`` bundle (tree + vocabulary + ONNX, hash-checked by :mod:`cerl_deploy.bundle`)."""
+        from cerl_deploy.bundle import read_bundle  # the bundle module is written alongside cerl-export
+
+        b = read_bundle(bundle)
+        source = str(getattr(b, "source", bundle))
+        tree_json = b.tree_json
+        if isinstance(tree_json, (bytes, bytearray)):
+            tree_json = tree_json.decode("utf-8")
+        tree = (TreeSpec.from_json(tree_json, source=f"{source}:tree") if isinstance(tree_json, str)
+                else TreeSpec.from_dict(tree_json, source=f"{source}:tree"))
+        model = ConditionModel.load(b.model_onnx, settings=settings, source=f"{source}:model.onnx")
+        if b.vocabulary is not None and tuple(b.vocabulary) != model.vocabulary:
+            raise ModelError(f"{source}: the bundle's vocabulary differs from its model's cerl.vocabulary")
+        return cls(tree, model, **kwargs)
+
+    @classmethod
+    def from_files(cls, *, tree: str | Path | TreeSpec, model: str | Path | bytes | ConditionModel,
+                   settings: SessionSettings | None = None, **kwargs: Any) -> "Runtime":
+        """A tree (JSON path or :class:`TreeSpec`) and a model (ONNX path, bytes or :class:`ConditionModel`)."""
+        spec = tree if isinstance(tree, TreeSpec) else TreeSpec.load(tree)
+        cm = model if isinstance(model, ConditionModel) else ConditionModel.load(model, settings=settings)
+        return cls(spec, cm, **kwargs)
+
+    def fork(self, **changes: Any) -> "Runtime":
+        """Another runtime on the same session (for another thread, or another mode)."""
+        threshold, thresholds = self._threshold_arg
+        kwargs = dict(mode=self.mode, threshold=threshold, thresholds=thresholds, profile_nodes=self.profile_nodes,
+                      cache=self.cache)
+        kwargs.update(changes)
+        return Runtime(self.tree, self.model, **kwargs)
+
+    # --- properties ----------------------------------------------------------------------------
+    @property
+    def vocabulary(self) -> tuple[str, ...]:
+        """The tree's queries; ``Decision.probs`` and query ids follow this order."""
+        return self.tree.vocabulary
+
+    @property
+    def actions(self) -> tuple[str, ...]:
+        return self.tree.actions
+
+    @property
+    def image_shape(self) -> tuple[int, int, int]:
+        return self.model.image_shape
+
+    @property
+    def tree_matches_model(self) -> bool:
+        """Whether the tree is the one the model was exported with (``cerl.tree_sha256``)."""
+        return self.model.metadata.tree_sha256 == self.tree.sha256
+
+    # --- inference -----------------------------------------------------------------------------
+    def probs(self, images: Any) -> np.ndarray:
+        """p(true) ``[B, len(vocabulary)]`` in the tree's query order (one model call)."""
+        p = self._run(self._check(images))
+        return p if self._identity else p[:, self.columns]
+
+    def act(self, image: np.ndarray) -> str:
+        """The action label for one uint8 image ``[H, W, 3]``."""
+        return self.step(image).action
+
+    def step(self, image: np.ndarray) -> Decision:
+        """One greedy tick: the action, the visited conditions and the latency split."""
+        if self.mode == "lazy":
+            return self._step_lazy(image)
+        t0 = perf_counter()
+        batch = self._check(image)
+        if batch.shape[0] != 1:
+            raise _one_image_error(batch)
+        t1 = perf_counter()
+        p = self._run(batch)[0]
+        t2 = perf_counter()
+        if not self._identity:
+            p = p[self.columns]
+        row = (p >= self.thresholds).tolist()
+        if self.profile_nodes:
+            return self._tick_profiled(row.__getitem__, t0, t1, t2, p)
+        t3 = perf_counter()
+        if self.cache:
+            key = tuple(row)
+            result = self._cache.get(key)
+            if result is None:
+                result = self._remember(key, row)
+        else:
+            result = self._executor.tick(row.__getitem__)
+        t4 = perf_counter()
+        latency = TickLatency(t0, t4 - t0, t2 - t1, t4 - t3, (t1 - t0) + (t3 - t2), 1, 1)
+        return Decision(result.action, result, latency, p)
+
+    def _remember(self, key: tuple[bool, ...], row: list[bool]) -> TickResult:
+        result = self._executor.tick(row.__getitem__)
+        if len(self._cache) < CACHE_LIMIT:
+            self._cache[key] = result
+        return result
+
+    def _traverse_rows(self, rows: list[list[bool]]) -> list[TickResult]:
+        if not self.cache:
+            tick = self._executor.tick
+            return [tick(row.__getitem__) for row in rows]
+        get, remember = self._cache.get, self._remember
+        out = []
+        for row in rows:
+            key = tuple(row)
+            result = get(key)
+            out.append(result if result is not None else remember(key, row))
+        return out
+
+    def clear_cache(self) -> None:
+        """Forget the remembered traversals (the next ticks run py_trees again)."""
+        self._cache.clear()
+
+    def _tick_profiled(self, lookup, t0: float, t1: float, t2: float, p: np.ndarray) -> Decision:
+        times: list[float] = []
+        add = times.append
+
+        def decide(query_id: int) -> bool:
+            add(perf_counter())
+            answer = lookup(query_id)
+            add(perf_counter())
+            return answer
+
+        t3 = perf_counter()
+        result = self._executor.tick(decide)
+        t4 = perf_counter()
+        latency = TickLatency(t0, t4 - t0, t2 - t1, t4 - t3, (t1 - t0) + (t3 - t2), 1, 1)
+        return Decision(result.action, result, latency, p, tuple(times))
+
+    def _step_lazy(self, image: np.ndarray) -> Decision:
+        t0 = perf_counter()
+        batch = self._check(image)
+        if batch.shape[0] != 1:
+            raise _one_image_error(batch)
+        probs = self._nan_row.copy()
+        run, columns, thresholds = self._run, self._columns_list, self._thresholds_list
+        model_time = 0.0
+        calls = 0
+        times: list[float] | None = [] if self.profile_nodes else None
+
+        def decide(query_id: int) -> bool:
+            nonlocal model_time, calls
+            s = perf_counter()
+            p = float(run(batch)[0, columns[query_id]])
+            e = perf_counter()
+            model_time += e - s
+            calls += 1
+            probs[query_id] = p
+            if times is not None:
+                times.append(s)
+                times.append(e)
+            return p >= thresholds[query_id]
+
+        t1 = perf_counter()
+        result = self._executor.tick(decide)
+        t2 = perf_counter()
+        latency = TickLatency(t0, t2 - t0, model_time, (t2 - t1) - model_time, t1 - t0, calls, 1)
+        return Decision(result.action, result, latency, probs, tuple(times) if times is not None else None)
+
+    def step_batch(self, images: Any) -> list[Decision]:
+        """One decision per image of a batch ``[N, H, W, 3]`` (fused: one model call for all N).
+
+        Every decision of the batch carries the batch's :class:`TickLatency` (``batch=N``).
+        """
+        batch = self._check(images)
+        if self.mode == "lazy":
+            return [self._step_lazy(image) for image in batch]
+        t0 = perf_counter()
+        t1 = perf_counter()
+        p = self._run(batch)
+        t2 = perf_counter()
+        if not self._identity:
+            p = p[:, self.columns]
+        rows = (p >= self.thresholds).tolist()
+        t3 = perf_counter()
+        results = self._traverse_rows(rows)
+        t4 = perf_counter()
+        n = len(rows)
+        latency = TickLatency(t0, t4 - t0, t2 - t1, t4 - t3, (t1 - t0) + (t3 - t2), 1, n)
+        return [Decision(r.action, r, latency, p[i]) for i, r in enumerate(results)]
+
+    def act_batch(self, images: Any) -> list[str]:
+        """Action labels for a batch of images ``[N, H, W, 3]`` (many agents, a vector env)."""
+        batch = self._check(images)
+        if self.mode == "lazy":
+            return [self._step_lazy(image).action for image in batch]
+        p = self._run(batch)
+        if not self._identity:
+            p = p[:, self.columns]
+        return [r.action for r in self._traverse_rows((p >= self.thresholds).tolist())]
+
+    def __repr__(self) -> str:
+        return (f"Runtime({self.tree.source!r}, {self.model.source!r}, mode={self.mode!r}, "
+                f"{len(self.tree.vocabulary)} queries)")
+
+
+def match_vocabulary(tree: TreeSpec, model: ConditionModel) -> np.ndarray:
+    """For each tree query, its column in the model's ``probs``; every missing query is an error."""
+    index = {q: i for i, q in enumerate(model.vocabulary)}
+    missing = [q for q in tree.vocabulary if q not in index]
+    if missing:
+        listed = "; ".join(repr(q) for q in missing)
+        raise UnknownQueryError(f"{model.source}: the model's vocabulary lacks {len(missing)} of the "
+                                f"{len(tree.vocabulary)} queries of {tree.source}: {listed}")
+    return np.array([index[q] for q in tree.vocabulary], dtype=np.intp)
+
+
+def _thresholds(tree: TreeSpec, default: float, per_query: Mapping[str, float] | None) -> np.ndarray:
+    values = np.full(len(tree.vocabulary), _check_threshold(default, "threshold"), dtype=np.float32)
+    for query, value in (per_query or {}).items():
+        if query not in tree.vocabulary:
+            raise UnknownQueryError(f"threshold given for {query!r}, which is not a query of {tree.source}")
+        values[tree.vocabulary.index(query)] = _check_threshold(value, f"threshold of {query!r}")
+    return values
+
+
+def _check_threshold(value: float, what: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise CerlError(f"{what} must be a number in [0, 1], got {value!r}") from None
+    if math.isnan(v) or not 0.0 <= v <= 1.0:
+        raise CerlError(f"{what} must be in [0, 1], got {value!r}")
+    return v
+
+
+def _one_image_error(batch: np.ndarray) -> CerlError:
+    return ImageError(f"step() takes one image [H, W, 3], got a batch of {batch.shape[0]}; use step_batch/act_batch")
+
+
+def load(path: str | Path, **kwargs: Any) -> Runtime:
+    """Shorthand for :meth:`Runtime.load`."""
+    return Runtime.load(path, **kwargs)
+
+
+__all__ = ["Decision", "MODES", "Runtime", "SessionSettings", "TickLatency", "match_vocabulary"]

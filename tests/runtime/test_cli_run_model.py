@@ -1,0 +1,202 @@
+"""``cerl-run`` in model mode: episodes, decision accuracy, JSON, Chrome trace, bad input."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from cerl_deploy.cli.run import main
+from cerl_deploy.envs import make_env
+from cerl_deploy.episodes import EVAL_SEED_BASE, run_episodes
+from cerl_deploy.runtime import Runtime
+from cerl_deploy.tree import TreeSpec
+from conftest import TREES
+from toy_onnx import toy_model, write_toy_model
+
+SIDE = 32
+NUMBERLINE = TREES / "numberline.json"
+
+
+def run(*args):
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+@pytest.fixture
+def numberline_model(tmp_path):
+    spec = TreeSpec.load(NUMBERLINE)
+    return write_toy_model(tmp_path / "m.onnx", spec.vocabulary, SIDE, task="numberline",
+                           tree_sha256=spec.sha256, seed=1)
+
+
+def assert_one_line_exit_2(result, *fragments):
+    assert result.exit_code == 2, result.output
+    assert isinstance(result.exception, SystemExit)
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("Error: "), result.output
+    for f in fragments:
+        assert f in lines[0], lines[0]
+    return lines[0]
+
+
+def test_model_mode_end_to_end(numberline_model, tmp_path):
+    out = tmp_path / "report.json"
+    result = run("--tree", NUMBERLINE, "--model", numberline_model, "--episodes", 6, "--json", out)
+    assert result.exit_code == 0, result.output
+    text = result.output
+    assert text.startswith("numberline | tree ") and "(fused)" in text and "image 32x32" in text
+    for row in ("success rate", "decision accuracy", "mean return", "mean length", "latency per tick (ms)",
+                "mean tick per episode (ms)", "condition node (us)"):
+        assert row in text
+    assert "note: the tree differs" not in text
+    data = json.loads(out.read_text())
+    assert data["env"] == "numberline" and data["mode"] == "fused" and data["image_size"] == SIDE
+    assert set(data["latency_ms"]) == {"total", "model", "tree", "rest", "env_step"}
+    for seg in data["latency_ms"].values():
+        assert set(seg) == {"p50", "p90", "p99", "max", "mean", "n"}
+    assert len(data["per_episode"]) == 6 and all("latency_ms" in e for e in data["per_episode"])
+    assert data["model_metadata"]["task"] == "numberline"
+
+    # the figures agree with an independent replay: same seeds, same model, the oracle by hand
+    spec = TreeSpec.load(NUMBERLINE)
+    rt = Runtime.from_files(tree=spec, model=numberline_model)
+    env = make_env("numberline", image_size=SIDE)
+    agree = total = successes = ticks = 0
+    for i in range(6):
+        obs, _ = env.reset(seed=EVAL_SEED_BASE + i)
+        done, info = False, {}
+        while not done:
+            d = rt.step(obs)
+            for v in d.visits:
+                agree += v.decision == env.answer(spec.vocabulary[v.query_id])
+                total += 1
+            obs, _, term, trunc, info = env.step(env.action_index(d.action))
+            done = term or trunc
+            ticks += 1
+        successes += info["success"]
+    assert data["decision_accuracy"] == pytest.approx(agree / total)
+    assert data["success_rate"] == pytest.approx(successes / 6)
+    assert data["mean_length"] == pytest.approx(ticks / 6)
+    nodes = {n["node_id"]: n for n in data["nodes"]}
+    assert sum(n["calls"] for n in nodes.values()) == total
+    assert all(n["latency_ms"]["n"] == n["calls"] for n in nodes.values())
+
+
+def test_lazy_mode_env_override_and_threads(numberline_model):
+    result = run("--tree", NUMBERLINE, "--model", numberline_model, "--episodes", 2, "--mode", "lazy",
+                 "--env", "numberline", "--threads", 0, "--threshold", 0.3)
+    assert result.exit_code == 0, result.output
+    assert "(lazy)" in result.output
+
+
+def test_expert_mode_unchanged(tmp_path):
+    out = tmp_path / "r.json"
+    result = run("--tree", NUMBERLINE, "--env", "numberline", "--episodes", 3, "--image-size", 32, "--json", out)
+    assert result.exit_code == 0, result.output
+    assert "expert oracle" in result.output and "success rate        100.00 %" in result.output
+    assert "decision accuracy" not in result.output
+    data = json.loads(out.read_text())
+    assert data["expert"] == "oracle" and data["success_rate"] == 1.0 and data["decision_accuracy"] is None
+
+
+def test_chrome_trace(numberline_model, tmp_path):
+    trace = tmp_path / "trace.json"
+    out = tmp_path / "r.json"
+    result = run("--tree", NUMBERLINE, "--model", numberline_model, "--episodes", 3, "--trace", trace, "--json", out)
+    assert result.exit_code == 0, result.output
+    data = json.loads(trace.read_text())
+    events = data["traceEvents"]
+    ticks = [e for e in events if e["name"] == "tick"]
+    report = json.loads(out.read_text())
+    assert len(ticks) == sum(e["length"] for e in report["per_episode"])
+    assert len([e for e in events if e.get("cat") == "episode"]) == 3
+    assert len([e for e in events if e["name"] == "env_step"]) == len(ticks)
+    conditions = [e for e in events if e.get("cat") == "condition"]
+    assert len(conditions) == sum(n["calls"] for n in report["nodes"])
+    for e in events:
+        if e["ph"] == "X":
+            assert e["dur"] >= 0 and e["ts"] >= 0 and {"pid", "tid"} <= set(e)
+    # every model/tree/condition event lies inside a tick
+    spans = sorted((t["ts"], t["ts"] + t["dur"]) for t in ticks)
+    for e in events:
+        if e.get("cat") in ("model", "tree", "condition"):
+            assert any(s - 1e-3 <= e["ts"] and e["ts"] + e["dur"] <= f + 1e-3 for s, f in spans), e
+
+
+def test_trace_expert_mode(tmp_path):
+    trace = tmp_path / "t.json"
+    result = run("--tree", NUMBERLINE, "--env", "numberline", "--episodes", 2, "--image-size", 32, "--trace", trace)
+    assert result.exit_code == 0, result.output
+    assert json.loads(trace.read_text())["otherData"]["mode"] == "oracle"
+
+
+# --- bad input: one line, exit 2 ---------------------------------------------------------------
+def test_missing_onnx(tmp_path):
+    missing = tmp_path / "nope.onnx"
+    assert_one_line_exit_2(run("--tree", NUMBERLINE, "--model", missing), f"{missing}: no such file")
+
+
+def test_corrupt_onnx(tmp_path):
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"\x08\x07garbage" * 50)
+    assert_one_line_exit_2(run("--tree", NUMBERLINE, "--model", bad), f"{bad}: not a loadable ONNX model")
+
+
+def test_onnx_without_metadata(tmp_path):
+    plain = tmp_path / "plain.onnx"
+    plain.write_bytes(toy_model(TreeSpec.load(NUMBERLINE).vocabulary, SIDE, with_metadata=False).SerializeToString())
+    assert_one_line_exit_2(run("--tree", NUMBERLINE, "--model", plain), "lacks the metadata cerl.format_version")
+
+
+def test_tree_query_missing_from_vocabulary(tmp_path):
+    path = write_toy_model(tmp_path / "m.onnx", ["Is current position less than target?", "Unrelated?"], SIDE,
+                           task="numberline")
+    line = assert_one_line_exit_2(run("--tree", NUMBERLINE, "--model", path),
+                                  "lacks 1 of the 2 queries", "'Is current position greater than target?'")
+    assert "'Is current position less than target?'" not in line
+
+
+def test_image_size_mismatch(numberline_model):
+    assert_one_line_exit_2(run("--tree", NUMBERLINE, "--model", numberline_model, "--image-size", 64),
+                           "--image-size 64 does not match the model, which takes 32x32 images")
+
+
+def test_no_task_in_metadata(tmp_path):
+    path = write_toy_model(tmp_path / "m.onnx", TreeSpec.load(NUMBERLINE).vocabulary, SIDE)
+    assert_one_line_exit_2(run("--tree", NUMBERLINE, "--model", path), "names no task", "pass --env")
+
+
+@pytest.mark.parametrize("args,fragment", [
+    (["--expert", "oracle"], "not both"),
+    (["--bundle", "x.cerl"], "--model and --bundle both give a model"),
+])
+def test_conflicting_options(numberline_model, args, fragment):
+    assert_one_line_exit_2(run("--tree", NUMBERLINE, "--model", numberline_model, *args), fragment)
+
+
+def test_model_without_tree(numberline_model):
+    assert_one_line_exit_2(run("--model", numberline_model), "--model needs --tree")
+
+
+def test_console_script_has_no_traceback(tmp_path):
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"junk")
+    proc = subprocess.run([sys.executable, "-m", "cerl_deploy.cli.run", "--tree", str(NUMBERLINE), "--model", str(bad)],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().startswith(f"Error: {bad}: not a loadable ONNX model")
+    assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr + proc.stdout
+
+
+def test_run_episodes_accepts_a_runtime_directly(numberline_model):
+    spec = TreeSpec.load(NUMBERLINE)
+    rt = Runtime.from_files(tree=spec, model=numberline_model)
+    env = make_env("numberline", image_size=SIDE)
+    seen = []
+    report = run_episodes(env, spec, rt, 2, check_oracle=True, hooks=[seen.append])
+    assert len(seen) == sum(e.length for e in report.episodes)
+    assert [r.tick for r in seen] == list(range(len(seen)))
+    assert all(isinstance(r.obs, np.ndarray) and r.oracle is not None for r in seen)
+    assert report.decision_accuracy is not None and 0 <= report.decision_accuracy <= 1
