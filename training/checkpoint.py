@@ -79,9 +79,16 @@ class Checkpoint:
     def load(cls, path: str | Path) -> "Checkpoint":
         source = str(path)
         try:
-            payload = torch.load(source, map_location="cpu", weights_only=True)
+            with open(source, "rb") as fh:
+                is_zip = fh.read(4) == b"PK\x03\x04"  # torch.save writes a zip archive
         except FileNotFoundError:
             raise CheckpointError(f"{source}: no such file") from None
+        except OSError as exc:
+            raise CheckpointError(f"{source}: cannot read: {exc.strerror}") from None
+        if not is_zip:
+            raise CheckpointError(f"{source}: not a torch checkpoint file")
+        try:
+            payload = torch.load(source, map_location="cpu", weights_only=True)
         except pickle.UnpicklingError as exc:
             if "Weights only load failed" in str(exc):
                 raise CheckpointError(f"{source}: holds pickled Python objects, not plain weights; "

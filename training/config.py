@@ -117,6 +117,8 @@ class TrainArgs:
     """Env steps per PPO iteration."""
     num_envs: int | None = None
     image_size: int | None = None
+    lr: float | None = None
+    """PPO learning rate (annealed linearly to 0 when the profile anneals)."""
     eval_interval: int | None = None
     eval_episodes: int | None = None
     sup_epochs: int | None = None
@@ -155,7 +157,7 @@ class TrainArgs:
             rollout_steps=pick(self.rollout_steps, profile.rollout_steps), num_envs=pick(self.num_envs, profile.num_envs),
             image_size=pick(self.image_size, profile.image_size),
             eval_interval=pick(self.eval_interval, profile.eval_interval),
-            eval_episodes=pick(self.eval_episodes, profile.eval_episodes), lr=profile.lr, anneal_lr=profile.anneal_lr,
+            eval_episodes=pick(self.eval_episodes, profile.eval_episodes), lr=pick(self.lr, profile.lr), anneal_lr=profile.anneal_lr,
             gamma=profile.gamma, gae_lambda=profile.gae_lambda, ppo=replace(profile.ppo, er_coef=er),
             supervised=sup, dagger=profile.dagger(self.task), precision=self.precision, threads=self.threads,
             expert=self.expert, expert_noise=self.expert_noise,

@@ -220,6 +220,9 @@ def _rl_phase(cfg: ResolvedArgs, spec, model, expert_pairs, session, log: Metric
     if cfg.er_coef > 0 and er_pairs is None:
         raise CerlError("expert regularization needs expert labels, but none were kept (budget 0?)")
     bar = tqdm(total=cfg.iterations, initial=start, desc=f"{cfg.method} iterations", disable=not progress)
+    if start == 0 and cfg.init != "none":  # the starting point of the curve: the imitation policy
+        log.write(phase="rl", iteration=0, env_steps=0, labels_spent=session.spent,
+                  **evaluate(model, spec, cfg.task, cfg.image_size, cfg.eval_episodes).metrics())
     try:
         for iteration in range(start, cfg.iterations):
             lr = cfg.lr * (1 - iteration / cfg.iterations) if cfg.anneal_lr else cfg.lr

@@ -24,7 +24,8 @@ def test_small_cerl_run_through_the_cli(tmp_path):
         assert (tmp_path / "run" / name).exists(), name
     rows = [json.loads(l) for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     rl = [r for r in rows if r.get("phase") == "rl"]
-    assert [r["iteration"] for r in rl] == [1, 2] and all("eval/success_rate" in r and "sps" in r for r in rl)
+    assert [r["iteration"] for r in rl] == [0, 1, 2]  # 0: the BC policy before PPO
+    assert all("eval/success_rate" in r for r in rl) and all("sps" in r for r in rl[1:])
     ckpt = Checkpoint.load(tmp_path / "run" / "model.pt")
     assert ckpt.method == "cerl" and ckpt.task == "numberline" and 0 <= ckpt.metrics["success_rate"] <= 1
     assert torch.load(tmp_path / "run" / "model.pt", weights_only=True)["format"] == "cerl-checkpoint"
@@ -57,7 +58,7 @@ def test_resume_continues_without_buying_labels(tmp_path, monkeypatch):
 
     def crash_on_second_eval(*a, **k):
         calls.append(1)
-        if len(calls) == 2:
+        if len(calls) == 3:  # evaluations: after BC, iteration 1, iteration 2
             raise _Killed  # the process dies during iteration 2
         return real_evaluate(*a, **k)
 
@@ -68,7 +69,7 @@ def test_resume_continues_without_buying_labels(tmp_path, monkeypatch):
     result = train(out, *args, "--resume")
     assert result.exit_code == 0, result.output
     rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
-    assert [r["iteration"] for r in rows if r.get("phase") == "rl"] == [1, 2, 3]
+    assert [r["iteration"] for r in rows if r.get("phase") == "rl"] == [0, 1, 2, 3]
     assert all(r["labels_spent"] == 30 for r in rows if "labels_spent" in r)
     assert (out / "labels.sqlite").stat().st_size == stored
 

@@ -1,0 +1,114 @@
+"""Reproduce rows of the paper's Table 1: run each (task, method) and tabulate and plot the results.
+
+    python -m training.table --task frozenlake-4x4 --task numberline --out runs/table1
+
+Each row is an ordinary ``cerl-train`` run in ``OUT/<task>/<row>``; a row whose ``report.json``
+exists is not run again, so an interrupted table continues where it stopped. The table goes to
+``OUT/table.md`` (and stdout), the plot to ``OUT/table.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import click
+
+from cerl_deploy.envs import TASKS
+from training.config import TrainArgs
+
+# (row name as in Table 1, TrainArgs overrides)
+ROWS: dict[str, dict] = {
+    "BC": {"method": "bc"},
+    "DAgger": {"method": "dagger"},
+    "RL_b": {"method": "rl_b"},
+    "RL_f": {"method": "rl_f"},
+    "init_BC + RL_f + ER 1.0": {"method": "rl_f", "init": "bc", "er_coef": 1.0},
+    "init_BC + RL_f + ER 0.1 (CERL)": {"method": "cerl"},
+    "RL_f + ER 0.1 (no init)": {"method": "rl_f", "er_coef": 0.1},
+    "init_BC + RL_f (no ER)": {"method": "rl_f", "init": "bc"},
+    "init_DA + RL_f + ER 0.1": {"method": "rl_f", "init": "dagger", "er_coef": 0.1},
+}
+
+
+def _slug(row: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in row.lower()).strip("_")
+
+
+def run_row(task: str, row: str, out: Path, seed: int, profile: str) -> dict:
+    folder = out / task / _slug(row)
+    report_path = folder / "report.json"
+    if report_path.exists():
+        return json.loads(report_path.read_text())
+    from training.train import train
+
+    start = time.time()
+    resume = (folder / "config.json").exists()
+    report = train(TrainArgs(task=task, seed=seed, out=str(folder), profile=profile, resume=resume, **ROWS[row]),
+                   progress=True)
+    metrics = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
+    sps = [m["sps"] for m in metrics if "sps" in m]
+    report.update(wall_time_s=round(time.time() - start, 1), mean_sps=round(sum(sps) / len(sps), 1) if sps else None)
+    report_path.write_text(json.dumps(report, indent=2) + "\n")
+    return report
+
+
+def markdown_table(results: dict[str, dict[str, dict]]) -> str:
+    lines = ["| task | Table 1 row | success % | decision accuracy % | wall time (s) | env steps/s | labels |",
+             "|---|---|---|---|---|---|---|"]
+    for task, rows in results.items():
+        for row, r in rows.items():
+            sps = "-" if r.get("mean_sps") is None else f"{r['mean_sps']:.0f}"
+            lines.append(f"| {task} | {row} | {100 * r['success_rate']:.1f} | {100 * r['decision_accuracy']:.2f} | "
+                         f"{r.get('wall_time_s', float('nan')):.0f} | {sps} | {r['labels_spent']} |")
+    return "\n".join(lines)
+
+
+def plot(results: dict[str, dict[str, dict]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    tasks = list(results)
+    rows = [r for r in ROWS if any(r in results[t] for t in tasks)]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 0.45 * len(rows) * len(tasks) + 1.5), dpi=110, sharey=True)
+    y = np.arange(len(rows))
+    height = 0.8 / len(tasks)
+    for k, task in enumerate(tasks):
+        for ax, key in zip(axes, ("success_rate", "decision_accuracy")):
+            values = [100 * results[task][r][key] if r in results[task] else np.nan for r in rows]
+            ax.barh(y + k * height, values, height, label=task)
+    for ax, title in zip(axes, ("success rate (%)", "decision accuracy (%)")):
+        ax.set_title(title)
+        ax.set_xlim(0, 100)
+        ax.grid(axis="x", alpha=0.3)
+    axes[0].set_yticks(y + height * (len(tasks) - 1) / 2, rows)
+    axes[0].invert_yaxis()
+    axes[1].legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+@click.command()
+@click.option("--task", "tasks", multiple=True, required=True, type=click.Choice(list(TASKS)))
+@click.option("--row", "rows", multiple=True, type=click.Choice(list(ROWS)), help="Default: every row.")
+@click.option("--out", type=click.Path(file_okay=False), default="runs/table1", show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--profile", type=click.Choice(["cpu", "paper"]), default="cpu", show_default=True)
+def main(tasks, rows, out, seed, profile) -> None:
+    """Run Table 1 rows and write OUT/table.md and OUT/table.png."""
+    out = Path(out)
+    results = {task: {row: run_row(task, row, out, seed, profile) for row in (rows or ROWS)} for task in tasks}
+    table = markdown_table(results)
+    (out / "table.md").write_text(table + "\n")
+    plot(results, out / "table.png")
+    click.echo(table)
+    click.echo(f"wrote {out / 'table.md'} and {out / 'table.png'}")
+
+
+if __name__ == "__main__":
+    main()
