@@ -1,20 +1,18 @@
-"""BabyAIOneObjectEnv: gymnasium API, determinism, the oracle in hand-placed rooms, and the trees."""
+"""BabyAIOneObjectEnv: the levels, the frame, the oracle in hand-placed rooms, plans and text.
+
+The generic checks (env checker, determinism, trees, observation space, registration, the
+oracle-driven trees' success rates) run over both missions in test_registry.py.
+"""
 
 from __future__ import annotations
 
-import json
-import warnings
 from collections import deque
-from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
 from minigrid.core.actions import Actions
 from minigrid.minigrid_env import MiniGridEnv
 
-import cerl_deploy.envs  # noqa: F401  (registers the ids)
 from cerl_deploy.envs.babyai import (
     EXPLORE_FORWARD,
     EXPLORE_LEFT,
@@ -27,26 +25,11 @@ from cerl_deploy.envs.babyai import (
     BabyAIOneObjectEnv,
 )
 from cerl_deploy.errors import CerlError
-from cerl_deploy.executor import Executor
-from cerl_deploy.tree import TreeSpec
 
-TREES = Path(__file__).resolve().parents[2] / "examples" / "trees"
-IDS = {"goto": "cerl/BabyAIGoTo-v0", "pickup": "cerl/BabyAIPickUp-v0"}
 EAST, SOUTH, WEST, NORTH = range(4)
 QUERIES = {"ahead": TARGET_AHEAD, "clear": FRONT_CLEAR, "left": TARGET_LEFT, "right": TARGET_RIGHT,
            "in_front": TARGET_IN_FRONT, "explore_left": EXPLORE_LEFT, "explore_right": EXPLORE_RIGHT,
            "explore_forward": EXPLORE_FORWARD}
-
-
-def tree_strings(mission: str, key: str) -> set[str]:
-    """Every condition query ("condition") or action label ("action") in the mission's tree."""
-    found, stack = set(), [json.loads((TREES / f"babyai_{mission}.json").read_text())]
-    while stack:
-        node = stack.pop()
-        if node["type"] == key:
-            found.add(node["function"])
-        stack.extend(node.get("children", []))
-    return found
 
 
 def placed(mission: str, agent: tuple[int, int], direction: int, target: tuple[int, int]) -> BabyAIOneObjectEnv:
@@ -88,53 +71,15 @@ def _simulate(level, state, action):
     return (int(level.agent_pos[0]), int(level.agent_pos[1]), int(level.agent_dir))
 
 
-@pytest.mark.parametrize("mission", ["goto", "pickup"])
-def test_check_env_passes_without_warnings(mission):
-    env = gym.make(IDS[mission], disable_env_checker=True).unwrapped
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        check_env(env)
-
-
-@pytest.mark.parametrize("mission", ["goto", "pickup"])
-def test_tree_queries_and_actions_are_known(mission):
-    assert tree_strings(mission, "condition") <= set(BabyAIOneObjectEnv.ORACLE)
-    assert tree_strings(mission, "action") <= set(BabyAIOneObjectEnv.action_names)
+def test_action_labels_are_minigrids_indices():
     assert [int(a) for a in Actions][:6] == list(range(6))
     assert BabyAIOneObjectEnv.action_index("pick up") == Actions.pickup
-
-
-@pytest.mark.parametrize("image_size", [64, 128])
-def test_observation_shape_and_dtype(image_size):
-    env = BabyAIOneObjectEnv("goto", image_size=image_size)
-    obs, _ = env.reset(seed=1)
-    assert obs.shape == (image_size, image_size, 3) and obs.dtype == np.uint8
-    assert obs in env.observation_space
-    obs, *_ = env.step(Actions.left)
-    assert obs.shape == (image_size, image_size, 3)
 
 
 def test_frame_is_the_full_room_render():
     env = BabyAIOneObjectEnv("goto", image_size=128)
     obs, _ = env.reset(seed=2)
     assert np.array_equal(obs, env.level.get_frame(highlight=False, tile_size=16))
-
-
-@pytest.mark.parametrize("mission", ["goto", "pickup"])
-def test_same_seed_same_episodes(mission):
-    def run() -> list:
-        env, rng, out = BabyAIOneObjectEnv(mission), np.random.default_rng(7), []
-        out.append(env.reset(seed=123))
-        for _ in range(80):
-            step = env.step(int(rng.integers(6)))
-            out.append(step)
-            if step[2] or step[3]:
-                out.append(env.reset())
-        return out
-
-    for a, b in zip(run(), run(), strict=True):
-        for x, y in zip(a, b, strict=True):
-            assert np.array_equal(x, y) if isinstance(x, np.ndarray) else x == y
 
 
 def test_levels_vary_with_the_seed():
@@ -237,20 +182,3 @@ def test_text_respects_the_view():
 def test_invalid_mission_is_rejected():
     with pytest.raises(CerlError):
         BabyAIOneObjectEnv("open")
-
-
-@pytest.mark.parametrize("mission", ["goto", "pickup"])
-def test_oracle_driven_tree_solves_the_mission(mission):
-    spec = TreeSpec.load(TREES / f"babyai_{mission}.json")
-    ex = Executor(spec)
-    env = BabyAIOneObjectEnv(mission)
-    successes = 0
-    for i in range(100):
-        env.reset(seed=1_000_000 + i)
-        done = False
-        while not done:
-            res = ex.tick(lambda qid: env.answer(spec.vocabulary[qid]))
-            _, _, terminated, truncated, info = env.step(env.action_index(res.action))
-            done = terminated or truncated
-        successes += info["success"]
-    assert successes >= 99

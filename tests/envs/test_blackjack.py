@@ -1,49 +1,14 @@
-import json
-import warnings
-from pathlib import Path
+"""BlackjackEnv: the deal, gymnasium's scoring, the hidden card, the oracle and the text.
+
+The generic checks (env checker, determinism, tree, observation space, registration, the
+oracle-driven tree's win rate) run over every task in test_registry.py.
+"""
 
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
 
-from cerl_deploy.envs import make_env
 from cerl_deploy.envs.blackjack import BlackjackEnv
 from cerl_deploy.envs.cards import Card
-from cerl_deploy.executor import Executor
-from cerl_deploy.tree import TreeSpec
-
-TREE = Path(__file__).resolve().parents[2] / "examples" / "trees" / "blackjack.json"
-
-
-def tree_functions(kind):
-    """The ``function`` strings of every node of type ``kind`` in the task's tree."""
-    found, stack = set(), [json.loads(TREE.read_text())]
-    while stack:
-        node = stack.pop()
-        if node["type"] == kind:
-            found.add(node["function"])
-        stack.extend(node.get("children", []))
-    return found
-
-
-def checker_warnings(env):
-    """Warnings from gymnasium's env checker, less the one about a direct instantiation having no spec."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        check_env(env)
-    return [str(w.message) for w in caught if "spec" not in str(w.message)]
-
-
-def play_tree(env, seed):
-    """One episode with the task's tree, its conditions answered by the oracle; returns info."""
-    spec = TreeSpec.load(TREE)
-    ex = Executor(spec)
-    env.reset(seed=seed)
-    while True:
-        result = ex.tick(lambda qid: env.answer(spec.vocabulary[qid]))
-        _, _, terminated, truncated, info = env.step(env.action_index(result.action))
-        if terminated or truncated:
-            return info
 
 
 def hand(*values):
@@ -51,24 +16,12 @@ def hand(*values):
     return [Card(v, {1: "A"}.get(v, str(v)), "HSDC"[i % 4]) for i, v in enumerate(values)]
 
 
-def test_check_env_passes_without_warnings():
-    assert checker_warnings(BlackjackEnv()) == []
-
-
-def test_same_seed_same_trajectory():
+def test_same_seed_deals_the_same_cards_hidden_one_included():
     a, b = BlackjackEnv(), BlackjackEnv()
-    actions = np.random.default_rng(0).integers(0, 2, size=80)
-    obs_a, info_a = a.reset(seed=11)
-    obs_b, info_b = b.reset(seed=11)
-    assert np.array_equal(obs_a, obs_b) and info_a == info_b
-    for i, action in enumerate(actions):
-        out_a, out_b = a.step(action), b.step(action)
-        assert np.array_equal(out_a[0], out_b[0])
-        assert out_a[1:] == out_b[1:]
-        if out_a[2] or out_a[3]:
-            a.reset(seed=200 + i)
-            b.reset(seed=200 + i)
-            assert a.player == b.player and a.dealer == b.dealer
+    for seed in range(20):
+        a.reset(seed=seed)
+        b.reset(seed=seed)
+        assert a.player == b.player and a.dealer == b.dealer
 
 
 def test_deals_two_cards_each_with_stable_faces():
@@ -166,28 +119,13 @@ def test_describe_names_the_visible_cards_and_value():
     assert "9 of Hearts" not in text
 
 
-def test_tree_queries_and_actions_are_known():
-    assert tree_functions("condition") <= set(BlackjackEnv.ORACLE)
-    assert tree_functions("action") <= set(BlackjackEnv.action_names)
+def test_action_labels():
     assert BlackjackEnv.action_names == ("STICK", "HIT")
 
 
 @pytest.mark.parametrize("size", [64, 128])
-def test_observation_shape_and_dtype(size):
+def test_a_long_hand_still_fits_the_frame(size):
     env = BlackjackEnv(image_size=size)
-    obs, _ = env.reset(seed=1)
-    assert obs.shape == (size, size, 3) and obs.dtype == np.uint8
-    assert env.observation_space.contains(obs)
-    env.player = env.player + hand(1, 1, 1, 2, 2, 2, 2, 3)  # a long hand still fits the frame
+    env.reset(seed=1)
+    env.player = env.player + hand(1, 1, 1, 2, 2, 2, 2, 3)
     assert env._observe().shape == (size, size, 3)
-
-
-def test_registered_and_made_by_name():
-    env = make_env("blackjack", image_size=64)
-    assert isinstance(env, BlackjackEnv) and env.image_size == 64
-
-
-def test_oracle_driven_tree_win_rate():
-    env = BlackjackEnv()
-    wins = sum(play_tree(env, 1_000_000 + i)["success"] for i in range(100))
-    assert 35 <= wins <= 50

@@ -1,15 +1,16 @@
-import json
-import warnings
+"""EZPointsEnv: the deal, GymCards' formula rules, the oracle, the text and the frame.
+
+The generic checks (env checker, determinism, tree, observation space, registration, the
+oracle-driven tree's success rate) run over every task in test_registry.py.
+"""
+
 from pathlib import Path
 
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
 
-from cerl_deploy.envs import make_env
 from cerl_deploy.envs.cards import Card
 from cerl_deploy.envs.ezpoints import EZPointsEnv
-from cerl_deploy.executor import Executor
 from cerl_deploy.tree import TreeSpec
 
 TREE = Path(__file__).resolve().parents[2] / "examples" / "trees" / "ezpoints.json"
@@ -25,37 +26,6 @@ def unused(k):
     return f"Is '{k}' visible in cards and not in the formula?"
 
 
-def tree_functions(kind):
-    """The ``function`` strings of every node of type ``kind`` in the task's tree."""
-    found, stack = set(), [json.loads(TREE.read_text())]
-    while stack:
-        node = stack.pop()
-        if node["type"] == kind:
-            found.add(node["function"])
-        stack.extend(node.get("children", []))
-    return found
-
-
-def checker_warnings(env):
-    """Warnings from gymnasium's env checker, less the one about a direct instantiation having no spec."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        check_env(env)
-    return [str(w.message) for w in caught if "spec" not in str(w.message)]
-
-
-def play_tree(env, seed):
-    """One episode with the task's tree, its conditions answered by the oracle; returns info."""
-    spec = TreeSpec.load(TREE)
-    ex = Executor(spec)
-    env.reset(seed=seed)
-    while True:
-        result = ex.tick(lambda qid: env.answer(spec.vocabulary[qid]))
-        _, _, terminated, truncated, info = env.step(env.action_index(result.action))
-        if terminated or truncated:
-            return info
-
-
 def with_cards(env, *values):
     """Replace the env's cards by cards of the given values."""
     env.cards = [Card(v, str(v), "HS"[i % 2]) for i, v in enumerate(values)]
@@ -66,25 +36,6 @@ def press(env, *labels):
     for label in labels:
         _, reward, terminated, truncated, info = env.step(env.action_index(label))
     return reward, terminated, truncated, info
-
-
-def test_check_env_passes_without_warnings():
-    assert checker_warnings(EZPointsEnv()) == []
-
-
-def test_same_seed_same_trajectory():
-    a, b = EZPointsEnv(), EZPointsEnv()
-    actions = np.random.default_rng(0).integers(0, 13, size=80)
-    obs_a, info_a = a.reset(seed=5)
-    obs_b, info_b = b.reset(seed=5)
-    assert np.array_equal(obs_a, obs_b) and info_a == info_b
-    for i, action in enumerate(actions):
-        out_a, out_b = a.step(action), b.step(action)
-        assert np.array_equal(out_a[0], out_b[0])
-        assert out_a[1:] == out_b[1:]
-        if out_a[2] or out_a[3]:
-            a.reset(seed=300 + i)
-            b.reset(seed=300 + i)
 
 
 def test_cards_always_admit_a_solution():
@@ -203,20 +154,16 @@ def test_describe_lists_cards_and_formula():
     assert "K of Spades (value 10)" in text and "2 of Hearts" in text and "10 +" in text
 
 
-def test_tree_queries_and_actions_are_known():
-    assert len(tree_functions("condition")) == 15
-    assert tree_functions("condition") <= set(EZPointsEnv.ORACLE)
-    assert tree_functions("action") <= set(EZPointsEnv.action_names)
+def test_tree_asks_fifteen_queries_and_actions_are_gymcards():
+    assert len(TreeSpec.load(TREE).vocabulary) == 15
     assert EZPointsEnv.action_names == tuple(str(k) for k in range(1, 11)) + ("+", "*", "=")
 
 
 @pytest.mark.parametrize("size", [64, 128])
-def test_observation_shape_and_dtype(size):
+def test_the_longest_formula_still_fits_the_frame(size):
     env = EZPointsEnv(image_size=size)
-    obs, _ = env.reset(seed=1)
-    assert obs.shape == (size, size, 3) and obs.dtype == np.uint8
-    assert env.observation_space.contains(obs)
-    env.formula = ["10", "*", "*", "+", "10", "+"]  # the longest formula still fits
+    env.reset(seed=1)
+    env.formula = ["10", "*", "*", "+", "10", "+"]
     assert env._observe().shape == (size, size, 3)
 
 
@@ -226,14 +173,3 @@ def test_frame_shows_the_formula():
     before = env._observe().copy()
     env.formula = ["3"]
     assert not np.array_equal(before, env._observe())
-
-
-def test_registered_and_made_by_name():
-    env = make_env("ezpoints", image_size=64)
-    assert isinstance(env, EZPointsEnv) and env.image_size == 64
-
-
-def test_oracle_driven_tree_success_rate():
-    env = EZPointsEnv()
-    wins = sum(play_tree(env, 1_000_000 + i)["success"] for i in range(100))
-    assert wins >= 97

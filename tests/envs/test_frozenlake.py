@@ -1,40 +1,26 @@
-"""RandomFrozenLakeEnv: gymnasium API, determinism, the oracle on hand-made maps, and the tree."""
+"""RandomFrozenLakeEnv: fresh maps, gymnasium's frames, the oracle on hand-made maps, rewards and text.
+
+The generic checks (env checker, determinism, tree, observation space, registration, the
+oracle-driven tree's success rate) run over both sizes in test_registry.py.
+"""
 
 from __future__ import annotations
 
-import json
-import warnings
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.envs.toy_text.frozen_lake import FrozenLakeEnv
-from gymnasium.utils.env_checker import check_env
 
-import cerl_deploy.envs  # noqa: F401  (registers the ids)
 from cerl_deploy.envs.base import resize_frame
 from cerl_deploy.envs.frozenlake import DOWN, LEFT, RIGHT, UP, RandomFrozenLakeEnv, valid_path_query
 from cerl_deploy.errors import CerlError
-from cerl_deploy.executor import Executor
 from cerl_deploy.tree import TreeSpec
 
 TREE = Path(__file__).resolve().parents[2] / "examples" / "trees" / "frozenlake.json"
-IDS = {4: "cerl/FrozenLake4x4-v0", 8: "cerl/FrozenLake8x8-v0"}
 CLASSIC_4X4 = ["SFFF", "FHFH", "FFFH", "HFFG"]
 NAMES = ("LEFT", "DOWN", "RIGHT", "UP")
 OPPOSITE = {"LEFT": "RIGHT", "RIGHT": "LEFT", "UP": "DOWN", "DOWN": "UP"}
-
-
-def tree_strings(key: str) -> set[str]:
-    """Every condition query ("condition") or action label ("action") in the tree file."""
-    found, stack = set(), [json.loads(TREE.read_text())]
-    while stack:
-        node = stack.pop()
-        if node["type"] == key:
-            found.add(node["function"])
-        stack.extend(node.get("children", []))
-    return found
 
 
 def answers(env: RandomFrozenLakeEnv) -> dict[str, tuple[bool, bool]]:
@@ -52,48 +38,9 @@ def hand_map(desc: list[str], position: tuple[int, int] | None = None) -> Random
     return env
 
 
-@pytest.mark.parametrize("size", [4, 8])
-def test_check_env_passes_without_warnings(size):
-    env = gym.make(IDS[size], disable_env_checker=True).unwrapped
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        check_env(env)
-
-
-def test_tree_queries_and_actions_are_known():
-    assert tree_strings("condition") <= set(RandomFrozenLakeEnv.ORACLE)
-    assert len(tree_strings("condition")) == 8
-    assert tree_strings("action") <= set(RandomFrozenLakeEnv.action_names)
+def test_tree_asks_eight_queries_and_actions_are_gymnasiums():
+    assert len(TreeSpec.load(TREE).vocabulary) == 8
     assert RandomFrozenLakeEnv.action_names == NAMES  # gymnasium's 0..3
-
-
-@pytest.mark.parametrize("size", [4, 8])
-@pytest.mark.parametrize("image_size", [64, 128])
-def test_observation_shape_and_dtype(size, image_size):
-    env = RandomFrozenLakeEnv(size=size, image_size=image_size)
-    obs, info = env.reset(seed=1)
-    assert obs.shape == (image_size, image_size, 3) and obs.dtype == np.uint8
-    assert obs in env.observation_space
-    obs, *_ = env.step(RIGHT)
-    assert obs.shape == (image_size, image_size, 3) and obs.dtype == np.uint8
-
-
-@pytest.mark.parametrize("size", [4, 8])
-def test_same_seed_same_episodes(size):
-    def run() -> list:
-        env, rng, out = RandomFrozenLakeEnv(size=size), np.random.default_rng(7), []
-        out.append(env.reset(seed=123))
-        for _ in range(40):
-            step = env.step(int(rng.integers(4)))
-            out.append(step)
-            if step[2] or step[3]:
-                out.append(env.reset())  # continues the seeded RNG: a new, reproducible map
-        return out
-
-    for a, b in zip(run(), run(), strict=True):
-        assert len(a) == len(b)
-        for x, y in zip(a, b):
-            assert np.array_equal(x, y) if isinstance(x, np.ndarray) else x == y
 
 
 def test_each_reset_draws_a_new_valid_map():
@@ -190,21 +137,3 @@ def test_text_describes_grid_agent_and_last_four_actions():
 def test_invalid_size_is_rejected():
     with pytest.raises(CerlError):
         RandomFrozenLakeEnv(size=5)
-
-
-# 8x8 episodes are longer and its frames 4x larger: about 5-6 s for the 100 episodes, hence slow.
-@pytest.mark.parametrize("size", [4, pytest.param(8, marks=pytest.mark.slow)])
-def test_oracle_driven_tree_always_reaches_the_goal(size):
-    spec = TreeSpec.load(TREE)
-    ex = Executor(spec)
-    env = RandomFrozenLakeEnv(size=size)
-    successes = 0
-    for i in range(100):
-        env.reset(seed=1_000_000 + i)
-        done = False
-        while not done:
-            res = ex.tick(lambda qid: env.answer(spec.vocabulary[qid]))
-            _, _, terminated, truncated, info = env.step(env.action_index(res.action))
-            done = terminated or truncated
-        successes += info["success"]
-    assert successes == 100
