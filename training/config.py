@@ -81,11 +81,14 @@ PROFILES = {
         supervised=SupervisedConfig(batch_size=64, epochs=100, patience=30, lr=1e-4),
         budget_small=1000, budget_large=10000, dagger_quota_small=100, dagger_quota_large=1000,
     ),
+    # Measured on FrozenLake 4x4 (seed 0): 512-step rollouts plateaued at 90-94% success over 150
+    # iterations; 1,024-step rollouts reached 95-96% by iteration 60. 96x96 images did no better
+    # than 64x64 at twice the cost.
     "cpu": Profile(
-        name="cpu", image_size=64, rl_iterations_short=30, rl_iterations_long=60, rollout_steps=512,
+        name="cpu", image_size=64, rl_iterations_short=30, rl_iterations_long=80, rollout_steps=1024,
         num_envs=16, lr=2.5e-4, anneal_lr=True, eval_interval=5, eval_episodes=100,
         ppo=PPOConfig(epochs=4, minibatch_size=256, clip=0.2, value_coef=0.5, entropy_coef=0.05),
-        supervised=SupervisedConfig(batch_size=64, epochs=100, patience=30, lr=1e-3),
+        supervised=SupervisedConfig(batch_size=64, epochs=60, patience=15, lr=1e-3),
         budget_small=1000, budget_large=10000, dagger_quota_small=100, dagger_quota_large=1000,
     ),
 }

@@ -36,7 +36,7 @@ def _slug(row: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in row.lower()).strip("_")
 
 
-def run_row(task: str, row: str, out: Path, seed: int, profile: str) -> dict:
+def run_row(task: str, row: str, out: Path, seed: int, profile: str, threads: int | None = None) -> dict:
     folder = out / task / _slug(row)
     report_path = folder / "report.json"
     if report_path.exists():
@@ -45,8 +45,8 @@ def run_row(task: str, row: str, out: Path, seed: int, profile: str) -> dict:
 
     start = time.time()
     resume = (folder / "config.json").exists()
-    report = train(TrainArgs(task=task, seed=seed, out=str(folder), profile=profile, resume=resume, **ROWS[row]),
-                   progress=True)
+    report = train(TrainArgs(task=task, seed=seed, out=str(folder), profile=profile, resume=resume, threads=threads,
+                             **ROWS[row]), progress=True)
     metrics = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
     sps = [m["sps"] for m in metrics if "sps" in m]
     report.update(wall_time_s=round(time.time() - start, 1), mean_sps=round(sum(sps) / len(sps), 1) if sps else None)
@@ -99,10 +99,11 @@ def plot(results: dict[str, dict[str, dict]], path: Path) -> None:
 @click.option("--out", type=click.Path(file_okay=False), default="runs/table1", show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--profile", type=click.Choice(["cpu", "paper"]), default="cpu", show_default=True)
-def main(tasks, rows, out, seed, profile) -> None:
+@click.option("--threads", type=click.IntRange(min=1), default=None, help="torch threads per run.")
+def main(tasks, rows, out, seed, profile, threads) -> None:
     """Run Table 1 rows and write OUT/table.md and OUT/table.png."""
     out = Path(out)
-    results = {task: {row: run_row(task, row, out, seed, profile) for row in (rows or ROWS)} for task in tasks}
+    results = {task: {row: run_row(task, row, out, seed, profile, threads) for row in (rows or ROWS)} for task in tasks}
     table = markdown_table(results)
     (out / "table.md").write_text(table + "\n")
     plot(results, out / "table.png")
