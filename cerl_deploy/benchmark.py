@@ -164,42 +164,6 @@ print(json.dumps({"import_s": t1 - t0, "cold_start_s": t3 - t2, "rss_before_load
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def _torch_variants(runtime: Runtime, checkpoint: str, threads: int, obs: np.ndarray) -> tuple[list[Variant], dict]:
-    """torch eager on the same checkpoint with the same thread count: a bare call and a full tick."""
-    import torch  # only here: the runtime itself never imports torch
-
-    from training.checkpoint import Checkpoint
-
-    ckpt = Checkpoint.load(checkpoint)
-    model = ckpt.model.eval()
-    torch.set_num_threads(max(1, threads or os.cpu_count() or 1))
-    index = {q: i for i, q in enumerate(ckpt.vocabulary)}
-    missing = [q for q in runtime.tree.vocabulary if q not in index]
-    if missing:
-        raise CerlError(f"{checkpoint}: the checkpoint's vocabulary lacks {missing}")
-    cols = np.array([index[q] for q in runtime.tree.vocabulary])
-    thresholds = runtime.thresholds
-    executor = Executor(runtime.tree)
-    tensors = [torch.from_numpy(np.ascontiguousarray(o[None])) for o in obs]
-
-    def bare(i: int) -> None:
-        with torch.inference_mode():
-            model.probs(tensors[i])
-
-    def tick(i: int) -> str:
-        with torch.inference_mode():
-            p = model.probs(tensors[i])[0].numpy()
-        row = (p[cols] >= thresholds).tolist()
-        return executor.tick(row.__getitem__).action
-
-    with torch.inference_mode():
-        ref = model.probs(tensors[0])[0].numpy()[cols]
-    parity = float(np.abs(ref - runtime.probs(obs[0])[0]).max())
-    info = {"torch_version": torch.__version__, "torch_threads": torch.get_num_threads(),
-            "max_abs_prob_diff_vs_onnx": parity}
-    return [Variant("torch eager: bare model call", bare), Variant("torch eager: tick", tick)], info
-
-
 def run_benchmark(runtime: Runtime, obs: np.ndarray, *, int8: ConditionModel | None = None,
                   checkpoint: str | None = None, batch_sizes: tuple[int, ...] = (1, 8, 64),
                   rounds: int = 5, round_time: float = 0.2, cold_start: dict[str, Any] | None = None,
@@ -250,7 +214,9 @@ def run_benchmark(runtime: Runtime, obs: np.ndarray, *, int8: ConditionModel | N
         variants.append(Variant(f"act_batch (batch {b})", lambda i, bs=batches, nb=nb: fused.act_batch(bs[i % nb]), per=b))
     torch_info: dict[str, Any] = {}
     if checkpoint:
-        tv, torch_info = _torch_variants(runtime, checkpoint, threads, batch_obs)
+        from exporters.torch_eager import torch_variants  # the torch side lives with the exporters
+
+        tv, torch_info = torch_variants(runtime, checkpoint, threads, batch_obs)
         variants += tv
 
     time_variants(variants, n, rounds=rounds, round_time=round_time)

@@ -17,7 +17,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from training.buffers import DecisionBatch, FactorizedBatch
 from training.model import ConditionClassifier

@@ -8,6 +8,8 @@ needs torch); the tree overhead per tick; cold start and resident memory (fresh 
 
 from __future__ import annotations
 
+import importlib.util
+
 from pathlib import Path
 
 import click
@@ -85,11 +87,9 @@ def main(bundle_path, tree_path, model_path, int8_path, checkpoint, obs_path, en
         if int8.vocabulary != runtime.model.vocabulary or int8.image_size != runtime.model.image_size:
             raise CerlError(f"{int8_path}: not the same model as {runtime.model.source} (vocabulary or image size differ)")
     if checkpoint:
-        try:
-            import torch  # noqa: F401
-        except ImportError:
+        if importlib.util.find_spec("torch") is None:
             raise CerlError("--checkpoint compares against torch eager, but torch is not installed "
-                            "(pip install 'cerl-deploy[train]')") from None
+                            "(pip install 'cerl-deploy[train]')")
 
     if obs_path:
         obs, what = load_observations(obs_path, runtime.model), f"{obs_path}"
