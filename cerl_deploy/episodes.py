@@ -28,6 +28,7 @@ import numpy as np
 from cerl_deploy.decision import LATENCY_SEGMENTS, Decision, TickLatency
 from cerl_deploy.envs.base import CerlEnv
 from cerl_deploy.executor import Decide, Executor
+from cerl_deploy.noise import LabelNoise
 from cerl_deploy.profiling import LatencyLog, summarize
 from cerl_deploy.tree import TreeSpec
 
@@ -61,6 +62,27 @@ class OracleAnswerer:
     def begin_tick(self, obs: np.ndarray) -> Decide:
         env, vocabulary = self._env, self._vocabulary
         return lambda query_id: env.answer(vocabulary[query_id])
+
+
+class NoisyOracleAnswerer:
+    """The oracle with its answers flipped at random: an imperfect expert (``cerl-run --expert oracle
+    --expert-noise P``). One draw per answered condition from a generator seeded with ``seed``."""
+
+    def __init__(self, env: CerlEnv, spec: TreeSpec, noise: LabelNoise, seed: int = 0):
+        self.name = f"oracle{noise.tag()}"
+        self.noise = noise
+        self._env = env
+        self._vocabulary = spec.vocabulary
+        self._rng = np.random.default_rng(seed)
+
+    def begin_tick(self, obs: np.ndarray) -> Decide:
+        env, vocabulary, noise, rng = self._env, self._vocabulary, self.noise, self._rng
+
+        def decide(query_id: int) -> bool:
+            query = vocabulary[query_id]
+            return bool(env.answer(query)) != bool(noise.flips(rng, [query])[0])
+
+        return decide
 
 
 class AnswererStepper:

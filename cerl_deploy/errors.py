@@ -23,3 +23,17 @@ class TickError(CerlError):
 
 class UnknownQueryError(CerlError):
     """A condition query that an oracle (or a model's vocabulary) cannot answer."""
+
+
+class ExpertUnavailable(CerlError):
+    """An expert that could not answer: its server stayed down, refused the request, or kept
+    giving answers that could not be read. Nothing is guessed in its place.
+
+    ``answers`` optionally carries what the expert did answer before failing, one entry per request
+    of the failed call (``None`` where it has no answer), so that a caller can keep what was paid
+    for (the labelling session commits those before re-raising).
+    """
+
+    def __init__(self, message: str, answers: list | None = None):
+        super().__init__(message)
+        self.answers = answers

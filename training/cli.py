@@ -6,6 +6,7 @@ import click
 
 from cerl_deploy.cli import reports_errors
 from cerl_deploy.envs import TASKS
+from cerl_deploy.vlm.options import EXPERTS, noise_from_options, noise_options, pop_vlm_config, vlm_options
 from training.config import INITS, METHODS, PROFILES, TrainArgs
 from training.precision import PRECISIONS
 
@@ -33,9 +34,10 @@ from training.precision import PRECISIONS
 @click.option("--sup-epochs", type=click.IntRange(min=1), default=None, help="Maximum supervised epochs.")
 @click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True)
 @click.option("--threads", type=click.IntRange(min=1), default=None, help="torch intra-op threads.")
-@click.option("--expert", type=click.Choice(["oracle"]), default="oracle", show_default=True)
-@click.option("--expert-noise", type=click.FloatRange(0, 1), default=0.0, show_default=True,
-              help="Flip probability of the oracle's answers.")
+@click.option("--expert", type=click.Choice(EXPERTS), default="oracle", show_default=True,
+              help="oracle: the env's ground truth; vlm: an OpenAI-compatible server (--vlm-base-url, --vlm-model).")
+@noise_options
+@vlm_options
 @click.option("--resume", is_flag=True, help="Continue the run in --out without buying labels again.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @reports_errors
@@ -43,6 +45,9 @@ def main(tree_path, quiet, **options) -> None:
     """Buy expert labels, train, evaluate on the fixed evaluation episodes, write model.pt."""
     from training.train import train  # torch loads here, after the arguments are checked
 
+    options["vlm"] = pop_vlm_config(options["expert"], options)
+    noise = noise_from_options(options["expert"], options["expert_noise"], options.pop("expert_noise_query"))
+    options["expert_noise_query"] = tuple(noise.per_query.items())
     try:
         args = TrainArgs(**options)
         args.resolved()
@@ -61,7 +66,20 @@ def format_report(report: dict) -> str:
         f"  inference / episode  {1e3 * report['inference_s_per_episode']:6.2f} ms",
         f"  parameters           {report['parameter_count']:,}",
         f"  labels spent         {report['labels_spent']}",
+        *_usage_lines(report),
     ])
+
+
+def _usage_lines(report: dict) -> list[str]:
+    usage = report.get("expert_usage")
+    if not usage:
+        return []
+    return [
+        f"  expert               {report.get('expert', '')}: {usage['answers']:,} answers, {usage['failures']} failed, "
+        f"{usage['http_requests']:,} HTTP requests ({usage['http_retries']} retries, {usage['reasks']} re-asks)",
+        f"  expert tokens        {usage['prompt_tokens']:,} prompt + {usage['completion_tokens']:,} completion",
+        f"  expert cost          US${usage['cost_usd']:.4f}",
+    ]
 
 
 if __name__ == "__main__":

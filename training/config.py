@@ -22,11 +22,14 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
 
+from cerl_deploy.noise import LabelNoise
+from cerl_deploy.vlm.client import VLMConfig
 from training.imitation import DaggerConfig
 from training.ppo import PPOConfig
 from training.supervised import SupervisedConfig
 
 METHODS = ("bc", "dagger", "rl_f", "rl_b", "cerl")
+EXPERTS = ("oracle", "vlm")
 INITS = ("none", "bc", "dagger")
 SMALL_TASKS = ("numberline", "frozenlake-4x4")  # Table 5: budget 1,000 and DAgger quota 100
 SHORT_TASKS = ("numberline", "blackjack")  # Table 5: 200 PPO iterations instead of 500
@@ -83,9 +86,9 @@ PROFILES = {
     ),
     # Measured on FrozenLake 4x4 (seed 0): 512-step rollouts plateaued at 90-94% success over 150
     # iterations; 1,024-step rollouts reached 95-96% by iteration 60. 96x96 images did no better
-    # than 64x64 at twice the cost.
+    # than 64x64 at twice the cost. NumberLine's RL_f from scratch was at 89% after 30 iterations.
     "cpu": Profile(
-        name="cpu", image_size=64, rl_iterations_short=30, rl_iterations_long=80, rollout_steps=1024,
+        name="cpu", image_size=64, rl_iterations_short=60, rl_iterations_long=80, rollout_steps=1024,
         num_envs=16, lr=2.5e-4, anneal_lr=True, eval_interval=5, eval_episodes=100,
         ppo=PPOConfig(epochs=4, minibatch_size=256, clip=0.2, value_coef=0.5, entropy_coef=0.05),
         supervised=SupervisedConfig(batch_size=64, epochs=60, patience=15, lr=1e-3),
@@ -131,9 +134,13 @@ class TrainArgs:
     threads: int | None = None
     """torch intra-op threads (default: torch's choice)."""
     expert: str = "oracle"
-    """Who labels: ``oracle`` (the env's ground truth)."""
+    """Who labels: ``oracle`` (the env's ground truth) or ``vlm`` (an OpenAI-compatible server, ``vlm``)."""
     expert_noise: float = 0.0
     """Probability that the oracle's answer is flipped (emulates an imperfect VLM)."""
+    expert_noise_query: tuple[tuple[str, float], ...] = ()
+    """Per-query flip probabilities of the oracle, overriding ``expert_noise`` for those queries."""
+    vlm: VLMConfig | None = None
+    """The VLM expert's server and settings (``expert == "vlm"``); holds no API key."""
     resume: bool = False
     """Continue the run in ``out`` from its last checkpoint (labels already bought are reused)."""
 
@@ -151,6 +158,14 @@ class TrainArgs:
         init, er = init or "none", 0.0 if er is None else er
         if init not in INITS:
             raise ValueError(f"init must be one of {INITS}, got {init!r}")
+        if self.expert not in EXPERTS:
+            raise ValueError(f"expert must be one of {EXPERTS}, got {self.expert!r}")
+        if self.expert == "vlm" and self.vlm is None:
+            raise ValueError("--expert vlm needs --vlm-base-url and --vlm-model")
+        if self.expert != "vlm" and self.vlm is not None:
+            raise ValueError("VLM settings need --expert vlm")
+        if self.expert != "oracle" and (self.expert_noise or self.expert_noise_query):
+            raise ValueError("--expert-noise and --expert-noise-query apply to --expert oracle")
         pick = lambda mine, default: default if mine is None else mine  # noqa: E731
         sup = replace(profile.supervised, epochs=pick(self.sup_epochs, profile.supervised.epochs))
         return ResolvedArgs(
@@ -164,6 +179,7 @@ class TrainArgs:
             gamma=profile.gamma, gae_lambda=profile.gae_lambda, ppo=replace(profile.ppo, er_coef=er),
             supervised=sup, dagger=profile.dagger(self.task), precision=self.precision, threads=self.threads,
             expert=self.expert, expert_noise=self.expert_noise,
+            expert_noise_query=tuple((str(q), float(r)) for q, r in self.expert_noise_query), vlm=self.vlm,
         )
 
 
@@ -197,6 +213,12 @@ class ResolvedArgs:
     threads: int | None
     expert: str
     expert_noise: float
+    expert_noise_query: tuple[tuple[str, float], ...] = ()
+    vlm: VLMConfig | None = None
+
+    @property
+    def label_noise(self) -> LabelNoise:
+        return LabelNoise(self.expert_noise, dict(self.expert_noise_query))
 
     @property
     def uses_rl(self) -> bool:

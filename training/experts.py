@@ -22,7 +22,10 @@ of one (image, query) within a call cost one label together.
 - :meth:`LabelingSession.try_label` buys the new labels in request order (first appearance)
   until the budget is spent and returns ``None`` for the requests it could not buy.
 
-Either way the budget is spent exactly: never more than ``budget`` labels from one expert name.
+Either way the budget is spent exactly: never more than ``budget`` labels from one expert name,
+however concurrently the expert answers one call (what to buy is decided before it is asked).
+A request the expert fails on (:class:`~cerl_deploy.errors.ExpertUnavailable`) is not stored and
+not counted; the answers it did give in the same call are committed before the error propagates.
 One session per (store, expert name) at a time is assumed: two writers with the same name could
 each pay for the same label (the store keeps one).
 """
@@ -31,12 +34,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import partial
-from typing import Any, Callable, Protocol, Sequence, runtime_checkable
+from typing import Any, Callable, Iterator, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-from cerl_deploy.errors import CerlError, UnknownQueryError
+from cerl_deploy.errors import CerlError, ExpertUnavailable, UnknownQueryError
+from cerl_deploy.noise import LabelNoise
 from training.label_store import LabelStore, check_image
+
+__all__ = ["BudgetExhausted", "Expert", "ExpertAnswer", "ExpertUnavailable", "LabelRequest", "LabelingSession",
+           "OracleExpert", "StreamingExpert"]
 
 Pair = tuple[str, str]
 """(image key, query): what one label is bought for."""
@@ -106,29 +113,57 @@ class Expert(Protocol):
     """Identifies the expert in the store: labels are deduplicated and budgeted per name."""
 
     def answer(self, requests: Sequence[LabelRequest]) -> list[ExpertAnswer]:
-        """One answer per request, in order."""
+        """One answer per request, in order.
+
+        An expert that cannot answer raises :class:`~cerl_deploy.errors.ExpertUnavailable`; its
+        ``answers`` may hold the answers it did get (``None`` elsewhere), which the session keeps.
+        """
+        ...
+
+
+@runtime_checkable
+class StreamingExpert(Expert, Protocol):
+    """An expert that can hand over answers as they arrive (a VLM answering concurrently): the
+    session commits each one before waiting for the next, so a crash mid-batch loses none."""
+
+    def answer_stream(self, requests: Sequence[LabelRequest]) -> Iterator[tuple[int, ExpertAnswer]]:
+        """``(index into requests, answer)`` pairs, each index once, in any order; raises
+        :class:`~cerl_deploy.errors.ExpertUnavailable` (after the answers it has) when it cannot
+        answer them all."""
         ...
 
 
 class OracleExpert:
     """The ground-truth expert: answers ``request.oracle()``, flipped with probability ``noise``.
 
-    Flips come from a ``numpy`` generator seeded with ``seed``, one draw per answered request, so
-    the same sequence of purchases gets the same flips. A flipped answer's ``raw`` is
-    ``"noise-flipped"``. Noisy labels are a different expert: the default name carries the noise
-    level, so they never dedupe against (or spend the budget of) clean oracle labels.
+    ``noise`` is a rate or a :class:`~cerl_deploy.noise.LabelNoise`; ``per_query`` overrides the
+    rate for the queries it names. Flips come from a ``numpy`` generator seeded with ``seed``, one
+    draw per answered request, so the same sequence of purchases gets the same flips. A flipped
+    answer's ``raw`` is ``"noise-flipped"``. Noisy labels are a different expert: the default name
+    carries the noise level, so they never dedupe against (or spend the budget of) clean oracle
+    labels.
     """
 
-    def __init__(self, noise: float = 0.0, seed: int | None = None, name: str | None = None):
-        if not 0.0 <= noise <= 1.0:
-            raise ValueError(f"noise must be a probability in [0, 1], got {noise}")
-        self.noise = float(noise)
-        self.name = name or ("oracle" if self.noise == 0.0 else f"oracle-noise{self.noise:g}")
+    def __init__(self, noise: float | LabelNoise = 0.0, seed: int | None = None, name: str | None = None,
+                 per_query: Mapping[str, float] | None = None):
+        if isinstance(noise, LabelNoise):
+            if per_query:
+                noise = LabelNoise(noise.rate, {**noise.per_query, **per_query})
+        else:
+            if not 0.0 <= noise <= 1.0:
+                raise ValueError(f"noise must be a probability in [0, 1], got {noise}")
+            try:
+                noise = LabelNoise(noise, per_query or {})
+            except CerlError as exc:
+                raise ValueError(str(exc)) from None
+        self.label_noise = noise
+        self.noise = noise.rate
+        self.name = name or f"oracle{noise.tag()}"
         self._rng = np.random.default_rng(seed)
 
     def answer(self, requests: Sequence[LabelRequest]) -> list[ExpertAnswer]:
         truths = [self._truth(r) for r in requests]
-        flips = self._rng.random(len(truths)) < self.noise if self.noise else [False] * len(truths)
+        flips = self.label_noise.flips(self._rng, [r.query for r in requests])
         return [ExpertAnswer(t != bool(f), "noise-flipped" if f else "") for t, f in zip(truths, flips)]
 
     @staticmethod
@@ -204,12 +239,37 @@ class LabelingSession:
         return pairs, known, misses
 
     def _buy(self, misses: dict[Pair, LabelRequest]) -> dict[Pair, bool]:
-        """Ask the expert, commit the answers, and return the labels as stored."""
+        """Ask the expert, commit the answers, and return the labels as stored.
+
+        Whatever the expert answered is committed, even when it fails on part of the batch
+        (:class:`~cerl_deploy.errors.ExpertUnavailable` is re-raised after the commit): a label
+        that was paid for is never lost, and a request that failed is neither stored nor counted.
+        A :class:`StreamingExpert` has each answer committed as it arrives.
+        """
         if not misses:
             return {}
-        requests = list(misses.values())
-        answers = self.expert.answer(requests)
+        keys, requests = list(misses), list(misses.values())
+        if callable(getattr(self.expert, "answer_stream", None)):
+            return self._buy_streaming(keys, requests)
+        try:
+            answers = self.expert.answer(requests)
+        except ExpertUnavailable as exc:
+            done = [(r, a) for r, a in zip(requests, exc.answers or ()) if a is not None]
+            if done:
+                self.store.add_many([r for r, _ in done], [a for _, a in done], self.expert.name)
+            raise
         if len(answers) != len(requests):
             raise CerlError(f"expert {self.expert.name!r} gave {len(answers)} answers to {len(requests)} requests")
         stored = self.store.add_many(requests, answers, self.expert.name)
         return dict(zip(misses, stored))
+
+    def _buy_streaming(self, keys: list[Pair], requests: list[LabelRequest]) -> dict[Pair, bool]:
+        bought: dict[Pair, bool] = {}
+        for index, answer in self.expert.answer_stream(requests):
+            if not 0 <= index < len(requests) or keys[index] in bought:
+                raise CerlError(f"expert {self.expert.name!r} answered request {index} of {len(requests)} "
+                                "twice or out of range")
+            bought[keys[index]] = self.store.add(requests[index], answer, self.expert.name)
+        if len(bought) != len(requests):
+            raise CerlError(f"expert {self.expert.name!r} gave {len(bought)} answers to {len(requests)} requests")
+        return bought

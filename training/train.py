@@ -10,6 +10,8 @@ Run folder (``--out``)::
     state.pt             the latest RL state (model + optimizer + iteration) for --resume
     model.pt             the final checkpoint (training.checkpoint format)
     report.json          the final metrics; learning_curve.png the evaluation curve
+    expert_usage.json    with ``--expert vlm``: requests, tokens and cost, summed over resumed runs
+                         (saved at every answer, before its label is committed)
 
 Metric names (fixed): ``phase`` (``bc``, ``dagger``, ``rl``, ``final``), ``iteration``,
 ``env_steps``, ``wall_time_s``, ``sps`` (env steps per second of the iteration), ``lr``,
@@ -17,7 +19,16 @@ Metric names (fixed): ``phase`` (``bc``, ``dagger``, ``rl``, ``final``), ``itera
 ``ppo/clipfrac``, ``rollout/episodes``, ``rollout/return``, ``rollout/length``,
 ``rollout/success_rate``, ``sup/val_loss``, ``sup/val_accuracy`` (per supervised epoch),
 ``eval/success_rate``, ``eval/decision_accuracy``, ``eval/mean_return``, ``eval/mean_length``,
-``eval/inference_s_per_episode``, ``eval/episodes``.
+``eval/inference_s_per_episode``, ``eval/episodes``; with ``--expert vlm`` the ``final`` row (and a
+``phase: "expert_failure"`` row when the VLM stops answering) also has ``expert/answers``,
+``expert/failures``, ``expert/http_requests``, ``expert/http_retries``, ``expert/reasks``,
+``expert/prompt_tokens``, ``expert/completion_tokens``, ``expert/cost_usd`` (this run folder's
+totals, over resumes).
+
+Expert failures: when the VLM expert cannot answer (server down after its retries, a refused
+request, answers that stay unreadable), :class:`~cerl_deploy.errors.ExpertUnavailable` ends the
+run with one line (``cerl-train`` exits 2); every label bought before it is in the store, and
+``--resume`` continues from there without paying for them again.
 
 Resume: a finished imitation phase is loaded from ``init.pt`` and ``dsup.npz``; an unfinished one
 is replayed with the same seeds, finding its labels in the store, so nothing is bought twice (a
@@ -37,12 +48,12 @@ import torch
 from tqdm import tqdm
 
 from cerl_deploy.envs import get_task
-from cerl_deploy.errors import CerlError
+from cerl_deploy.errors import CerlError, ExpertUnavailable
 from cerl_deploy.tree import TreeSpec
 from training.checkpoint import Checkpoint
 from training.config import ResolvedArgs, TrainArgs
 from training.evaluate import EvalResult, evaluate
-from training.experts import LabelingSession, OracleExpert
+from training.experts import Expert, LabelingSession, OracleExpert
 from training.imitation import collect_expert_episodes, run_dagger
 from training.label_store import LabelStore
 from training.model import ClassifierConfig, ConditionClassifier, parameter_count
@@ -74,12 +85,23 @@ def default_tree(task: str) -> Path:
     return TREES_DIR / get_task(task).tree
 
 
+# Settings a resumed run may change: where things are and how hard to push the server, not what
+# is labelled or trained. Of the VLM settings, only the model and the prompt must stay the same.
+_RESUMABLE = ("out", "threads", "vlm")
+_VLM_FIXED = ("model", "prompt_file")
+
+
 def _write_config(cfg: ResolvedArgs, tree: TreeSpec, out: Path, resume: bool) -> None:
     config = {**cfg.to_dict(), "tree_sha256": tree.sha256}
     path = out / "config.json"
     if resume and path.exists():
         before = json.loads(path.read_text())
-        changed = sorted(k for k in config if k not in ("out", "threads") and before.get(k) != json.loads(json.dumps(config[k])))
+        now = json.loads(json.dumps(config))
+        # a key that a folder written by an older version lacks is unchanged when it is at its default
+        changed = sorted(k for k in now if k not in _RESUMABLE
+                         and (now[k] not in ([], None) if k not in before else before[k] != now[k]))
+        vlm_before, vlm_now = before.get("vlm") or {}, now.get("vlm") or {}
+        changed += [f"vlm.{k}" for k in _VLM_FIXED if vlm_before.get(k) != vlm_now.get(k)]
         if changed:
             raise CerlError(f"{path}: --resume with different settings ({', '.join(changed)}); use a new --out")
     elif not resume and (out / "metrics.jsonl").exists():
@@ -90,9 +112,15 @@ def _write_config(cfg: ResolvedArgs, tree: TreeSpec, out: Path, resume: bool) ->
 def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool = True) -> dict:
     cfg = args.resolved()
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
     spec = TreeSpec.load(tree_path or default_tree(cfg.task))
-    _write_config(cfg, spec, out, args.resume)
+    expert = make_expert(cfg, spec)  # checks the noise queries and the prompt before anything is written
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        _write_config(cfg, spec, out, args.resume)
+    except BaseException:
+        if getattr(expert, "client", None) is not None:
+            expert.client.close()
+        raise
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
@@ -102,15 +130,26 @@ def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool =
         critic="image_query" if cfg.method == "rl_b" else "image")))
     log = MetricsLog(out / "metrics.jsonl", time.time())
     store = LabelStore.open(out / "labels.sqlite")
+    usage = _ExpertUsage(expert, out / "expert_usage.json", args.resume)
     try:
-        session = LabelingSession(OracleExpert(cfg.expert_noise, seed=cfg.seed), store, cfg.budget)
-        expert_pairs = _imitation_phase(cfg, spec, model, session, log, out, precision, progress) if cfg.needs_labels else None
+        session = LabelingSession(expert, store, cfg.budget)
+        try:
+            expert_pairs = (_imitation_phase(cfg, spec, model, session, log, out, precision, progress)
+                            if cfg.needs_labels else None)
+        except ExpertUnavailable as exc:
+            usage.save()
+            log.write(phase="expert_failure", labels_spent=session.spent, error=str(exc), **usage.metrics())
+            raise ExpertUnavailable(f"{exc}. The {session.spent} labels bought so far are kept in "
+                                    f"{store.path}; rerun with --resume to continue without paying for them again") from None
         if cfg.uses_rl:
             _rl_phase(cfg, spec, model, expert_pairs, session, log, out, precision, progress, args.resume)
         result = evaluate(model, spec, cfg.task, cfg.image_size, cfg.eval_episodes, pool=1)
         report = _final_report(cfg, model, result, session)
-        log.write(phase="final", labels_spent=session.spent, **result.metrics())
+        report.update(usage.report())
+        log.write(phase="final", labels_spent=session.spent, **result.metrics(), **usage.metrics())
     finally:
+        usage.save()
+        usage.close()
         store.close()
         log.close()
     Checkpoint(model, spec.vocabulary, spec, cfg.task, cfg.requested_method, report).save(out / "model.pt")
@@ -118,6 +157,52 @@ def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool =
     from training.plots import plot_learning_curve  # matplotlib only when a run finishes
     plot_learning_curve(out / "metrics.jsonl", out / "learning_curve.png", f"{cfg.requested_method} on {cfg.task}")
     return report
+
+
+def make_expert(cfg: ResolvedArgs, spec: TreeSpec) -> Expert:
+    """The run's expert: the (optionally noisy) oracle, or the VLM behind ``cfg.vlm``."""
+    if cfg.expert == "vlm":
+        from cerl_deploy.vlm.client import VLMClient
+        from training.vlm_expert import VLMExpert
+
+        return VLMExpert(VLMClient(cfg.vlm, seed=cfg.seed), cfg.task)
+    noise = cfg.label_noise
+    noise.check_queries(spec.vocabulary, spec.source)
+    return OracleExpert(noise, seed=cfg.seed)
+
+
+class _ExpertUsage:
+    """A VLM expert's usage for the run folder: this process's, plus what earlier runs recorded."""
+
+    def __init__(self, expert: Expert, path: Path, resume: bool):
+        self.expert, self.path = expert, path
+        self.client = getattr(expert, "client", None)
+        self.before = json.loads(path.read_text()) if resume and self.client is not None and path.exists() else {}
+        if self.client is not None and hasattr(expert, "on_answer"):
+            expert.on_answer = self.save  # on disk before the label is: a killed run's spending is kept
+
+    def total(self):
+        return self.client.usage.merged(self.before)
+
+    def save(self) -> None:
+        if self.client is not None:
+            tmp = self.path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(self.total().to_dict(), indent=2) + "\n")
+            tmp.replace(self.path)
+
+    def metrics(self) -> dict:
+        return {} if self.client is None else {f"expert/{k}": v for k, v in self.total().to_dict().items()}
+
+    def report(self) -> dict:
+        if self.client is None:
+            return {}
+        cfg = self.client.config
+        return {"expert": self.expert.name, "expert_usage": self.total().to_dict(),
+                "expert_prices_per_1m_tokens": {"input": cfg.price_input, "output": cfg.price_output}}
+
+    def close(self) -> None:
+        if self.client is not None:
+            self.client.close()
 
 
 def _final_report(cfg: ResolvedArgs, model, result: EvalResult, session: LabelingSession) -> dict:

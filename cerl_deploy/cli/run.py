@@ -3,7 +3,9 @@
 Model mode: ``cerl-run --tree pickup.json --model m.onnx`` (or ``--bundle x.cerl``); the env comes
 from the model's ``cerl.task`` metadata unless ``--env`` names one, and the oracle grades every
 visited decision (the decision accuracy at deployment). Expert mode: ``cerl-run --tree t.json
---env numberline`` (``--expert oracle``, the default without a model).
+--env numberline`` (``--expert oracle``, the default without a model); ``--expert oracle
+--expert-noise P`` flips the oracle's answers (an imperfect expert), ``--expert vlm --vlm-base-url
+URL --vlm-model NAME`` asks a VLM every visited condition. Both are graded against the oracle.
 """
 
 from __future__ import annotations
@@ -14,10 +16,18 @@ import click
 
 from cerl_deploy.cli import reports_errors, write_json
 from cerl_deploy.envs import TASKS, get_task, make_env
-from cerl_deploy.episodes import EVAL_SEED_BASE, AnswererStepper, OracleAnswerer, RunReport, run_episodes
-from cerl_deploy.errors import CerlError
+from cerl_deploy.episodes import (
+    EVAL_SEED_BASE,
+    AnswererStepper,
+    NoisyOracleAnswerer,
+    OracleAnswerer,
+    RunReport,
+    run_episodes,
+)
+from cerl_deploy.errors import CerlError, ExpertUnavailable
 from cerl_deploy.profiling import PERCENTILES, format_latency_table
 from cerl_deploy.tree import TreeSpec
+from cerl_deploy.vlm.options import EXPERTS, noise_from_options, noise_options, pop_vlm_config, vlm_options
 
 DEFAULT_IMAGE_SIZE = 128
 
@@ -28,9 +38,12 @@ DEFAULT_IMAGE_SIZE = 128
 @click.option("--bundle", "bundle_path", type=click.Path(dir_okay=False), help="A .cerl bundle (tree + model).")
 @click.option("--env", "env_name", type=click.Choice(list(TASKS)),
               help="Built-in environment (default with a model: the model's cerl.task).")
-@click.option("--expert", type=click.Choice(["oracle"]), default=None,
-              help="Answer the conditions with the env's ground-truth oracle instead of a model "
-                   "(the default without --model/--bundle).")
+@click.option("--expert", type=click.Choice(EXPERTS), default=None,
+              help="Answer the conditions with the env's ground-truth oracle (the default without "
+                   "--model/--bundle) or a VLM (--vlm-base-url, --vlm-model) instead of a model.")
+@noise_options
+@click.option("--expert-seed", type=int, default=0, show_default=True, help="Seeds the oracle's noise.")
+@vlm_options
 @click.option("--episodes", type=click.IntRange(min=1), default=100, show_default=True)
 @click.option("--seed-base", type=int, default=EVAL_SEED_BASE, show_default=True,
               help="Episode i is reset with seed SEED_BASE + i (the fixed evaluation episodes).")
@@ -52,13 +65,17 @@ DEFAULT_IMAGE_SIZE = 128
 @click.option("--rerun-spawn", is_flag=True, help="Log every tick to a live rerun viewer.")
 @reports_errors
 def main(tree_path: str | None, model_path: str | None, bundle_path: str | None, env_name: str | None,
-         expert: str | None, episodes: int, seed_base: int, image_size: int | None, mode: str,
+         expert: str | None, expert_noise: float, expert_noise_query: tuple[str, ...], expert_seed: int,
+         episodes: int, seed_base: int, image_size: int | None, mode: str,
          threads: int | None, threshold: float, node_profile: bool, json_path: str | None,
-         trace_path: str | None, rerun_path: str | None, rerun_spawn: bool) -> None:
+         trace_path: str | None, rerun_path: str | None, rerun_spawn: bool, **vlm_settings) -> None:
     """Run greedy episodes and report success, decision accuracy, return, length and latency."""
     use_model = model_path is not None or bundle_path is not None
-    if use_model and expert is not None:
-        raise CerlError("--expert answers the conditions instead of a model: give --expert or --model/--bundle, not both")
+    vlm_config = pop_vlm_config(expert or "", vlm_settings)
+    noise = noise_from_options(expert or "oracle", expert_noise, expert_noise_query)
+    if use_model and (expert is not None or not noise.is_clean):
+        raise CerlError("--expert (and its noise) answers the conditions instead of a model: give --expert or "
+                        "--model/--bundle, not both")
     if model_path is not None and bundle_path is not None:
         raise CerlError("--model and --bundle both give a model: choose one")
     if bundle_path is not None and tree_path is not None:
@@ -84,10 +101,27 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
     for label in spec.actions:
         env.action_index(label)  # fail before the first episode, naming the label
     unanswerable = [q for q in spec.vocabulary if q not in env.ORACLE]
-    if unanswerable and not use_model:
+    if unanswerable and not use_model and expert == "oracle":
         raise CerlError(f"{spec.source}: {env_name}'s oracle cannot answer {unanswerable[0]!r}")
+    client = None
+    if decider is None and expert == "vlm":
+        from cerl_deploy.vlm.answerer import VLMAnswerer
+        from cerl_deploy.vlm.client import VLMClient
+        from cerl_deploy.vlm.prompts import load_template, task_template
+
+        template = load_template(vlm_config.prompt_file) if vlm_config.prompt_file else task_template(env_name)
+        client = VLMClient(vlm_config, seed=expert_seed)
+        answerer = VLMAnswerer(client, env, spec, template)
+        who = f"expert {answerer.name} at {vlm_config.base_url}"
+    elif decider is None and not noise.is_clean:
+        noise.check_queries(spec.vocabulary, spec.source)
+        answerer = NoisyOracleAnswerer(env, spec, noise, seed=expert_seed)
+        who = f"expert {answerer.name} (seed {expert_seed})"
+    elif decider is None:
+        answerer = OracleAnswerer(env, spec)
     if decider is None:
-        decider = AnswererStepper(spec, OracleAnswerer(env, spec), profile_nodes=node_profile)
+        decider = AnswererStepper(spec, answerer, profile_nodes=node_profile)
+    graded = use_model or expert == "vlm" or not noise.is_clean  # a decider that can disagree with the oracle
 
     with ExitStack() as stack:
         hooks = []
@@ -95,7 +129,7 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
         if trace_path:
             from cerl_deploy.trace import ChromeTrace
 
-            tracer = ChromeTrace(spec, mode=mode if use_model else "oracle")
+            tracer = ChromeTrace(spec, mode=mode if use_model else ("vlm" if expert == "vlm" else "oracle"))
             hooks.append(tracer)
         if rerun_path or rerun_spawn:
             from cerl_deploy.rerun_log import RerunLogger
@@ -103,16 +137,23 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
             logger = RerunLogger(spec, save=rerun_path, spawn=rerun_spawn)
             stack.callback(logger.close)
             hooks.append(logger)
-        report = run_episodes(env, spec, decider, episodes, seed_base,
-                              check_oracle=use_model and not unanswerable, hooks=hooks)
+        if client is not None:
+            stack.callback(client.close)
+        try:
+            report = run_episodes(env, spec, decider, episodes, seed_base,
+                                  check_oracle=graded and not unanswerable, hooks=hooks)
+        except ExpertUnavailable as exc:
+            raise ExpertUnavailable(f"{exc} (VLM usage so far: {client.usage.summary()})") from None
 
     click.echo(f"{env_name} | tree {spec.source} | {who} | {episodes} episodes "
                f"(seeds {seed_base}..{seed_base + episodes - 1}) | image {image_size}x{image_size}")
-    if use_model and unanswerable:
+    if graded and unanswerable:
         click.echo(f"note: {env_name}'s oracle cannot answer {unanswerable[0]!r}: no decision accuracy")
     if runtime is not None and not runtime.tree_matches_model:
         click.echo("note: the tree differs from the one the model was exported with (matched by query text)")
-    click.echo(format_report(report, oracle_mode=not use_model))
+    click.echo(format_report(report, oracle_mode=not use_model and expert != "vlm"))
+    if client is not None:
+        click.echo(f"VLM usage: {client.usage.summary()}")
     if use_model and mode == "fused":
         click.echo("(node profiling: py_trees runs every tick; --no-node-profile times the traversal cache)"
                    if node_profile else "(traversal cache on: py_trees runs once per distinct row of answers)")
@@ -123,7 +164,12 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
         click.echo(f"wrote {rerun_path}")
     if json_path:
         data = {"env": env_name, "tree": spec.source, "tree_sha256": spec.sha256, "node_profile": node_profile,
-                "expert": None if use_model else expert, "seed_base": seed_base, "image_size": image_size}
+                "expert": None if use_model else answerer.name, "seed_base": seed_base, "image_size": image_size}
+        if not use_model and not noise.is_clean:
+            data.update(expert_noise=noise.to_dict(), expert_seed=expert_seed)
+        if client is not None:
+            data.update(vlm={k: v for k, v in vlm_config.to_dict().items() if k != "prompt_file"},
+                        expert_usage=client.usage.to_dict())
         if runtime is not None:
             data.update(model=bundle_path or model_path, mode=mode, threshold=threshold,
                         session=runtime.model.settings.describe(), model_metadata=runtime.model.metadata.to_dict())
