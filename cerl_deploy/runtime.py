@@ -82,17 +82,13 @@ class Runtime:
     @classmethod
     def load(cls, bundle: str | Path, *, settings: SessionSettings | None = None, **kwargs: Any) -> "Runtime":
         """Open a ``.cerl`` bundle (tree + vocabulary + ONNX, hash-checked by :mod:`cerl_deploy.bundle`)."""
-        from cerl_deploy.bundle import read_bundle  # the bundle module is written alongside cerl-export
+        from cerl_deploy.bundle import read_bundle  # zipfile and hashing only when a bundle is used
 
         b = read_bundle(bundle)
-        source = str(getattr(b, "source", bundle))
-        tree_json = b.tree_json
-        if isinstance(tree_json, (bytes, bytearray)):
-            tree_json = tree_json.decode("utf-8")
-        tree = (TreeSpec.from_json(tree_json, source=f"{source}:tree") if isinstance(tree_json, str)
-                else TreeSpec.from_dict(tree_json, source=f"{source}:tree"))
-        model = ConditionModel.load(b.model_onnx, settings=settings, source=f"{source}:model.onnx")
-        if b.vocabulary is not None and tuple(b.vocabulary) != model.vocabulary:
+        tree = TreeSpec.from_json(b.tree_json, source=f"{b.source}:tree")
+        model = ConditionModel.load(b.model_onnx, settings=settings, source=f"{b.source}:model.onnx")
+        source = b.source
+        if tuple(b.vocabulary) != model.vocabulary:
             raise ModelError(f"{source}: the bundle's vocabulary differs from its model's cerl.vocabulary")
         return cls(tree, model, **kwargs)
 
