@@ -29,6 +29,8 @@ from training.precision import PRECISIONS
 @click.option("--num-envs", type=click.IntRange(min=1), default=None)
 @click.option("--image-size", type=click.IntRange(min=6), default=None)
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None, help="PPO learning rate.")
+@click.option("--minibatch-size", type=click.IntRange(min=1), default=None,
+              help="PPO transitions per gradient step (RL_f: env steps; RL_b: decisions).")
 @click.option("--eval-interval", type=click.IntRange(min=1), default=None, help="PPO iterations between evaluations.")
 @click.option("--eval-episodes", type=click.IntRange(min=1), default=None)
 @click.option("--sup-epochs", type=click.IntRange(min=1), default=None, help="Maximum supervised epochs.")

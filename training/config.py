@@ -127,6 +127,8 @@ class TrainArgs:
     image_size: int | None = None
     lr: float | None = None
     """PPO learning rate (annealed linearly to 0 when the profile anneals)."""
+    minibatch_size: int | None = None
+    """PPO transitions per gradient step (RL_f: env steps; RL_b: decisions)."""
     eval_interval: int | None = None
     eval_episodes: int | None = None
     sup_epochs: int | None = None
@@ -178,7 +180,8 @@ class TrainArgs:
             image_size=pick(self.image_size, profile.image_size),
             eval_interval=pick(self.eval_interval, profile.eval_interval),
             eval_episodes=pick(self.eval_episodes, profile.eval_episodes), lr=pick(self.lr, profile.lr), anneal_lr=profile.anneal_lr,
-            gamma=profile.gamma, gae_lambda=profile.gae_lambda, ppo=replace(profile.ppo, er_coef=er),
+            gamma=profile.gamma, gae_lambda=profile.gae_lambda,
+            ppo=replace(profile.ppo, er_coef=er, minibatch_size=pick(self.minibatch_size, profile.ppo.minibatch_size)),
             supervised=sup, dagger=profile.dagger(self.task), precision=self.precision, threads=self.threads,
             expert=self.expert, expert_noise=self.expert_noise,
             expert_noise_query=tuple((str(q), float(r)) for q, r in self.expert_noise_query), vlm=self.vlm,

@@ -108,7 +108,9 @@ def _run_epochs(model, optimizer, batch, cfg: PPOConfig, rng: np.random.Generato
             _step(model, optimizer, loss, cfg)
             for key, value in zip(METRICS, (pg.item(), v_loss.item(), entropy.item(), er.item(), kl, clipfrac)):
                 logs[key].append(value)
-    return {key: float(np.mean(values)) for key, values in logs.items()}
+    summary = {key: float(np.mean(values)) for key, values in logs.items()}
+    summary["ppo/gradient_steps"] = len(logs["loss/policy"])  # RL_b takes about n_t times RL_f's
+    return summary
 
 
 METRICS = ("loss/policy", "loss/value", "loss/entropy", "loss/er", "ppo/approx_kl", "ppo/clipfrac")

@@ -32,12 +32,13 @@ ROWS: dict[str, dict] = {
 }
 
 
-def _slug(row: str) -> str:
+def slug(row: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in row.lower()).strip("_")
 
 
-def run_row(task: str, row: str, out: Path, seed: int, profile: str, threads: int | None = None) -> dict:
-    folder = out / task / _slug(row)
+def run_row(task: str, row: str, folder: Path, seed: int, profile: str, threads: int | None = None,
+            **overrides) -> dict:
+    """One Table 1 row as a ``cerl-train`` run in ``folder``; ``overrides`` are further TrainArgs fields."""
     report_path = folder / "report.json"
     if report_path.exists():
         return json.loads(report_path.read_text())
@@ -46,7 +47,7 @@ def run_row(task: str, row: str, out: Path, seed: int, profile: str, threads: in
     start = time.time()
     resume = (folder / "config.json").exists()
     report = train(TrainArgs(task=task, seed=seed, out=str(folder), profile=profile, resume=resume, threads=threads,
-                             **ROWS[row]), progress=True)
+                             **ROWS[row], **overrides), progress=True)
     metrics = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
     sps = [m["sps"] for m in metrics if "sps" in m]
     report.update(wall_time_s=round(time.time() - start, 1), mean_sps=round(sum(sps) / len(sps), 1) if sps else None)
@@ -103,7 +104,8 @@ def plot(results: dict[str, dict[str, dict]], path: Path) -> None:
 def main(tasks, rows, out, seed, profile, threads) -> None:
     """Run Table 1 rows and write OUT/table.md and OUT/table.png."""
     out = Path(out)
-    results = {task: {row: run_row(task, row, out, seed, profile, threads) for row in (rows or ROWS)} for task in tasks}
+    results = {task: {row: run_row(task, row, out / task / slug(row), seed, profile, threads) for row in (rows or ROWS)}
+               for task in tasks}
     table = markdown_table(results)
     (out / "table.md").write_text(table + "\n")
     plot(results, out / "table.png")

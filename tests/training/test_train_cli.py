@@ -44,9 +44,14 @@ def test_same_seed_same_run(tmp_path):
 
 
 def test_rl_b_runs(tmp_path):
-    result = train(tmp_path / "b", "--task", "frozenlake-4x4", "--method", "rl_b", "--iterations", "1")
+    result = train(tmp_path / "b", "--task", "frozenlake-4x4", "--method", "rl_b", "--iterations", "1",
+                   "--minibatch-size", "8")
     assert result.exit_code == 0, result.output
     assert Checkpoint.load(tmp_path / "b" / "model.pt").model.config.critic == "image_query"
+    assert json.loads((tmp_path / "b" / "config.json").read_text())["ppo"]["minibatch_size"] == 8
+    rl = [json.loads(l) for l in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines() if '"rl"' in l]
+    decisions = rl[-1]["ppo/gradient_steps"] / 4  # 4 epochs of ceil(decisions / 8) minibatches
+    assert decisions >= 16 / 8  # one row per decision: at least one decision per env step here
 
 
 def test_resume_continues_without_buying_labels(tmp_path, monkeypatch):

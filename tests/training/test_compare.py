@@ -1,0 +1,64 @@
+import numpy as np
+import pytest
+
+from training.compare import Curve, SeedCurves, compare, curves_table
+
+
+def rl_rows(successes, grads_per_iteration, eval_every=1, initial=None):
+    rows = [{"phase": "bc", "sup/val_accuracy": 0.5}]
+    if initial is not None:
+        rows.append({"phase": "rl", "iteration": 0, "env_steps": 0, "eval/success_rate": initial,
+                     "eval/decision_accuracy": initial})
+    for i, s in enumerate(successes, start=1):
+        row = {"phase": "rl", "iteration": i, "env_steps": 100 * i, "ppo/gradient_steps": grads_per_iteration}
+        if i % eval_every == 0:
+            row.update({"eval/success_rate": s, "eval/decision_accuracy": s / 2})
+        rows.append(row)
+    rows.append({"phase": "final", "eval/success_rate": successes[-1]})
+    return rows
+
+
+def test_curve_counts_optimizer_steps_up_to_each_evaluation():
+    curve = Curve.from_metrics(rl_rows([0.1, 0.2, 0.3, 0.4], grads_per_iteration=16, eval_every=2, initial=0.05))
+    np.testing.assert_array_equal(curve.env_steps, [0, 200, 400])
+    np.testing.assert_array_equal(curve.gradient_steps, [0, 32, 64])  # iterations between evaluations count too
+    np.testing.assert_array_equal(curve.success, [0.05, 0.2, 0.4])
+    np.testing.assert_array_equal(curve.accuracy, [0.05, 0.1, 0.2])
+
+
+def test_curve_without_rl_evaluations_is_an_error():
+    with pytest.raises(ValueError, match="no RL evaluations"):
+        Curve.from_metrics([{"phase": "bc"}, {"phase": "final", "eval/success_rate": 1.0}])
+
+
+def test_seeds_are_cut_to_the_steps_all_of_them_reached():
+    short = Curve.from_metrics(rl_rows([0.2, 0.4], 10))
+    long = Curve.from_metrics(rl_rows([0.4, 0.6, 0.8], 10))
+    stacked = SeedCurves.stack([short, long])
+    np.testing.assert_array_equal(stacked.env_steps, [100, 200])
+    np.testing.assert_allclose(stacked.success, [[0.2, 0.4], [0.4, 0.6]])
+    other_profile = Curve.from_metrics(rl_rows([0.1, 0.2], 10, eval_every=2))
+    with pytest.raises(ValueError, match="different env steps"):
+        SeedCurves.stack([short, other_profile])
+
+
+def test_table_gives_mean_and_spread_over_seeds():
+    a = SeedCurves.stack([Curve.from_metrics(rl_rows([0.2, 0.4], 16)), Curve.from_metrics(rl_rows([0.4, 0.8], 16))])
+    b = SeedCurves.stack([Curve.from_metrics(rl_rows([0.5, 0.5], 48))] * 2)
+    table = curves_table("frozenlake-4x4", {"RL_f": a, "RL_b": b})
+    assert "| 200 | 60.0 ± 20.0 | 32 | 50.0 ± 0.0 | 96 |" in table
+    assert "| RL_f | 2 | 60.0 ± 20.0 | 30.00 ± 10.00 | 45.0 |" in table
+
+
+def test_compare_runs_each_row_and_seed_once(tmp_path):
+    tiny = dict(image_size=16, num_envs=2, rollout_steps=16, eval_episodes=2, eval_interval=1, iterations=2,
+                precision="fp32")
+    table = compare("frozenlake-4x4", ["RL_f", "RL_b"], [0, 1], tmp_path, **tiny)
+    for row in ("rl_f", "rl_b"):
+        for seed in (0, 1):
+            assert (tmp_path / row / f"seed{seed}" / "report.json").exists()
+    assert (tmp_path / "curves.png").stat().st_size > 0
+    assert (tmp_path / "curves.md").read_text().strip() == table
+    before = (tmp_path / "rl_f" / "seed0" / "metrics.jsonl").stat().st_mtime_ns
+    assert compare("frozenlake-4x4", ["RL_f"], [0], tmp_path, **tiny).startswith("### frozenlake-4x4")
+    assert (tmp_path / "rl_f" / "seed0" / "metrics.jsonl").stat().st_mtime_ns == before  # found, not rerun

@@ -1,0 +1,159 @@
+"""Learning curves of Table 1 rows over several seeds, side by side at the same env steps.
+
+    python -m training.compare --task frozenlake-4x4 --row RL_f --row RL_b --seed 0 --seed 1 --seed 2 \\
+        --out runs/rl_f_vs_rl_b
+
+Each (row, seed) is an ordinary ``cerl-train`` run in ``OUT/<task>/<row>/seed<k>``, skipped when its
+``report.json`` exists, so an interrupted comparison continues where it stopped. Every row evaluates
+at the same env-step counts (the profile fixes the rollout length), so the curves line up.
+
+Writes ``OUT/<task>/curves.md`` (evaluation success and decision accuracy, mean and standard
+deviation over seeds at every evaluated env-step count, with the optimizer steps taken to get
+there, then a summary per row) and ``OUT/<task>/curves.png`` (success against env steps and
+against optimizer steps: RL_b makes about n_t times as many optimizer steps per env step as RL_f,
+one row per decision instead of one per step).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import click
+import numpy as np
+
+from cerl_deploy.envs import TASKS
+from training.plots import read_metrics
+from training.table import ROWS, run_row, slug
+
+
+@dataclass
+class Curve:
+    """One run's evaluation curve: arrays over its evaluations (iteration 0 = the initial policy, if any)."""
+
+    env_steps: np.ndarray
+    gradient_steps: np.ndarray
+    success: np.ndarray
+    accuracy: np.ndarray
+
+    @classmethod
+    def from_metrics(cls, rows: list[dict]) -> "Curve":
+        steps, grads, success, accuracy = [], [], [], []
+        total_grads = 0
+        for r in rows:
+            if r.get("phase") != "rl":
+                continue
+            total_grads += r.get("ppo/gradient_steps", 0)
+            if "eval/success_rate" in r:
+                steps.append(r["env_steps"])
+                grads.append(total_grads)
+                success.append(r["eval/success_rate"])
+                accuracy.append(r["eval/decision_accuracy"])
+        if not steps:
+            raise ValueError("no RL evaluations in these metrics")
+        return cls(*(np.asarray(a, dtype=float) for a in (steps, grads, success, accuracy)))
+
+
+@dataclass
+class SeedCurves:
+    """The curves of one row over its seeds, cut to the env steps every seed reached."""
+
+    env_steps: np.ndarray
+    gradient_steps: np.ndarray  # [seeds, evals]
+    success: np.ndarray  # [seeds, evals]
+    accuracy: np.ndarray  # [seeds, evals]
+
+    @classmethod
+    def stack(cls, curves: list[Curve]) -> "SeedCurves":
+        n = min(len(c.env_steps) for c in curves)
+        steps = curves[0].env_steps[:n]
+        if any(not np.array_equal(c.env_steps[:n], steps) for c in curves):
+            raise ValueError("the seeds evaluated at different env steps (different profiles?)")
+        take = lambda name: np.stack([getattr(c, name)[:n] for c in curves])  # noqa: E731
+        return cls(steps, take("gradient_steps"), take("success"), take("accuracy"))
+
+
+def curves_table(task: str, rows: dict[str, SeedCurves]) -> str:
+    """Markdown: success % (mean +- std over seeds) and optimizer steps per row at each env-step count."""
+    seeds = {name: len(c.success) for name, c in rows.items()}
+    head = " | ".join(f"{name} success % ({seeds[name]} seeds) | {name} optimizer steps" for name in rows)
+    lines = [f"### {task}: evaluation success at the same env steps", "",
+             f"| env steps | {head} |", "|---|" + "---|---|" * len(rows)]
+    common = min(len(c.env_steps) for c in rows.values())
+    reference = next(iter(rows.values())).env_steps
+    for k in range(common):
+        cells = []
+        for c in rows.values():
+            cells += [f"{100 * c.success[:, k].mean():.1f} ± {100 * c.success[:, k].std():.1f}",
+                      f"{c.gradient_steps[:, k].mean():,.0f}"]
+        lines.append(f"| {reference[k]:,.0f} | " + " | ".join(cells) + " |")
+    lines += ["", "| row | seeds | final success % | final decision accuracy % | mean success over the curve % |",
+              "|---|---|---|---|---|"]
+    for name, c in rows.items():
+        final, acc = 100 * c.success[:, -1], 100 * c.accuracy[:, -1]
+        lines.append(f"| {name} | {len(final)} | {final.mean():.1f} ± {final.std():.1f} | "
+                     f"{acc.mean():.2f} ± {acc.std():.2f} | {100 * c.success.mean():.1f} |")
+    return "\n".join(lines)
+
+
+def plot_curves(task: str, rows: dict[str, SeedCurves], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), dpi=110, sharey=True)
+    for k, (name, c) in enumerate(rows.items()):
+        color = f"C{k}"
+        mean = 100 * c.success.mean(0)
+        axes[0].plot(c.env_steps, mean, color=color, marker="o", ms=3, label=f"{name} (mean of {len(c.success)})")
+        axes[0].fill_between(c.env_steps, 100 * c.success.min(0), 100 * c.success.max(0), color=color, alpha=0.15)
+        for seed_success, seed_grads in zip(c.success, c.gradient_steps):
+            axes[1].plot(seed_grads, 100 * seed_success, color=color, alpha=0.5, lw=1)
+        axes[1].plot(c.gradient_steps.mean(0), mean, color=color, lw=2, label=name)
+    axes[0].set_xlabel("env steps")
+    axes[1].set_xlabel("optimizer steps")
+    axes[0].set_ylabel("evaluation success (%)")
+    for ax in axes:
+        ax.set_ylim(-2, 102)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right", fontsize=8)
+    fig.suptitle(f"{task}: mean over seeds, band = min..max (left), one line per seed (right)")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+@click.command()
+@click.option("--task", required=True, type=click.Choice(list(TASKS)))
+@click.option("--row", "rows", multiple=True, required=True, type=click.Choice(list(ROWS)))
+@click.option("--seed", "seeds", multiple=True, type=int, default=(0, 1, 2), show_default=True)
+@click.option("--out", type=click.Path(file_okay=False), default="runs/compare", show_default=True)
+@click.option("--profile", type=click.Choice(["cpu", "paper"]), default="cpu", show_default=True)
+@click.option("--threads", type=click.IntRange(min=1), default=None, help="torch threads per run.")
+def main(task, rows, seeds, out, profile, threads) -> None:
+    """Run every (row, seed), then write OUT/TASK/curves.md and OUT/TASK/curves.png."""
+    folder = Path(out) / task
+    table = compare(task, rows, seeds, folder, profile, threads)
+    click.echo(table)
+    click.echo(f"wrote {folder / 'curves.md'} and {folder / 'curves.png'}")
+
+
+def compare(task: str, rows, seeds, folder: Path, profile: str = "cpu", threads: int | None = None,
+            **overrides) -> str:
+    """Run (or find) every (row, seed) in ``folder``, write the table and the plot; returns the table."""
+    curves = {}
+    for row in rows:
+        runs = []
+        for seed in seeds:
+            run = folder / slug(row) / f"seed{seed}"
+            run_row(task, row, run, seed, profile, threads, **overrides)
+            runs.append(Curve.from_metrics(read_metrics(run / "metrics.jsonl")))
+        curves[row] = SeedCurves.stack(runs)
+    table = curves_table(task, curves)
+    (folder / "curves.md").write_text(table + "\n")
+    plot_curves(task, curves, folder / "curves.png")
+    return table
+
+if __name__ == "__main__":
+    main()
