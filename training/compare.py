@@ -2,6 +2,7 @@
 
     python -m training.compare --task frozenlake-4x4 --row RL_f --row RL_b --seed 0 --seed 1 --seed 2 \\
         --out runs/rl_f_vs_rl_b
+    python -m training.compare --task frozenlake-4x4 --row RL_f --minibatch-size 64 --out runs/rl_f_mb64
 
 Each (row, seed) is an ordinary ``cerl-train`` run in ``OUT/<task>/<row>/seed<k>``, skipped when its
 ``report.json`` exists, so an interrupted comparison continues where it stopped. Every row evaluates
@@ -22,7 +23,9 @@ from pathlib import Path
 import click
 import numpy as np
 
+from cerl_deploy.cli import reports_errors
 from cerl_deploy.envs import TASKS
+from cerl_deploy.errors import CerlError
 from training.plots import read_metrics
 from training.table import ROWS, run_row, slug
 
@@ -50,7 +53,7 @@ class Curve:
                 success.append(r["eval/success_rate"])
                 accuracy.append(r["eval/decision_accuracy"])
         if not steps:
-            raise ValueError("no RL evaluations in these metrics")
+            raise CerlError("no RL evaluations in these metrics")
         return cls(*(np.asarray(a, dtype=float) for a in (steps, grads, success, accuracy)))
 
 
@@ -68,7 +71,7 @@ class SeedCurves:
         n = min(len(c.env_steps) for c in curves)
         steps = curves[0].env_steps[:n]
         if any(not np.array_equal(c.env_steps[:n], steps) for c in curves):
-            raise ValueError("the seeds evaluated at different env steps (different profiles?)")
+            raise CerlError("the seeds evaluated at different env steps (different profiles?)")
         take = lambda name: np.stack([getattr(c, name)[:n] for c in curves])  # noqa: E731
         return cls(steps, take("gradient_steps"), take("success"), take("accuracy"))
 
@@ -131,10 +134,15 @@ def plot_curves(task: str, rows: dict[str, SeedCurves], path: Path) -> None:
 @click.option("--out", type=click.Path(file_okay=False), default="runs/compare", show_default=True)
 @click.option("--profile", type=click.Choice(["cpu", "paper"]), default="cpu", show_default=True)
 @click.option("--threads", type=click.IntRange(min=1), default=None, help="torch threads per run.")
-def main(task, rows, seeds, out, profile, threads) -> None:
+@click.option("--iterations", type=click.IntRange(min=1), default=None, help="PPO iterations (default: the profile's).")
+@click.option("--minibatch-size", type=click.IntRange(min=1), default=None,
+              help="PPO transitions per gradient step for every row (default: the profile's).")
+@reports_errors
+def main(task, rows, seeds, out, profile, threads, iterations, minibatch_size) -> None:
     """Run every (row, seed), then write OUT/TASK/curves.md and OUT/TASK/curves.png."""
     folder = Path(out) / task
-    table = compare(task, rows, seeds, folder, profile, threads)
+    overrides = {k: v for k, v in (("iterations", iterations), ("minibatch_size", minibatch_size)) if v is not None}
+    table = compare(task, rows, seeds, folder, profile, threads, **overrides)
     click.echo(table)
     click.echo(f"wrote {folder / 'curves.md'} and {folder / 'curves.png'}")
 

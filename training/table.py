@@ -11,11 +11,15 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import click
 
+from cerl_deploy.cli import reports_errors
 from cerl_deploy.envs import TASKS
+from cerl_deploy.errors import CerlError
+from cerl_deploy.tree import TreeSpec
 from training.config import TrainArgs
 
 # (row name as in Table 1, TrainArgs overrides)
@@ -38,16 +42,23 @@ def slug(row: str) -> str:
 
 def run_row(task: str, row: str, folder: Path, seed: int, profile: str, threads: int | None = None,
             **overrides) -> dict:
-    """One Table 1 row as a ``cerl-train`` run in ``folder``; ``overrides`` are further TrainArgs fields."""
+    """One Table 1 row as a ``cerl-train`` run in ``folder``; ``overrides`` are further TrainArgs fields.
+
+    A finished run found in ``folder`` is returned as it is, after checking that it was trained
+    with the same settings (a CerlError names the ones that differ).
+    """
+    from training.train import changed_settings, default_tree, run_config, train
+
+    args = TrainArgs(task=task, seed=seed, out=str(folder), profile=profile, threads=threads, **ROWS[row], **overrides)
     report_path = folder / "report.json"
     if report_path.exists():
+        config = run_config(args.resolved(), TreeSpec.load(default_tree(task)))
+        changed = changed_settings(json.loads((folder / "config.json").read_text()), config)
+        if changed:
+            raise CerlError(f"{folder}: a finished run with other settings ({', '.join(changed)}); use another --out")
         return json.loads(report_path.read_text())
-    from training.train import train
-
     start = time.time()
-    resume = (folder / "config.json").exists()
-    report = train(TrainArgs(task=task, seed=seed, out=str(folder), profile=profile, resume=resume, threads=threads,
-                             **ROWS[row], **overrides), progress=True)
+    report = train(replace(args, resume=(folder / "config.json").exists()), progress=True)
     metrics = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
     sps = [m["sps"] for m in metrics if "sps" in m]
     report.update(wall_time_s=round(time.time() - start, 1), mean_sps=round(sum(sps) / len(sps), 1) if sps else None)
@@ -101,6 +112,7 @@ def plot(results: dict[str, dict[str, dict]], path: Path) -> None:
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--profile", type=click.Choice(["cpu", "paper"]), default="cpu", show_default=True)
 @click.option("--threads", type=click.IntRange(min=1), default=None, help="torch threads per run.")
+@reports_errors
 def main(tasks, rows, out, seed, profile, threads) -> None:
     """Run Table 1 rows and write OUT/table.md and OUT/table.png."""
     out = Path(out)

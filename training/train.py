@@ -92,17 +92,26 @@ _RESUMABLE = ("out", "threads", "vlm")
 _VLM_FIXED = ("model", "prompt_file")
 
 
+def changed_settings(before: dict, now: dict) -> list[str]:
+    """Settings of ``config.json`` that ``now`` (a run's config dict) changes, ignoring :data:`_RESUMABLE`."""
+    now = json.loads(json.dumps(now))
+    # a key that a folder written by an older version lacks is unchanged when it is at its default
+    changed = sorted(k for k in now if k not in _RESUMABLE
+                     and (now[k] not in ([], None) if k not in before else before[k] != now[k]))
+    vlm_before, vlm_now = before.get("vlm") or {}, now.get("vlm") or {}
+    return changed + [f"vlm.{k}" for k in _VLM_FIXED if vlm_before.get(k) != vlm_now.get(k)]
+
+
+def run_config(cfg: ResolvedArgs, tree: TreeSpec) -> dict:
+    """What ``config.json`` holds: every resolved setting and the tree's hash."""
+    return {**cfg.to_dict(), "tree_sha256": tree.sha256}
+
+
 def _write_config(cfg: ResolvedArgs, tree: TreeSpec, out: Path, resume: bool) -> None:
-    config = {**cfg.to_dict(), "tree_sha256": tree.sha256}
+    config = run_config(cfg, tree)
     path = out / "config.json"
     if resume and path.exists():
-        before = json.loads(path.read_text())
-        now = json.loads(json.dumps(config))
-        # a key that a folder written by an older version lacks is unchanged when it is at its default
-        changed = sorted(k for k in now if k not in _RESUMABLE
-                         and (now[k] not in ([], None) if k not in before else before[k] != now[k]))
-        vlm_before, vlm_now = before.get("vlm") or {}, now.get("vlm") or {}
-        changed += [f"vlm.{k}" for k in _VLM_FIXED if vlm_before.get(k) != vlm_now.get(k)]
+        changed = changed_settings(json.loads(path.read_text()), config)
         if changed:
             raise CerlError(f"{path}: --resume with different settings ({', '.join(changed)}); use a new --out")
     elif not resume and (out / "metrics.jsonl").exists():

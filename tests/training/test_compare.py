@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from cerl_deploy.errors import CerlError
 from training.compare import Curve, SeedCurves, compare, curves_table
 
 
@@ -27,7 +28,7 @@ def test_curve_counts_optimizer_steps_up_to_each_evaluation():
 
 
 def test_curve_without_rl_evaluations_is_an_error():
-    with pytest.raises(ValueError, match="no RL evaluations"):
+    with pytest.raises(CerlError, match="no RL evaluations"):
         Curve.from_metrics([{"phase": "bc"}, {"phase": "final", "eval/success_rate": 1.0}])
 
 
@@ -38,7 +39,7 @@ def test_seeds_are_cut_to_the_steps_all_of_them_reached():
     np.testing.assert_array_equal(stacked.env_steps, [100, 200])
     np.testing.assert_allclose(stacked.success, [[0.2, 0.4], [0.4, 0.6]])
     other_profile = Curve.from_metrics(rl_rows([0.1, 0.2], 10, eval_every=2))
-    with pytest.raises(ValueError, match="different env steps"):
+    with pytest.raises(CerlError, match="different env steps"):
         SeedCurves.stack([short, other_profile])
 
 
@@ -62,3 +63,5 @@ def test_compare_runs_each_row_and_seed_once(tmp_path):
     before = (tmp_path / "rl_f" / "seed0" / "metrics.jsonl").stat().st_mtime_ns
     assert compare("frozenlake-4x4", ["RL_f"], [0], tmp_path, **tiny).startswith("### frozenlake-4x4")
     assert (tmp_path / "rl_f" / "seed0" / "metrics.jsonl").stat().st_mtime_ns == before  # found, not rerun
+    with pytest.raises(CerlError, match=r"other settings \(iterations\)"):
+        compare("frozenlake-4x4", ["RL_f"], [0], tmp_path, **{**tiny, "iterations": 3})
