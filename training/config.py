@@ -91,7 +91,10 @@ PROFILES = {
         name="cpu", image_size=64, rl_iterations_short=60, rl_iterations_long=80, rollout_steps=1024,
         num_envs=16, lr=2.5e-4, anneal_lr=True, eval_interval=5, eval_episodes=100,
         ppo=PPOConfig(epochs=4, minibatch_size=256, clip=0.2, value_coef=0.5, entropy_coef=0.05),
-        supervised=SupervisedConfig(batch_size=64, epochs=60, patience=15, lr=1e-3),
+        # Table 5's 100 epochs and patience 30: FrozenLake 8x8's BC sat on the per-query base rates
+        # (82.2% validation accuracy) for 25 epochs before it learned the images; patience 15 had
+        # stopped it there (BC success 0% -> 21%, the best epoch picked by validation accuracy).
+        supervised=SupervisedConfig(batch_size=64, epochs=100, patience=30, lr=1e-3),
         # 3,000 labels instead of the paper's 10,000 on the larger tasks: BC on EZPoints' 10,000
         # (16,923 kept pairs with repeats) took 18 s an epoch here, longer than the RL phase.
         budget_small=1000, budget_large=3000, dagger_quota_small=100, dagger_quota_large=300,

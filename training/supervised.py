@@ -46,9 +46,19 @@ class SupervisedConfig:
     epochs: int = 100
     """Maximum number of epochs."""
     patience: int = 30
-    """Stop after this many epochs without a better validation loss; the best weights are kept."""
+    """Stop after this many epochs without a better validation score; the best weights are kept."""
     lr: float = 1e-4
     """Adam learning rate."""
+    select: str = "accuracy"
+    """Validation score of the best epoch: ``accuracy`` (ties broken by the lower loss) or ``loss``.
+
+    The tree acts on greedy decisions, so accuracy is what matters; the loss keeps rising on
+    confident mistakes long after the accuracy stops improving (BabyAI GoTo, 10,000 labels: the
+    lowest loss at epoch 4 with 82.9% accuracy, 88.0% by epoch 18)."""
+
+    def __post_init__(self) -> None:
+        if self.select not in ("accuracy", "loss"):
+            raise ValueError(f"select must be 'accuracy' or 'loss', got {self.select!r}")
 
 
 def pair_logits(model: ConditionClassifier, images: np.ndarray | torch.Tensor, query_ids: np.ndarray | torch.Tensor) -> torch.Tensor:
@@ -93,7 +103,7 @@ class FitResult:
     epochs_run: int
     best_epoch: int
     best_val_loss: float
-    val_accuracy: float
+    val_accuracy: float  # of the kept (best) weights
     test_accuracy: float
     sizes: tuple[int, int, int]
     history: list[dict[str, float]] = field(default_factory=list)
@@ -101,11 +111,11 @@ class FitResult:
 
 def fit_supervised(model: ConditionClassifier, pairs: LabeledPairs, cfg: SupervisedConfig, rng: np.random.Generator,
                    precision: str, on_epoch=None) -> FitResult:
-    """Train on an 8:1:1 split with early stopping on validation loss; leaves the best weights in ``model``."""
+    """Train on an 8:1:1 split with early stopping on validation (``cfg.select``); leaves the best weights in ``model``."""
     train_idx, val_idx, test_idx = split_811(len(pairs), rng)
     train, val, test = pairs.take(train_idx), pairs.take(val_idx), pairs.take(test_idx)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    best_loss, best_epoch, best_state, history = float("inf"), 0, copy.deepcopy(model.state_dict()), []
+    best_score, best_loss, best_epoch, best_state, history = None, float("inf"), 0, copy.deepcopy(model.state_dict()), []
     epoch = 0
     for epoch in range(1, cfg.epochs + 1):
         model.train()
@@ -121,8 +131,9 @@ def fit_supervised(model: ConditionClassifier, pairs: LabeledPairs, cfg: Supervi
         history.append({"epoch": epoch, "val_loss": val_loss, "val_accuracy": val_acc})
         if on_epoch is not None:
             on_epoch(history[-1])
-        if val_loss < best_loss:
-            best_loss, best_epoch, best_state = val_loss, epoch, copy.deepcopy(model.state_dict())
+        score = (val_acc, -val_loss) if cfg.select == "accuracy" else (-val_loss,)
+        if best_score is None or score > best_score:
+            best_score, best_loss, best_epoch, best_state = score, val_loss, epoch, copy.deepcopy(model.state_dict())
         elif epoch - best_epoch >= cfg.patience:
             break
     model.load_state_dict(best_state)

@@ -93,10 +93,13 @@ _VLM_FIXED = ("model", "prompt_file")
 
 
 def changed_settings(before: dict, now: dict) -> list[str]:
-    """Settings of ``config.json`` that ``now`` (a run's config dict) changes, ignoring :data:`_RESUMABLE`."""
+    """Settings of ``config.json`` that ``now`` (a run's config dict) changes, ignoring :data:`_RESUMABLE`
+    and the imitation settings of an RL run that has no imitation phase (it never reads them)."""
     now = json.loads(json.dumps(now))
+    imitation = now["method"] in ("bc", "dagger") or now["init"] != "none"
+    ignored = _RESUMABLE if imitation else (*_RESUMABLE, "supervised", "dagger")
     # a key that a folder written by an older version lacks is unchanged when it is at its default
-    changed = sorted(k for k in now if k not in _RESUMABLE
+    changed = sorted(k for k in now if k not in ignored
                      and (now[k] not in ([], None) if k not in before else before[k] != now[k]))
     vlm_before, vlm_now = before.get("vlm") or {}, now.get("vlm") or {}
     return changed + [f"vlm.{k}" for k in _VLM_FIXED if vlm_before.get(k) != vlm_now.get(k)]

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch
 
 from cerl_deploy.tree import TreeSpec
@@ -63,3 +64,24 @@ def test_early_stopping_keeps_the_best_epoch():
     # lr 0: the validation loss never improves after epoch 1, so training stops 3 epochs later.
     assert (result.best_epoch, result.epochs_run) == (1, 4)
     assert result.sizes == (32, 4, 4)
+
+
+@pytest.mark.parametrize("select, best_epoch", [("accuracy", 4), ("loss", 2)])
+def test_best_epoch_by_validation_accuracy_or_loss(monkeypatch, select, best_epoch):
+    import training.supervised as supervised
+
+    # (loss, accuracy) per validation pass: the loss bottoms out at epoch 2, the accuracy peaks at 4
+    # (epoch 3 ties epoch 2's accuracy with a higher loss, so it is not better).
+    scripted = iter([(0.5, 0.70), (0.3, 0.80), (0.4, 0.80), (0.6, 0.90), (0.7, 0.85), (0.8, 0.85), (0.9, 0.85),
+                     (1.0, 0.85), (1.0, 0.85)])
+    monkeypatch.setattr(supervised, "evaluate_pairs", lambda *a, **k: next(scripted))
+    rng = np.random.default_rng(0)
+    pairs = LabeledPairs(rng.integers(0, 256, (40, 16, 16, 3), dtype=np.uint8), rng.integers(0, 2, 40), rng.random(40) < 0.5)
+    model = ConditionClassifier(ClassifierConfig(vocab_size=2, image_size=16))
+    result = fit_supervised(model, pairs, SupervisedConfig(epochs=7, patience=10, lr=1e-3, select=select), rng, "fp32")
+    assert result.best_epoch == best_epoch and result.epochs_run == 7
+
+
+def test_unknown_selection_metric_is_refused():
+    with pytest.raises(ValueError, match="select"):
+        SupervisedConfig(select="f1")
