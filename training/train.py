@@ -17,8 +17,8 @@ Metric names (fixed): ``phase`` (``bc``, ``dagger``, ``rl``, ``final``), ``itera
 ``env_steps``, ``wall_time_s``, ``sps`` (env steps per second of the iteration), ``lr``,
 ``labels_spent``, ``loss/policy``, ``loss/value``, ``loss/entropy``, ``loss/er``, ``ppo/approx_kl``,
 ``ppo/clipfrac``, ``ppo/gradient_steps`` (optimizer steps of the iteration), ``rollout/episodes``,
-``rollout/return``, ``rollout/length``,
-``rollout/success_rate``, ``sup/val_loss``, ``sup/val_accuracy`` (per supervised epoch),
+``rollout/return``, ``rollout/length``, ``rollout/success_rate``, ``sup/val_loss``,
+``sup/val_accuracy`` (per supervised epoch),
 ``eval/success_rate``, ``eval/decision_accuracy``, ``eval/mean_return``, ``eval/mean_length``,
 ``eval/inference_s_per_episode``, ``eval/episodes``; with ``--expert vlm`` the ``final`` row (and a
 ``phase: "expert_failure"`` row when the VLM stops answering) also has ``expert/answers``,
