@@ -1,7 +1,8 @@
 """Buying expert labels: expert-driven episodes for BC, and DAgger with a fixed budget.
 
-Both roll the tree out one tick at a time in single envs (the expert's answers steer the traversal,
-so a tick's queries are only known one after the other) and buy every label through a
+The expert's answers steer the traversal, so a tick's queries are only known one after the
+other. BC's expert-driven episodes can run several in lockstep to hand a concurrent expert (a VLM)
+one batch per round; DAgger rolls out one episode at a time. Every label is bought through a
 :class:`~training.experts.LabelingSession`, which commits it to the label store before use.
 
 Training episodes draw their seeds from ``[0, EVAL_SEED_BASE)``, so they never replay an
@@ -78,43 +79,130 @@ def _episode_seeds(seed: int):
         yield int(rng.integers(0, EVAL_SEED_BASE))
 
 
+class _Unanswered(Exception):
+    """Internal: a tick reached a condition whose label is not bought yet."""
+
+    def __init__(self, query_id: int):
+        self.query_id = query_id
+
+
+class _ExpertEpisode:
+    """One env playing expert-driven episodes; a tick is replayed until every label it needs is known."""
+
+    def __init__(self, task: str, spec: TreeSpec, image_size: int):
+        self.env = make_env(task, image_size=image_size)
+        self.executor = Executor(spec)
+        self.vocabulary = spec.vocabulary
+
+    def start(self, episode: int, seed: int) -> None:
+        self.episode, self.step, self.done, self.success = episode, 0, False, False
+        self.obs, _ = self.env.reset(seed=seed)
+        self.answers: dict[int, bool] = {}  # labels of this step's queries so far
+        self.rows: list[tuple[np.ndarray, int, bool]] = []  # one per visited condition, in order
+
+    def _answer(self, query_id: int) -> bool:
+        if query_id not in self.answers:
+            raise _Unanswered(query_id)
+        return self.answers[query_id]
+
+    def request(self, query_id: int) -> LabelRequest:
+        return LabelRequest.from_env(self.env, self.obs, self.vocabulary[query_id], episode=self.episode, step=self.step)
+
+    def advance(self, action_index: dict[str, int]) -> int | None:
+        """Tick and act until the episode ends (``None``) or a tick needs a label not known yet (its query id)."""
+        while not self.done:
+            try:
+                result = self.executor.tick(self._answer)
+            except _Unanswered as missing:
+                return missing.query_id
+            self.rows += [(self.obs, v.query_id, v.decision) for v in result.visits]
+            self.obs, _, terminated, truncated, info = self.env.step(action_index[result.action])
+            self.answers, self.step = {}, self.step + 1
+            self.done, self.success = terminated or truncated, bool(info.get("success"))
+        return None
+
+    def pairs(self) -> LabeledPairs:
+        return LabeledPairs(np.stack([r[0] for r in self.rows]), np.array([r[1] for r in self.rows], dtype=np.int64),
+                            np.array([r[2] for r in self.rows], dtype=bool))
+
+
+def _episodes_at_once(parallel: int, left: int, asked: int, finished: int) -> int:
+    """How many expert episodes may run together, ``left`` labels from the end of the budget.
+
+    An episode cut by the end of the budget is thrown away, so the episodes running when the
+    budget ends waste what they bought. The first episode runs alone (it measures how many
+    distinct labels an episode asks for); after it, as many run as ``left`` can finish, up to
+    ``parallel``. ``left`` and ``asked`` count the distinct pairs asked for, bought or found in the
+    store, so a replay over a filled store runs the same episodes side by side as the first run.
+    """
+    if finished == 0:
+        return 1
+    per_episode = asked / finished  # counts the labels of running episodes too: errs towards fewer
+    return parallel if per_episode == 0 else max(1, min(parallel, int(left // per_episode)))
+
+
 def collect_expert_episodes(task: str, spec: TreeSpec, session: LabelingSession, image_size: int, seed: int,
-                            max_idle_episodes: int = 50) -> tuple[LabeledPairs | None, CollectStats]:
+                            max_idle_episodes: int = 50, parallel: int = 1) -> tuple[LabeledPairs | None, CollectStats]:
     """BC data: expert-driven episodes until the budget is spent; only successful episodes are kept.
 
-    Ends at the first label the budget cannot pay for, or after ``max_idle_episodes`` episodes in a
-    row that asked nothing new. Labels found in the store are free, so a re-run replays for free.
+    Up to ``parallel`` episodes run in lockstep, so that an expert answering concurrently (a VLM)
+    gets their pending queries in one call: each round, every episode plays until a tick reaches a
+    condition without a label, those requests are bought together, and the ticks are replayed
+    with the new labels (py_trees replays a tick in tens of microseconds; a VLM label takes about
+    a second). Fewer run near the end of the budget (:func:`_episodes_at_once`); with
+    ``parallel=1`` this is one episode after the other. Episode ``i`` always gets the ``i``-th
+    training seed, so a re-run replays the same episodes and finds their labels in the store.
+
+    Ends at the first label the budget cannot pay for (the episodes still running are dropped), or
+    after ``max_idle_episodes`` finished episodes in a row that asked nothing new.
     """
-    env = make_env(task, image_size=image_size)
-    executor = Executor(spec)
-    action_index = {label: env.action_index(label) for label in spec.actions}
-    stats, kept, idle, seen = CollectStats(), [], 0, set()
-    for episode, episode_seed in enumerate(_episode_seeds(seed)):
+    seeds = _episode_seeds(seed)
+    players = [_ExpertEpisode(task, spec, image_size) for _ in range(max(1, parallel))]
+    action_index = {label: players[0].env.action_index(label) for label in spec.actions}
+    stats, kept, idle, seen, spent_before = CollectStats(), [], 0, set(), session.spent
+    asked: set[tuple[str, int]] = set()  # distinct (image, query) pairs asked for so far
+    running: list[_ExpertEpisode] = []
+    started = 0
+
+    def fill() -> None:  # start episodes in the free players, as many as the budget allows
+        nonlocal started
+        allowed = _episodes_at_once(len(players), session.budget - len(asked), len(asked), stats.episodes)
+        for player in [p for p in players if p not in running][:max(0, allowed - len(running))]:
+            player.start(started, next(seeds))
+            running.append(player)
+            started += 1
+
+    fill()
+    while running:
+        pending: list[tuple[_ExpertEpisode, int]] = []
+        for player in list(running):
+            missing = player.advance(action_index)
+            if missing is not None:
+                pending.append((player, missing))
+                continue
+            running.remove(player)  # its episode ended
+            stats.episodes += 1
+            stats.env_steps += player.step
+            new = {(LabelStore.image_key(img), q) for img, q, _ in player.rows} - seen
+            seen |= new
+            idle = 0 if new else idle + 1
+            if player.success and player.rows:
+                stats.successful_episodes += 1
+                kept.append(player.pairs())
         if idle >= max_idle_episodes:
             stats.stopped_idle = True
             break
-        spent_before = session.spent
-        labeler = _EpisodeLabeler(env, session, spec.vocabulary, episode, limit=session.budget)
-        obs, info = env.reset(seed=episode_seed)
-        done, step, out_of_budget = False, 0, False
-        try:
-            while not done:
-                result = executor.tick(lambda q, obs=obs, step=step: labeler.label(obs, q, step))
-                obs, _, terminated, truncated, info = env.step(action_index[result.action])
-                done, step = terminated or truncated, step + 1
-        except _QuotaReached:
-            out_of_budget = True
-        stats.episodes += 1
-        stats.env_steps += step
-        stats.labels_bought += session.spent - spent_before
-        new = {(LabelStore.image_key(img), q) for img, q, _ in labeler.rows} - seen
-        seen |= new
-        idle = 0 if new else idle + 1
-        if done and info.get("success") and labeler.rows:
-            stats.successful_episodes += 1
-            kept.append(labeler.pairs())
-        if out_of_budget:
-            break
+        if pending:
+            asked.update((LabelStore.image_key(player.obs), q) for player, q in pending)
+            labels = session.try_label([player.request(q) for player, q in pending])
+            if any(label is None for label in labels):  # the budget is spent
+                stats.episodes += len(running)
+                stats.env_steps += sum(p.step for p in running)
+                break
+            for (player, query_id), label in zip(pending, labels):
+                player.answers[query_id] = label
+        fill()
+    stats.labels_bought = session.spent - spent_before
     pairs = LabeledPairs.concat(kept) if kept else None
     stats.pairs_kept = len(pairs) if pairs is not None else 0
     return pairs, stats

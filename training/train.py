@@ -249,7 +249,9 @@ def _imitation_phase(cfg: ResolvedArgs, spec, model, session, log: MetricsLog, o
                               precision, on_iteration=on_iteration, initial=_store_pairs(session, spec))
         bar.close()
     else:
-        pairs, stats = collect_expert_episodes(cfg.task, spec, session, cfg.image_size, cfg.seed)
+        # a VLM answers up to its concurrency at once: that many expert episodes run in lockstep
+        parallel = cfg.vlm.concurrency if cfg.vlm is not None else 1
+        pairs, stats = collect_expert_episodes(cfg.task, spec, session, cfg.image_size, cfg.seed, parallel=parallel)
         log.write(phase="bc", labels_spent=session.spent, collect_episodes=stats.episodes,
                   collect_successful_episodes=stats.successful_episodes, pairs_kept=stats.pairs_kept,
                   stopped_idle=stats.stopped_idle)

@@ -48,6 +48,75 @@ def test_bc_collection_keeps_successful_episodes_and_stops_at_the_budget(tmp_pat
         assert session.spent == 200 and np.array_equal(again.labels, pairs.labels)
 
 
+class CountingOracle(OracleExpert):
+    """The oracle, recording the size of every batch it is asked."""
+
+    def __init__(self):
+        super().__init__()
+        self.batches: list[int] = []
+
+    def answer(self, requests):
+        self.batches.append(len(requests))
+        return super().answer(requests)
+
+
+def test_parallel_episodes_hand_the_expert_one_batch_per_round(tmp_path):
+    stores = {}
+    for parallel in (1, 4):
+        with LabelStore.open(tmp_path / f"labels{parallel}.sqlite") as store:
+            expert = CountingOracle()
+            session = LabelingSession(expert, store, budget=150)
+            pairs, stats = collect_expert_episodes("frozenlake-4x4", FROZENLAKE, session, 16, seed=0, parallel=parallel)
+            assert session.spent == store.count() == stats.labels_bought == 150  # the budget, exactly
+            images, queries, labels = store.dataset(expert.name)
+            stored = {(LabelStore.image_key(i), q): bool(l) for i, q, l in zip(images, queries, labels)}
+            kept = {(LabelStore.image_key(i), FROZENLAKE.vocabulary[q]): bool(l)
+                    for i, q, l in zip(pairs.images, pairs.query_ids, pairs.labels)}
+            assert kept.items() <= stored.items()  # every kept pair is a stored label, unchanged
+            stores[parallel] = (expert.batches, stats)
+    (sequential, _), (lockstep, stats) = stores[1], stores[4]
+    assert max(sequential) == 1 and max(lockstep) == 4
+    assert sum(lockstep) >= 150 and len(lockstep) < len(sequential) / 2  # far fewer rounds for the same labels
+    assert stats.successful_episodes > 4
+
+
+@pytest.mark.parametrize("budget", [40, 400])
+def test_lockstep_narrows_near_the_end_of_the_budget(tmp_path, budget):
+    kept = []
+    for parallel in (1, 8):
+        with LabelStore.open(tmp_path / f"labels{parallel}.sqlite") as store:
+            session = LabelingSession(OracleExpert(), store, budget=budget)
+            _, stats = collect_expert_episodes("frozenlake-4x4", FROZENLAKE, session, 16, seed=1, parallel=parallel)
+            kept.append(stats.pairs_kept)
+    # eight episodes cut at the end would lose about 8 x 15 labels; narrowing keeps what one at a time keeps
+    assert kept[1] >= 0.9 * kept[0] > 0
+
+
+def test_parallel_collection_is_deterministic_and_replays_for_free(tmp_path):
+    spec = TreeSpec.load(TREES / "blackjack.json")
+    with LabelStore.open(tmp_path / "labels.sqlite") as store:
+        first, _ = collect_expert_episodes("blackjack", spec, LabelingSession(OracleExpert(), store, 120), 16, 0, parallel=3)
+        session = LabelingSession(OracleExpert(), store, 120)
+        again, _ = collect_expert_episodes("blackjack", spec, session, 16, 0, parallel=3)
+        assert session.spent == 120 and store.count() == 120  # nothing bought the second time
+    for name in ("images", "query_ids", "labels"):
+        assert np.array_equal(getattr(first, name), getattr(again, name))
+
+
+def test_parallel_collection_finds_every_pair_of_a_small_task(tmp_path):
+    spec = TreeSpec.load(TREES / "numberline.json")
+    found = []
+    for parallel in (1, 5):
+        with LabelStore.open(tmp_path / f"labels{parallel}.sqlite") as store:
+            session = LabelingSession(OracleExpert(), store, budget=1000)
+            _, stats = collect_expert_episodes("numberline", spec, session, 16, seed=0, parallel=parallel,
+                                               max_idle_episodes=20)
+            assert stats.stopped_idle
+            images, queries, labels = store.dataset("oracle")
+            found.append({(LabelStore.image_key(i), q, bool(l)) for i, q, l in zip(images, queries, labels)})
+    assert found[0] == found[1]
+
+
 def test_collection_stops_when_a_small_task_has_no_new_pairs(tmp_path):
     spec = TreeSpec.load(TREES / "numberline.json")
     with LabelStore.open(tmp_path / "labels.sqlite") as store:

@@ -68,6 +68,19 @@ def test_vlm_expert_trains_exactly_like_the_oracle(server, tmp_path, monkeypatch
     assert SECRET not in a.output
 
 
+def test_bc_labels_several_expert_episodes_at_once_for_a_concurrent_vlm(server, tmp_path, monkeypatch):
+    monkeypatch.setenv("CERL_TEST_KEY", SECRET)
+    server.delay_s = 0.05  # long enough for the requests of one round to overlap
+    run = train(tmp_path / "vlm", "--budget", "150", *vlm(server, "--vlm-concurrency", "4"))
+    assert run.exit_code == 0, run.output
+    assert server.max_in_flight == 4  # four episodes in lockstep, their pending queries in one batch
+    pairs = answered_pairs(server)
+    assert len(pairs) == 150 == len(set(pairs))  # the budget exactly, nothing paid twice
+    with LabelStore.open(tmp_path / "vlm" / "labels.sqlite") as store:
+        assert store.count() == 150
+    assert (tmp_path / "vlm" / "dsup.npz").exists()  # successful episodes were kept
+
+
 def test_a_server_that_stays_down_stops_the_run_and_resume_pays_nothing_twice(server, tmp_path):
     server.faults.extend([None] * 10)
     server.default_fault = "500"
