@@ -41,12 +41,13 @@ class Curve:
 
     @classmethod
     def from_metrics(cls, rows: list[dict]) -> "Curve":
+        """From ``metrics.jsonl`` rows. A resumed run may repeat iterations: the last row of each counts.
+        Runs written before ``ppo/gradient_steps`` existed get NaN optimizer steps."""
+        by_iteration = {r["iteration"]: r for r in rows if r.get("phase") == "rl"}
         steps, grads, success, accuracy = [], [], [], []
-        total_grads = 0
-        for r in rows:
-            if r.get("phase") != "rl":
-                continue
-            total_grads += r.get("ppo/gradient_steps", 0)
+        total_grads = 0.0
+        for _, r in sorted(by_iteration.items()):
+            total_grads += r.get("ppo/gradient_steps", 0 if r["iteration"] == 0 else float("nan"))
             if "eval/success_rate" in r:
                 steps.append(r["env_steps"])
                 grads.append(total_grads)

@@ -27,6 +27,17 @@ def test_curve_counts_optimizer_steps_up_to_each_evaluation():
     np.testing.assert_array_equal(curve.accuracy, [0.05, 0.1, 0.2])
 
 
+def test_a_resumed_run_counts_each_iteration_once_and_old_runs_have_no_optimizer_steps():
+    rows = rl_rows([0.1, 0.2, 0.3], grads_per_iteration=16)
+    rows.insert(3, dict(rows[3], **{"eval/success_rate": 0.9}))  # iteration 3 written twice: killed, resumed
+    curve = Curve.from_metrics(rows)
+    np.testing.assert_array_equal(curve.env_steps, [100, 200, 300])
+    np.testing.assert_array_equal(curve.gradient_steps, [16, 32, 48])
+    np.testing.assert_array_equal(curve.success, [0.1, 0.2, 0.3])  # the later row wins
+    old = [{k: v for k, v in r.items() if k != "ppo/gradient_steps"} for r in rl_rows([0.5], 16)]
+    assert np.isnan(Curve.from_metrics(old).gradient_steps).all()
+
+
 def test_curve_without_rl_evaluations_is_an_error():
     with pytest.raises(CerlError, match="no RL evaluations"):
         Curve.from_metrics([{"phase": "bc"}, {"phase": "final", "eval/success_rate": 1.0}])
