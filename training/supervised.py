@@ -52,9 +52,9 @@ class SupervisedConfig:
     select: str = "accuracy"
     """Validation score of the best epoch: ``accuracy`` (ties broken by the lower loss) or ``loss``.
 
-    The tree acts on greedy decisions, so accuracy is what matters; the loss keeps rising on
-    confident mistakes long after the accuracy stops improving (BabyAI GoTo, 10,000 labels: the
-    lowest loss at epoch 4 with 82.9% accuracy, 88.0% by epoch 18)."""
+    The tree acts on greedy decisions, so accuracy is what matters; the validation loss starts
+    rising on confident mistakes while the accuracy is still improving (BabyAI GoTo, 10,000
+    labels: the lowest loss at epoch 4 with 82.9% accuracy, 88.0% by epoch 18)."""
 
     def __post_init__(self) -> None:
         if self.select not in ("accuracy", "loss"):
