@@ -69,8 +69,7 @@ class _EpisodeLabeler:
         return label
 
     def pairs(self) -> LabeledPairs:
-        return LabeledPairs(np.stack([r[0] for r in self.rows]), np.array([r[1] for r in self.rows], dtype=np.int64),
-                            np.array([r[2] for r in self.rows], dtype=bool))
+        return LabeledPairs.from_rows(self.rows)
 
 
 def _episode_seeds(seed: int):
@@ -122,8 +121,7 @@ class _ExpertEpisode:
         return None
 
     def pairs(self) -> LabeledPairs:
-        return LabeledPairs(np.stack([r[0] for r in self.rows]), np.array([r[1] for r in self.rows], dtype=np.int64),
-                            np.array([r[2] for r in self.rows], dtype=bool))
+        return LabeledPairs.from_rows(self.rows)
 
 
 def _episodes_at_once(parallel: int, left: int, asked: int, finished: int) -> int:

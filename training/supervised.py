@@ -32,6 +32,12 @@ class LabeledPairs:
         return LabeledPairs(self.images[index], self.query_ids[index], self.labels[index])
 
     @classmethod
+    def from_rows(cls, rows: list[tuple[np.ndarray, int, bool]]) -> "LabeledPairs":
+        """From ``(image, query id, label)`` tuples (at least one)."""
+        return cls(np.stack([r[0] for r in rows]), np.array([r[1] for r in rows], dtype=np.int64),
+                   np.array([r[2] for r in rows], dtype=bool))
+
+    @classmethod
     def concat(cls, parts: list["LabeledPairs"]) -> "LabeledPairs":
         return cls(np.concatenate([p.images for p in parts]), np.concatenate([p.query_ids for p in parts]),
                    np.concatenate([p.labels for p in parts]))
