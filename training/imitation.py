@@ -29,7 +29,7 @@ from training.experts import BudgetExhausted, LabelingSession, LabelRequest
 from training.label_store import LabelStore
 from training.model import ConditionClassifier
 from training.precision import inference_threads
-from training.supervised import LabeledPairs, SupervisedConfig, fit_supervised
+from training.supervised import LabeledPairs, PairSplit, SupervisedConfig, fit_supervised
 
 
 class _QuotaReached(Exception):
@@ -244,6 +244,7 @@ def run_dagger(model: ConditionClassifier, task: str, spec: TreeSpec, session: L
     rng = np.random.default_rng([seed, 0xDA])
     seeds = _episode_seeds(seed + 1)
     stats, aggregate, idle, episode = CollectStats(), [initial] if initial is not None else [], 0, 0
+    split = PairSplit()  # one for all iterations: a validation pair is never trained on later
     iteration = session.spent // max(1, cfg.quota)
     while session.remaining > 0 and idle < max_idle_episodes:
         beta = dagger_beta(cfg, iteration)
@@ -258,7 +259,9 @@ def run_dagger(model: ConditionClassifier, task: str, spec: TreeSpec, session: L
             idle = idle + 1 if session.spent == spent_before else 0
             if labeler.rows:
                 aggregate.append(labeler.pairs())  # unlike BC, every episode is kept
-        fit = fit_supervised(model, LabeledPairs.concat(aggregate), sup_cfg, rng, precision) if aggregate else None
+        fit = None
+        if aggregate:
+            fit = fit_supervised(model, LabeledPairs.concat(aggregate), sup_cfg, rng, precision, split=split)
         record = {"iteration": iteration, "beta": beta, "labels_spent": session.spent,
                   "pairs": sum(len(p) for p in aggregate), "val_accuracy": fit.val_accuracy if fit else float("nan")}
         stats.per_iteration.append(record)

@@ -7,6 +7,7 @@ cross-entropy of the classifier's (FAILURE, SUCCESS) logits for that query again
 from __future__ import annotations
 
 import copy
+import hashlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -85,6 +86,35 @@ def split_811(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray,
     return order[n_val + n_test:], order[:n_val], order[n_val:n_val + n_test]
 
 
+def pair_keys(pairs: LabeledPairs) -> list[bytes]:
+    """A digest per row that two rows share exactly when they hold the same image and query."""
+    return [hashlib.blake2b(image.tobytes() + int(query).to_bytes(4, "little"), digest_size=16).digest()
+            for image, query in zip(pairs.images, pairs.query_ids)]
+
+
+class PairSplit:
+    """Train/validation/test roles of distinct (image, query) pairs, fixed once given.
+
+    Rows that repeat a pair (an episode revisiting a state, NumberLine's 45 pairs in hundreds of
+    rows) share its role, and a pair keeps its role as data are added (DAgger's iterations): a
+    validation pair has never been trained on, so early stopping measures states the model has not
+    seen. Splitting rows instead made DAgger's validation 94-100% accurate while the model agreed
+    with the expert on 61% of its decisions on new episodes. New pairs get roles 8:1:1.
+    """
+
+    def __init__(self) -> None:
+        self._roles: dict[bytes, int] = {}  # 0 train, 1 validation, 2 test
+
+    def indices(self, pairs: LabeledPairs, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Row indices of ``pairs`` in train, validation and test; pairs not seen before get roles first."""
+        keys = pair_keys(pairs)
+        new = list(dict.fromkeys(k for k in keys if k not in self._roles))
+        for role, index in enumerate(split_811(len(new), rng)):
+            self._roles.update((new[i], role) for i in index)
+        roles = np.array([self._roles[k] for k in keys], dtype=np.int64)
+        return tuple(np.flatnonzero(roles == role) for role in range(3))
+
+
 @torch.no_grad()
 def evaluate_pairs(model: ConditionClassifier, pairs: LabeledPairs, precision: str, batch_size: int = 256) -> tuple[float, float]:
     """(mean cross-entropy, accuracy) of greedy decisions on ``pairs``."""
@@ -111,14 +141,19 @@ class FitResult:
     best_val_loss: float
     val_accuracy: float  # of the kept (best) weights
     test_accuracy: float
-    sizes: tuple[int, int, int]
+    sizes: tuple[int, int, int]  # rows in train, validation, test
     history: list[dict[str, float]] = field(default_factory=list)
 
 
 def fit_supervised(model: ConditionClassifier, pairs: LabeledPairs, cfg: SupervisedConfig, rng: np.random.Generator,
-                   precision: str, on_epoch=None) -> FitResult:
-    """Train on an 8:1:1 split with early stopping on validation (``cfg.select``); leaves the best weights in ``model``."""
-    train_idx, val_idx, test_idx = split_811(len(pairs), rng)
+                   precision: str, on_epoch=None, split: PairSplit | None = None) -> FitResult:
+    """Train on an 8:1:1 split of the distinct pairs with early stopping on validation (``cfg.select``).
+
+    Leaves the best weights in ``model``. Pass the same ``split`` to refits on growing data so that
+    pairs keep their roles; the default is a fresh one.
+    """
+    split = split if split is not None else PairSplit()
+    train_idx, val_idx, test_idx = split.indices(pairs, rng)
     train, val, test = pairs.take(train_idx), pairs.take(val_idx), pairs.take(test_idx)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     best_score, best_loss, best_epoch, best_state, history = None, float("inf"), 0, copy.deepcopy(model.state_dict()), []

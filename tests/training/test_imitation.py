@@ -8,7 +8,7 @@ from training.experts import LabelingSession, OracleExpert
 from training.imitation import DaggerConfig, collect_expert_episodes, dagger_beta, run_dagger
 from training.label_store import LabelStore
 from training.model import ClassifierConfig, ConditionClassifier
-from training.supervised import LabeledPairs, SupervisedConfig, fit_supervised
+from training.supervised import LabeledPairs, PairSplit, SupervisedConfig, fit_supervised, pair_keys
 
 FROZENLAKE = TreeSpec.load(TREES / "frozenlake.json")
 
@@ -33,6 +33,62 @@ def test_dagger_spends_exactly_the_budget_in_quota_sized_iterations(tmp_path):
     assert [r["beta"] for r in records] == [dagger_beta(DaggerConfig(), i) for i in range(4)]
     assert len(pairs) >= 95  # every labelled visit is kept, repeats of a stored pair included
     assert not stats.stopped_idle
+
+
+def test_dagger_never_validates_on_a_pair_it_trained_on(tmp_path, monkeypatch):
+    import training.imitation as imitation
+
+    splits = []  # (train keys, validation keys) of each iteration's refit
+
+    def recording_fit(model, pairs, cfg, rng, precision, split):
+        train, val, _ = split.indices(pairs, rng)
+        keys = pair_keys(pairs)
+        splits.append(({keys[i] for i in train}, {keys[i] for i in val}))
+        return fit_supervised(model, pairs, cfg, rng, precision, split=split)
+
+    monkeypatch.setattr(imitation, "fit_supervised", recording_fit)
+    model = ConditionClassifier(ClassifierConfig(vocab_size=len(FROZENLAKE.vocabulary), image_size=16))
+    with LabelStore.open(tmp_path / "labels.sqlite") as store:
+        session = LabelingSession(OracleExpert(), store, budget=120)
+        run_dagger(model, "frozenlake-4x4", FROZENLAKE, session, DaggerConfig(quota=40), SupervisedConfig(epochs=1),
+                   image_size=16, seed=0, precision="fp32")
+    assert len(splits) == 3
+    trained: set[bytes] = set()
+    for train, val in splits:
+        assert val and not val & (trained | train)
+        assert trained <= train  # a training pair stays one
+        trained |= train
+
+
+def _pairs(images: np.ndarray, query_ids) -> LabeledPairs:
+    return LabeledPairs(images, np.asarray(query_ids, dtype=np.int64), np.zeros(len(images), dtype=bool))
+
+
+def test_split_puts_every_copy_of_a_pair_in_one_role():
+    rng = np.random.default_rng(0)
+    distinct = _pairs(rng.integers(0, 256, (50, 4, 4, 3), dtype=np.uint8), rng.integers(0, 3, 50))
+    rows = distinct.take(rng.integers(0, 50, 400))  # each pair repeated about 8 times
+    train, val, test = PairSplit().indices(rows, rng)
+    keys = pair_keys(rows)
+    roles = [{keys[i] for i in part} for part in (train, val, test)]
+    assert [len(r) for r in roles if r] == [40, 5, 5]  # 8:1:1 of the 50 distinct pairs
+    assert not (roles[0] & roles[1] or roles[0] & roles[2] or roles[1] & roles[2])
+    assert sorted(np.concatenate([train, val, test]).tolist()) == list(range(400))
+
+
+def test_split_keeps_roles_as_data_grow():
+    rng = np.random.default_rng(1)
+    image = rng.integers(0, 256, (4, 4, 3), dtype=np.uint8)
+    same_image = _pairs(np.stack([image, image]), [0, 1])  # one image, two queries: two pairs
+    assert len(set(pair_keys(same_image))) == 2
+    first = _pairs(rng.integers(0, 256, (30, 4, 4, 3), dtype=np.uint8), np.zeros(30))
+    more = _pairs(rng.integers(0, 256, (20, 4, 4, 3), dtype=np.uint8), np.zeros(20))
+    split = PairSplit()
+    before = split.indices(first, rng)
+    after = split.indices(LabeledPairs.concat([first, more]), rng)
+    for old, new in zip(before, after):
+        assert np.array_equal(new[new < 30], old)  # the first 30 rows kept their roles
+    assert [int((new >= 30).sum()) for new in after] == [16, 2, 2]
 
 
 def test_bc_collection_keeps_successful_episodes_and_stops_at_the_budget(tmp_path):
