@@ -29,7 +29,7 @@ from training.experts import BudgetExhausted, LabelingSession, LabelRequest
 from training.label_store import LabelStore
 from training.model import ConditionClassifier
 from training.precision import inference_threads
-from training.supervised import LabeledPairs, PairSplit, SupervisedConfig, fit_supervised
+from training.supervised import GrowingSplit, LabeledPairs, SupervisedConfig, fit_supervised
 
 
 class _QuotaReached(Exception):
@@ -244,7 +244,7 @@ def run_dagger(model: ConditionClassifier, task: str, spec: TreeSpec, session: L
     rng = np.random.default_rng([seed, 0xDA])
     seeds = _episode_seeds(seed + 1)
     stats, aggregate, idle, episode = CollectStats(), [initial] if initial is not None else [], 0, 0
-    split = PairSplit()  # one for all iterations: a validation pair is never trained on later
+    split = GrowingSplit()  # one for all iterations: a validation row is never trained on later
     iteration = session.spent // max(1, cfg.quota)
     while session.remaining > 0 and idle < max_idle_episodes:
         beta = dagger_beta(cfg, iteration)

@@ -7,7 +7,6 @@ cross-entropy of the classifier's (FAILURE, SUCCESS) logits for that query again
 from __future__ import annotations
 
 import copy
-import hashlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -86,33 +85,32 @@ def split_811(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray,
     return order[n_val + n_test:], order[:n_val], order[n_val:n_val + n_test]
 
 
-def pair_keys(pairs: LabeledPairs) -> list[bytes]:
-    """A digest per row that two rows share exactly when they hold the same image and query."""
-    return [hashlib.blake2b(image.tobytes() + int(query).to_bytes(4, "little"), digest_size=16).digest()
-            for image, query in zip(pairs.images, pairs.query_ids)]
+class GrowingSplit:
+    """Train/validation/test roles of rows, fixed once given, for data that grow by appending rows.
 
+    DAgger refits on its aggregate after every iteration; re-splitting it each time put pairs an
+    earlier refit had trained on into validation (94-100% validation accuracy while the model agreed
+    with the expert on 61% of its decisions on new episodes). Here the rows of each iteration are
+    split 8:1:1 among themselves and keep their role; with one call this is BC's split.
 
-class PairSplit:
-    """Train/validation/test roles of distinct (image, query) pairs, fixed once given.
-
-    Rows that repeat a pair (an episode revisiting a state, NumberLine's 45 pairs in hundreds of
-    rows) share its role, and a pair keeps its role as data are added (DAgger's iterations): a
-    validation pair has never been trained on, so early stopping measures states the model has not
-    seen. Splitting rows instead made DAgger's validation 94-100% accurate while the model agreed
-    with the expert on 61% of its decisions on new episodes. New pairs get roles 8:1:1.
+    Rows, not distinct pairs, get roles, so two copies of a pair (an episode revisiting a state)
+    may land on both sides. Giving every copy one role was tried: on FrozenLake 4x4 BC (1,130 rows,
+    994 distinct pairs, four fits) it cost 3 points of success and 17 of decision accuracy, as the
+    held-out 20% of distinct pairs are then never trained on.
     """
 
     def __init__(self) -> None:
-        self._roles: dict[bytes, int] = {}  # 0 train, 1 validation, 2 test
+        self._parts: tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]] = ([], [], [])
+        self._rows = 0
 
-    def indices(self, pairs: LabeledPairs, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Row indices of ``pairs`` in train, validation and test; pairs not seen before get roles first."""
-        keys = pair_keys(pairs)
-        new = list(dict.fromkeys(k for k in keys if k not in self._roles))
-        for role, index in enumerate(split_811(len(new), rng)):
-            self._roles.update((new[i], role) for i in index)
-        roles = np.array([self._roles[k] for k in keys], dtype=np.int64)
-        return tuple(np.flatnonzero(roles == role) for role in range(3))
+    def indices(self, rows: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Indices of rows ``[0, rows)`` in train, validation and test; rows beyond the last call get roles first."""
+        if rows < self._rows:
+            raise ValueError(f"the data shrank from {self._rows} to {rows} rows; a split only grows")
+        for part, index in zip(self._parts, split_811(rows - self._rows, rng)):
+            part.append(index + self._rows)
+        self._rows = rows
+        return tuple(np.concatenate(part).astype(np.int64) for part in self._parts)
 
 
 @torch.no_grad()
@@ -146,14 +144,14 @@ class FitResult:
 
 
 def fit_supervised(model: ConditionClassifier, pairs: LabeledPairs, cfg: SupervisedConfig, rng: np.random.Generator,
-                   precision: str, on_epoch=None, split: PairSplit | None = None) -> FitResult:
-    """Train on an 8:1:1 split of the distinct pairs with early stopping on validation (``cfg.select``).
+                   precision: str, on_epoch=None, split: GrowingSplit | None = None) -> FitResult:
+    """Train on an 8:1:1 split with early stopping on validation (``cfg.select``); leaves the best weights in ``model``.
 
-    Leaves the best weights in ``model``. Pass the same ``split`` to refits on growing data so that
-    pairs keep their roles; the default is a fresh one.
+    Pass the same ``split`` to refits on data that grew by appending rows, so that rows keep their
+    roles; the default is a fresh one.
     """
-    split = split if split is not None else PairSplit()
-    train_idx, val_idx, test_idx = split.indices(pairs, rng)
+    split = split if split is not None else GrowingSplit()
+    train_idx, val_idx, test_idx = split.indices(len(pairs), rng)
     train, val, test = pairs.take(train_idx), pairs.take(val_idx), pairs.take(test_idx)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     best_score, best_loss, best_epoch, best_state, history = None, float("inf"), 0, copy.deepcopy(model.state_dict()), []

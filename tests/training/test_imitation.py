@@ -8,7 +8,7 @@ from training.experts import LabelingSession, OracleExpert
 from training.imitation import DaggerConfig, collect_expert_episodes, dagger_beta, run_dagger
 from training.label_store import LabelStore
 from training.model import ClassifierConfig, ConditionClassifier
-from training.supervised import LabeledPairs, PairSplit, SupervisedConfig, fit_supervised, pair_keys
+from training.supervised import GrowingSplit, LabeledPairs, SupervisedConfig, fit_supervised, split_811
 
 FROZENLAKE = TreeSpec.load(TREES / "frozenlake.json")
 
@@ -35,15 +35,14 @@ def test_dagger_spends_exactly_the_budget_in_quota_sized_iterations(tmp_path):
     assert not stats.stopped_idle
 
 
-def test_dagger_never_validates_on_a_pair_it_trained_on(tmp_path, monkeypatch):
+def test_dagger_never_validates_on_a_row_it_trained_on(tmp_path, monkeypatch):
     import training.imitation as imitation
 
-    splits = []  # (train keys, validation keys) of each iteration's refit
+    splits = []  # (train rows, validation rows) of each iteration's refit
 
     def recording_fit(model, pairs, cfg, rng, precision, split):
-        train, val, _ = split.indices(pairs, rng)
-        keys = pair_keys(pairs)
-        splits.append(({keys[i] for i in train}, {keys[i] for i in val}))
+        train, val, _ = split.indices(len(pairs), rng)  # what fit_supervised will be handed
+        splits.append((set(train.tolist()), set(val.tolist())))
         return fit_supervised(model, pairs, cfg, rng, precision, split=split)
 
     monkeypatch.setattr(imitation, "fit_supervised", recording_fit)
@@ -53,42 +52,25 @@ def test_dagger_never_validates_on_a_pair_it_trained_on(tmp_path, monkeypatch):
         run_dagger(model, "frozenlake-4x4", FROZENLAKE, session, DaggerConfig(quota=40), SupervisedConfig(epochs=1),
                    image_size=16, seed=0, precision="fp32")
     assert len(splits) == 3
-    trained: set[bytes] = set()
+    trained: set[int] = set()
     for train, val in splits:
         assert val and not val & (trained | train)
-        assert trained <= train  # a training pair stays one
+        assert trained <= train  # a training row stays one
         trained |= train
 
 
-def _pairs(images: np.ndarray, query_ids) -> LabeledPairs:
-    return LabeledPairs(images, np.asarray(query_ids, dtype=np.int64), np.zeros(len(images), dtype=bool))
-
-
-def test_split_puts_every_copy_of_a_pair_in_one_role():
-    rng = np.random.default_rng(0)
-    distinct = _pairs(rng.integers(0, 256, (50, 4, 4, 3), dtype=np.uint8), rng.integers(0, 3, 50))
-    rows = distinct.take(rng.integers(0, 50, 400))  # each pair repeated about 8 times
-    train, val, test = PairSplit().indices(rows, rng)
-    keys = pair_keys(rows)
-    roles = [{keys[i] for i in part} for part in (train, val, test)]
-    assert [len(r) for r in roles if r] == [40, 5, 5]  # 8:1:1 of the 50 distinct pairs
-    assert not (roles[0] & roles[1] or roles[0] & roles[2] or roles[1] & roles[2])
-    assert sorted(np.concatenate([train, val, test]).tolist()) == list(range(400))
-
-
-def test_split_keeps_roles_as_data_grow():
-    rng = np.random.default_rng(1)
-    image = rng.integers(0, 256, (4, 4, 3), dtype=np.uint8)
-    same_image = _pairs(np.stack([image, image]), [0, 1])  # one image, two queries: two pairs
-    assert len(set(pair_keys(same_image))) == 2
-    first = _pairs(rng.integers(0, 256, (30, 4, 4, 3), dtype=np.uint8), np.zeros(30))
-    more = _pairs(rng.integers(0, 256, (20, 4, 4, 3), dtype=np.uint8), np.zeros(20))
-    split = PairSplit()
-    before = split.indices(first, rng)
-    after = split.indices(LabeledPairs.concat([first, more]), rng)
-    for old, new in zip(before, after):
-        assert np.array_equal(new[new < 30], old)  # the first 30 rows kept their roles
-    assert [int((new >= 30).sum()) for new in after] == [16, 2, 2]
+def test_growing_split_is_the_plain_split_then_splits_each_new_part():
+    split, rng, reference = GrowingSplit(), np.random.default_rng(3), np.random.default_rng(3)
+    first = split.indices(30, rng)
+    for got, want in zip(first, split_811(30, reference)):
+        assert np.array_equal(got, want)  # BC's split, row order included
+    after = split.indices(50, rng)
+    new = split_811(20, reference)
+    for old, got, added in zip(first, after, new):
+        assert np.array_equal(got, np.concatenate([old, added + 30]))
+    assert sorted(np.concatenate(after).tolist()) == list(range(50))
+    with pytest.raises(ValueError, match="shrank"):
+        split.indices(40, rng)
 
 
 def test_bc_collection_keeps_successful_episodes_and_stops_at_the_budget(tmp_path):
