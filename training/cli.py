@@ -64,7 +64,8 @@ def format_report(report: dict) -> str:
     return "\n".join([
         f"{report['method']} on {report['task']} (seed {report['seed']}, profile {report['profile']})",
         f"  success rate         {100 * report['success_rate']:6.2f} %   ({report['eval_episodes']} evaluation episodes)",
-        f"  decision accuracy    {100 * report['decision_accuracy']:6.2f} %",
+        f"  decision accuracy    {100 * report['decision_accuracy']:6.2f} %   "
+        f"({100 * report['distinct_decision_accuracy']:.2f} % of the distinct image-query pairs)",
         f"  inference / episode  {1e3 * report['inference_s_per_episode']:6.2f} ms",
         f"  parameters           {report['parameter_count']:,}",
         f"  labels spent         {report['labels_spent']}",

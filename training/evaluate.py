@@ -5,7 +5,8 @@ of envs plays them in parallel with one batched forward per step; each env takes
 of the list when its current one ends, so results do not depend on the pool size.
 
 Metrics: success rate; decision accuracy (agreement of the greedy decisions with the oracle over
-the conditions the policy evaluated); mean return and length; inference time per episode
+the conditions the policy evaluated, the paper's metric); distinct decision accuracy (the same over
+the distinct (image, query) pairs evaluated, each counted once); mean return and length; inference time per episode
 (model forward plus tree ticks, wall time divided by episodes: with a pool of 1 this is the
 single-agent latency the paper reports).
 """
@@ -21,6 +22,7 @@ import torch
 from cerl_deploy.envs import make_env
 from cerl_deploy.episodes import EVAL_SEED_BASE
 from cerl_deploy.tree import TreeSpec
+from training.label_store import LabelStore
 from training.model import ConditionClassifier
 from training.precision import inference_threads
 from training.rollout import TreeDriver
@@ -31,6 +33,10 @@ class EvalResult:
     episodes: int
     success_rate: float
     decision_accuracy: float
+    # A greedy policy in a deterministic env that makes a mistake facing a wall repeats it until the
+    # time limit: on FrozenLake 4x4, DAgger's 5 stuck episodes held 937 of its 989 wrong decisions
+    # (69% decision accuracy) while it agreed with the oracle on 94% of the distinct pairs it met.
+    distinct_decision_accuracy: float
     mean_return: float
     mean_length: float
     inference_s_per_episode: float
@@ -55,6 +61,7 @@ def evaluate(model: ConditionClassifier, spec: TreeSpec, task: str, image_size: 
     successes, returns, lengths = [], [], []
     running_return, running_length = np.zeros(pool), np.zeros(pool, dtype=np.int64)
     agree = total = 0
+    agrees_on: dict[tuple[str, int], bool] = {}  # per distinct (image, query) pair
     inference = 0.0
 
     def start(slot: int) -> None:
@@ -77,9 +84,12 @@ def evaluate(model: ConditionClassifier, spec: TreeSpec, task: str, image_size: 
         inference += time.perf_counter() - t0
         for s, result in zip(active, results):
             env = envs[s]
+            image_key = LabelStore.image_key(obs[s])
             for v in result.visits:
-                agree += int(v.decision == env.answer(vocabulary[v.query_id]))
+                agrees = v.decision == env.answer(vocabulary[v.query_id])
+                agree += int(agrees)
                 total += 1
+                agrees_on[image_key, v.query_id] = agrees
             obs[s], reward, terminated, truncated, info = env.step(driver.action_index[result.action])
             running_return[s] += reward
             running_length[s] += 1
@@ -90,5 +100,6 @@ def evaluate(model: ConditionClassifier, spec: TreeSpec, task: str, image_size: 
                 episode_of[s] = -1
                 if next_episode < episodes:
                     start(s)
-    return EvalResult(episodes, float(np.mean(successes)), agree / max(1, total), float(np.mean(returns)),
+    distinct = sum(agrees_on.values()) / max(1, len(agrees_on))
+    return EvalResult(episodes, float(np.mean(successes)), agree / max(1, total), distinct, float(np.mean(returns)),
                       float(np.mean(lengths)), inference / episodes)

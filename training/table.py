@@ -67,12 +67,15 @@ def run_row(task: str, row: str, folder: Path, seed: int, profile: str, threads:
 
 
 def markdown_table(results: dict[str, dict[str, dict]]) -> str:
-    lines = ["| task | Table 1 row | success % | decision accuracy % | wall time (s) | env steps/s | labels |",
-             "|---|---|---|---|---|---|---|"]
+    """One line per run; ``distinct`` is the decision accuracy over distinct (image, query) pairs."""
+    lines = ["| task | Table 1 row | success % | decision accuracy % | distinct % | wall time (s) | env steps/s | labels |",
+             "|---|---|---|---|---|---|---|---|"]
     for task, rows in results.items():
         for row, r in rows.items():
             sps = "-" if r.get("mean_sps") is None else f"{r['mean_sps']:.0f}"
+            distinct = r.get("distinct_decision_accuracy")  # runs from before the metric have none
             lines.append(f"| {task} | {row} | {100 * r['success_rate']:.1f} | {100 * r['decision_accuracy']:.2f} | "
+                         f"{'-' if distinct is None else f'{100 * distinct:.2f}'} | "
                          f"{r.get('wall_time_s', float('nan')):.0f} | {sps} | {r['labels_spent']} |")
     return "\n".join(lines)
 

@@ -19,8 +19,8 @@ Metric names (fixed): ``phase`` (``bc``, ``dagger``, ``rl``, ``final``), ``itera
 ``ppo/clipfrac``, ``ppo/gradient_steps`` (optimizer steps of the iteration), ``rollout/episodes``,
 ``rollout/return``, ``rollout/length``, ``rollout/success_rate``, ``sup/val_loss``,
 ``sup/val_accuracy`` (per supervised epoch),
-``eval/success_rate``, ``eval/decision_accuracy``, ``eval/mean_return``, ``eval/mean_length``,
-``eval/inference_s_per_episode``, ``eval/episodes``; with ``--expert vlm`` the ``final`` row (and a
+``eval/success_rate``, ``eval/decision_accuracy``, ``eval/distinct_decision_accuracy``, ``eval/mean_return``,
+``eval/mean_length``, ``eval/inference_s_per_episode``, ``eval/episodes``; with ``--expert vlm`` the ``final`` row (and a
 ``phase: "expert_failure"`` row when the VLM stops answering) also has ``expert/answers``,
 ``expert/failures``, ``expert/http_requests``, ``expert/http_retries``, ``expert/reasks``,
 ``expert/prompt_tokens``, ``expert/completion_tokens``, ``expert/cost_usd`` (this run folder's
@@ -221,7 +221,8 @@ class _ExpertUsage:
 def _final_report(cfg: ResolvedArgs, model, result: EvalResult, session: LabelingSession) -> dict:
     return {"task": cfg.task, "method": cfg.requested_method, "init": cfg.init, "er_coef": cfg.er_coef,
             "seed": cfg.seed, "profile": cfg.profile, "success_rate": result.success_rate,
-            "decision_accuracy": result.decision_accuracy, "inference_s_per_episode": result.inference_s_per_episode,
+            "decision_accuracy": result.decision_accuracy,
+            "distinct_decision_accuracy": result.distinct_decision_accuracy, "inference_s_per_episode": result.inference_s_per_episode,
             "mean_return": result.mean_return, "mean_length": result.mean_length,
             "parameter_count": parameter_count(model), "labels_spent": session.spent, "eval_episodes": result.episodes}
 
