@@ -6,9 +6,9 @@ of the list when its current one ends, so results do not depend on the pool size
 
 Metrics: success rate; decision accuracy (agreement of the greedy decisions with the oracle over
 the conditions the policy evaluated, the paper's metric); distinct decision accuracy (the same over
-the distinct (image, query) pairs evaluated, each counted once); mean return and length; inference time per episode
-(model forward plus tree ticks, wall time divided by episodes: with a pool of 1 this is the
-single-agent latency the paper reports).
+the distinct (image, query) pairs evaluated, each counted once); mean return and length;
+inference time per episode (model forward plus tree ticks, wall time divided by episodes: with a
+pool of 1 this is the single-agent latency the paper reports).
 """
 
 from __future__ import annotations

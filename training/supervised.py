@@ -88,10 +88,10 @@ def split_811(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray,
 class GrowingSplit:
     """Train/validation/test roles of rows, fixed once given, for data that grow by appending rows.
 
-    DAgger refits on its aggregate after every iteration; re-splitting it each time put pairs an
-    earlier refit had trained on into validation (94-100% validation accuracy while the model agreed
-    with the expert on 61% of its decisions on new episodes). Here the rows of each iteration are
-    split 8:1:1 among themselves and keep their role; with one call this is BC's split.
+    DAgger refits on its aggregate after every iteration; re-splitting it each time put rows an
+    earlier refit had trained on into validation, so early stopping compared epochs on memorised
+    rows. Here the rows of each iteration are split 8:1:1 among themselves and keep their role;
+    with one call this is BC's split.
 
     Rows, not distinct pairs, get roles, so two copies of a pair (an episode revisiting a state)
     may land on both sides. Giving every copy one role was tried: on FrozenLake 4x4 BC (1,130 rows,
