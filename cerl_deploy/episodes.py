@@ -18,6 +18,7 @@ decision accuracy at deployment), computed outside the timed tick.
 
 from __future__ import annotations
 
+import hashlib
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -175,6 +176,7 @@ class RunReport:
     node_latency: dict[int, list[float]] = field(default_factory=lambda: defaultdict(list))
     node_checked: dict[int, int] = field(default_factory=lambda: defaultdict(int))
     node_agreed: dict[int, int] = field(default_factory=lambda: defaultdict(int))
+    pair_agreed: dict[tuple[bytes, int], bool] = field(default_factory=dict)  # per distinct (image, query)
     spec: TreeSpec | None = None
 
     @property
@@ -198,6 +200,13 @@ class RunReport:
         """Agreement of the visited decisions with the oracle (None when not checked)."""
         checked = sum(e.decisions_checked for e in self.episodes)
         return sum(e.decisions_agreed for e in self.episodes) / checked if checked else None
+
+    @property
+    def distinct_decision_accuracy(self) -> float | None:
+        """The same over distinct (image, query) pairs, each counted once: a policy stuck repeating
+        one mistake until the time limit weighs on :attr:`decision_accuracy` once per repeat."""
+        pairs = self.pair_agreed
+        return sum(pairs.values()) / len(pairs) if pairs else None
 
     def episode_latency_summary(self) -> dict[str, dict[str, float]]:
         """Percentiles over the episodes of each episode's mean tick latency (ms)."""
@@ -233,6 +242,7 @@ class RunReport:
             "mean_length": self.mean_length,
             "conditions_per_tick": self.conditions_per_tick,
             "decision_accuracy": self.decision_accuracy,
+            "distinct_decision_accuracy": self.distinct_decision_accuracy,
             "latency_ms": self.latency.summary(),
             "episode_latency_ms": self.episode_latency_summary(),
             "nodes": self.node_table(),
@@ -269,8 +279,10 @@ def run_episodes(env: CerlEnv, spec: TreeSpec, decider: Answerer | Stepper, epis
             oracle = None
             if check_oracle:
                 oracle = [env.answer(vocabulary[v.query_id]) for v in visits]
+                image_key = hashlib.blake2b(np.ascontiguousarray(obs).data, digest_size=16).digest()
                 for v, truth in zip(visits, oracle):
                     checked[v.node_id] += 1
+                    report.pair_agreed[image_key, v.query_id] = v.decision == truth
                     if v.decision == truth:
                         agreed[v.node_id] += 1
                         n_agreed += 1

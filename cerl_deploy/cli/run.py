@@ -206,6 +206,8 @@ def format_report(report: RunReport, oracle_mode: bool = True) -> str:
     accuracy = report.decision_accuracy
     if accuracy is not None:
         lines.append(f"decision accuracy  {100 * accuracy:7.2f} %   (visited conditions vs the oracle)")
+        lines.append(f"  distinct pairs   {100 * report.distinct_decision_accuracy:7.2f} %   "
+                     "(each image-query pair counted once)")
     lines += [
         f"mean return        {report.mean_return:7.3f}",
         f"mean length        {report.mean_length:7.2f}",

@@ -64,19 +64,23 @@ def test_model_mode_end_to_end(numberline_model, tmp_path):
     rt = Runtime.from_files(tree=spec, model=numberline_model)
     env = make_env("numberline", image_size=SIDE)
     agree = total = successes = ticks = 0
+    distinct = {}
     for i in range(6):
         obs, _ = env.reset(seed=EVAL_SEED_BASE + i)
         done, info = False, {}
         while not done:
             d = rt.step(obs)
             for v in d.visits:
-                agree += v.decision == env.answer(spec.vocabulary[v.query_id])
+                agrees = v.decision == env.answer(spec.vocabulary[v.query_id])
+                agree += agrees
                 total += 1
+                distinct[obs.tobytes(), v.query_id] = agrees
             obs, _, term, trunc, info = env.step(env.action_index(d.action))
             done = term or trunc
             ticks += 1
         successes += info["success"]
     assert data["decision_accuracy"] == pytest.approx(agree / total)
+    assert data["distinct_decision_accuracy"] == pytest.approx(sum(distinct.values()) / len(distinct))
     assert data["success_rate"] == pytest.approx(successes / 6)
     assert data["mean_length"] == pytest.approx(ticks / 6)
     nodes = {n["node_id"]: n for n in data["nodes"]}
