@@ -138,11 +138,14 @@ def plot_curves(task: str, rows: dict[str, SeedCurves], path: Path) -> None:
 @click.option("--iterations", type=click.IntRange(min=1), default=None, help="PPO iterations (default: the profile's).")
 @click.option("--minibatch-size", type=click.IntRange(min=1), default=None,
               help="PPO transitions per gradient step for every row (default: the profile's).")
+@click.option("--eval-interval", type=click.IntRange(min=1), default=None,
+              help="PPO iterations between evaluations (default: the profile's).")
 @reports_errors
-def main(task, rows, seeds, out, profile, threads, iterations, minibatch_size) -> None:
+def main(task, rows, seeds, out, profile, threads, iterations, minibatch_size, eval_interval) -> None:
     """Run every (row, seed), then write OUT/TASK/curves.md and OUT/TASK/curves.png."""
     folder = Path(out) / task
-    overrides = {k: v for k, v in (("iterations", iterations), ("minibatch_size", minibatch_size)) if v is not None}
+    given = (("iterations", iterations), ("minibatch_size", minibatch_size), ("eval_interval", eval_interval))
+    overrides = {k: v for k, v in given if v is not None}
     table = compare(task, rows, seeds, folder, profile, threads, **overrides)
     click.echo(table)
     click.echo(f"wrote {folder / 'curves.md'} and {folder / 'curves.png'}")
