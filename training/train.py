@@ -18,13 +18,13 @@ Metric names (fixed): ``phase`` (``bc``, ``dagger``, ``rl``, ``final``), ``itera
 ``labels_spent``, ``loss/policy``, ``loss/value``, ``loss/entropy``, ``loss/er``, ``ppo/approx_kl``,
 ``ppo/clipfrac``, ``ppo/gradient_steps`` (optimizer steps of the iteration), ``rollout/episodes``,
 ``rollout/return``, ``rollout/length``, ``rollout/success_rate``, ``sup/val_loss``,
-``sup/val_accuracy`` (per supervised epoch),
-``eval/success_rate``, ``eval/decision_accuracy``, ``eval/distinct_decision_accuracy``, ``eval/mean_return``,
-``eval/mean_length``, ``eval/inference_s_per_episode``, ``eval/episodes``; with ``--expert vlm`` the ``final`` row (and a
-``phase: "expert_failure"`` row when the VLM stops answering) also has ``expert/answers``,
-``expert/failures``, ``expert/http_requests``, ``expert/http_retries``, ``expert/reasks``,
-``expert/prompt_tokens``, ``expert/completion_tokens``, ``expert/cost_usd`` (this run folder's
-totals, over resumes).
+``sup/val_accuracy`` (per supervised epoch), ``eval/success_rate``, ``eval/decision_accuracy``,
+``eval/distinct_decision_accuracy`` (over distinct image-query pairs), ``eval/mean_return``,
+``eval/mean_length``, ``eval/inference_s_per_episode``, ``eval/episodes``; with ``--expert vlm``
+the ``final`` row (and a ``phase: "expert_failure"`` row when the VLM stops answering) also has
+``expert/answers``, ``expert/failures``, ``expert/http_requests``, ``expert/http_retries``,
+``expert/reasks``, ``expert/prompt_tokens``, ``expert/completion_tokens``, ``expert/cost_usd``
+(this run folder's totals, over resumes).
 
 Expert failures: when the VLM expert cannot answer (server down after its retries, a refused
 request, answers that stay unreadable), :class:`~cerl_deploy.errors.ExpertUnavailable` ends the
@@ -222,7 +222,8 @@ def _final_report(cfg: ResolvedArgs, model, result: EvalResult, session: Labelin
     return {"task": cfg.task, "method": cfg.requested_method, "init": cfg.init, "er_coef": cfg.er_coef,
             "seed": cfg.seed, "profile": cfg.profile, "success_rate": result.success_rate,
             "decision_accuracy": result.decision_accuracy,
-            "distinct_decision_accuracy": result.distinct_decision_accuracy, "inference_s_per_episode": result.inference_s_per_episode,
+            "distinct_decision_accuracy": result.distinct_decision_accuracy,
+            "inference_s_per_episode": result.inference_s_per_episode,
             "mean_return": result.mean_return, "mean_length": result.mean_length,
             "parameter_count": parameter_count(model), "labels_spent": session.spent, "eval_episodes": result.episodes}
 
