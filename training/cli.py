@@ -31,6 +31,12 @@ from training.precision import PRECISIONS
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None, help="PPO learning rate.")
 @click.option("--minibatch-size", type=click.IntRange(min=1), default=None,
               help="PPO transitions per gradient step (RL_f: env steps; RL_b: decisions).")
+@click.option("--normalize-rewards/--raw-rewards", default=None,
+              help="Scale PPO rewards by the running std of the discounted return (default: the profile's).")
+@click.option("--value-loss", type=click.Choice(["mse", "huber"]), default=None,
+              help="Critic loss: mse, or huber (the MSE below an error of 1, linear beyond; default: the profile's).")
+@click.option("--target-kl", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Stop a PPO iteration's updates once approx-KL passes 1.5x this (default: never).")
 @click.option("--eval-interval", type=click.IntRange(min=1), default=None, help="PPO iterations between evaluations.")
 @click.option("--eval-episodes", type=click.IntRange(min=1), default=None)
 @click.option("--sup-epochs", type=click.IntRange(min=1), default=None, help="Maximum supervised epochs.")

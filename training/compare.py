@@ -140,11 +140,15 @@ def plot_curves(task: str, rows: dict[str, SeedCurves], path: Path) -> None:
               help="PPO transitions per gradient step for every row (default: the profile's).")
 @click.option("--eval-interval", type=click.IntRange(min=1), default=None,
               help="PPO iterations between evaluations (default: the profile's).")
+@click.option("--value-loss", type=click.Choice(["mse", "huber"]), default=None, help="Critic loss (default: the profile's).")
+@click.option("--normalize-rewards/--raw-rewards", default=None, help="PPO reward scaling (default: the profile's).")
 @reports_errors
-def main(task, rows, seeds, out, profile, threads, iterations, minibatch_size, eval_interval) -> None:
+def main(task, rows, seeds, out, profile, threads, iterations, minibatch_size, eval_interval, value_loss,
+         normalize_rewards) -> None:
     """Run every (row, seed), then write OUT/TASK/curves.md and OUT/TASK/curves.png."""
     folder = Path(out) / task
-    given = (("iterations", iterations), ("minibatch_size", minibatch_size), ("eval_interval", eval_interval))
+    given = (("iterations", iterations), ("minibatch_size", minibatch_size), ("eval_interval", eval_interval),
+             ("value_loss", value_loss), ("normalize_rewards", normalize_rewards))
     overrides = {k: v for k, v in given if v is not None}
     table = compare(task, rows, seeds, folder, profile, threads, **overrides)
     click.echo(table)

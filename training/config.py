@@ -65,6 +65,8 @@ class Profile:
     dagger_quota_large: int
     gamma: float = 0.99
     gae_lambda: float = 0.95
+    normalize_rewards: bool = False
+    """Divide PPO rewards by the running std of the discounted return (gymnasium's NormalizeReward)."""
 
     def budget(self, task: str) -> int:
         return self.budget_small if task in SMALL_TASKS else self.budget_large
@@ -90,13 +92,16 @@ PROFILES = {
     "cpu": Profile(
         name="cpu", image_size=64, rl_iterations_short=60, rl_iterations_long=80, rollout_steps=1024,
         num_envs=16, lr=2.5e-4, anneal_lr=True, eval_interval=5, eval_episodes=100,
-        ppo=PPOConfig(epochs=4, minibatch_size=256, clip=0.2, value_coef=0.5, entropy_coef=0.05),
+        # Huber value loss: EZPoints' +10 rewards gave value errors near 10, whose MSE gradient through
+        # the shared image encoder wrecked a perfect BC policy on seed 1 (100% -> 0% success; 100% with
+        # Huber). Below an error of 1 it is the MSE, so the tasks with rewards in [0, 1] train as before.
+        ppo=PPOConfig(epochs=4, minibatch_size=256, clip=0.2, value_coef=0.5, entropy_coef=0.05, value_loss="huber"),
         # Table 5's 100 epochs and patience 30: FrozenLake 8x8's BC sat on the per-query base rates
         # (82.2% validation accuracy) for 25 epochs before it learned the images; patience 15 had
         # stopped it there (BC success 0% -> 21%, the best epoch picked by validation accuracy).
         supervised=SupervisedConfig(batch_size=64, epochs=100, patience=30, lr=1e-3),
         # 3,000 labels instead of the paper's 10,000 on the larger tasks: BC on EZPoints' 10,000
-        # (16,923 kept pairs with repeats) took 18 s an epoch here, longer than the RL phase.
+        # (16,923 kept rows with repeats) ran 100 epochs in 15 min here, longer than the RL phase.
         budget_small=1000, budget_large=3000, dagger_quota_small=100, dagger_quota_large=300,
     ),
 }
@@ -132,6 +137,12 @@ class TrainArgs:
     """PPO learning rate (annealed linearly to 0 when the profile anneals)."""
     minibatch_size: int | None = None
     """PPO transitions per gradient step (RL_f: env steps; RL_b: decisions)."""
+    normalize_rewards: bool | None = None
+    """Scale PPO rewards by the running std of the discounted return (see :class:`Profile`)."""
+    value_loss: str | None = None
+    """``mse`` or ``huber`` (:class:`~training.ppo.PPOConfig`)."""
+    target_kl: float | None = None
+    """Stop an iteration's PPO minibatches past 1.5x this approx-KL (:class:`~training.ppo.PPOConfig`)."""
     eval_interval: int | None = None
     eval_episodes: int | None = None
     sup_epochs: int | None = None
@@ -184,7 +195,10 @@ class TrainArgs:
             eval_interval=pick(self.eval_interval, profile.eval_interval),
             eval_episodes=pick(self.eval_episodes, profile.eval_episodes), lr=pick(self.lr, profile.lr), anneal_lr=profile.anneal_lr,
             gamma=profile.gamma, gae_lambda=profile.gae_lambda,
-            ppo=replace(profile.ppo, er_coef=er, minibatch_size=pick(self.minibatch_size, profile.ppo.minibatch_size)),
+            normalize_rewards=pick(self.normalize_rewards, profile.normalize_rewards),
+            ppo=replace(profile.ppo, er_coef=er, minibatch_size=pick(self.minibatch_size, profile.ppo.minibatch_size),
+                        target_kl=pick(self.target_kl, profile.ppo.target_kl),
+                        value_loss=pick(self.value_loss, profile.ppo.value_loss)),
             supervised=sup, dagger=profile.dagger(self.task), precision=self.precision, threads=self.threads,
             expert=self.expert, expert_noise=self.expert_noise,
             expert_noise_query=tuple((str(q), float(r)) for q, r in self.expert_noise_query), vlm=self.vlm,
@@ -214,6 +228,7 @@ class ResolvedArgs:
     anneal_lr: bool
     gamma: float
     gae_lambda: float
+    normalize_rewards: bool
     ppo: PPOConfig
     supervised: SupervisedConfig
     dagger: DaggerConfig

@@ -44,6 +44,12 @@ class PPOConfig:
     """lambda_ER: weight of the expert cross-entropy term (0 disables ER)."""
     er_batch_size: int = 64
     """Expert pairs drawn per minibatch for the ER term."""
+    value_loss: str = "mse"
+    """``mse``: 0.5 * (V - R)^2; ``huber``: the same for errors below 1, linear beyond, so that
+    large returns cannot swamp the image encoder that the critic shares with the classifier."""
+    target_kl: float | None = None
+    """Stop an iteration's remaining minibatches once a minibatch's approx-KL from the rollout policy
+    exceeds 1.5x this (Stable-Baselines3's rule; that minibatch is not applied). None: never."""
 
 
 def factorized_log_prob(logits: torch.Tensor, decisions: torch.Tensor, visited: torch.Tensor) -> torch.Tensor:
@@ -75,6 +81,12 @@ def _normalize(adv: torch.Tensor) -> torch.Tensor:
     return (adv - adv.mean()) / (adv.std() + 1e-8) if adv.numel() > 1 else adv
 
 
+def _value_loss(values: torch.Tensor, returns: torch.Tensor, kind: str) -> torch.Tensor:
+    if kind == "huber":  # smooth L1 with beta 1 is 0.5 * err^2 for |err| < 1
+        return torch.nn.functional.smooth_l1_loss(values, returns, beta=1.0)
+    return 0.5 * (values - returns).pow(2).mean()
+
+
 def _er_term(model, expert: LabeledPairs | None, cfg: PPOConfig, rng: np.random.Generator) -> torch.Tensor:
     if expert is None or cfg.er_coef == 0 or len(expert) == 0:
         return torch.zeros(())
@@ -94,6 +106,7 @@ def _run_epochs(model, optimizer, batch, cfg: PPOConfig, rng: np.random.Generato
     """The PPO epochs shared by both methods. ``forward(mb) -> (new_log_p, entropy, values)``."""
     model.train()
     logs: dict[str, list[float]] = {k: [] for k in METRICS}
+    steps, stopped = 0, False
     for _ in range(cfg.epochs):
         order = rng.permutation(len(batch))
         for start in range(0, len(batch), cfg.minibatch_size):
@@ -103,13 +116,20 @@ def _run_epochs(model, optimizer, batch, cfg: PPOConfig, rng: np.random.Generato
                 er = _er_term(model, expert, cfg, rng).float()
             pg, kl, clipfrac = clipped_surrogate(new_log_p, torch.from_numpy(batch.log_probs[mb]),
                                                  _normalize(torch.from_numpy(batch.advantages[mb])), cfg.clip)
-            v_loss = 0.5 * (values.float() - torch.from_numpy(batch.returns[mb])).pow(2).mean()
-            loss = pg + cfg.value_coef * v_loss - cfg.entropy_coef * entropy + cfg.er_coef * er
-            _step(model, optimizer, loss, cfg)
+            v_loss = _value_loss(values.float(), torch.from_numpy(batch.returns[mb]), cfg.value_loss)
             for key, value in zip(METRICS, (pg.item(), v_loss.item(), entropy.item(), er.item(), kl, clipfrac)):
                 logs[key].append(value)
+            stopped = cfg.target_kl is not None and kl > 1.5 * cfg.target_kl
+            if stopped:
+                break
+            loss = pg + cfg.value_coef * v_loss - cfg.entropy_coef * entropy + cfg.er_coef * er
+            _step(model, optimizer, loss, cfg)
+            steps += 1
+        if stopped:
+            break
     summary = {key: float(np.mean(values)) for key, values in logs.items()}
-    summary["ppo/gradient_steps"] = len(logs["loss/policy"])  # RL_b takes about n_t times RL_f's
+    summary["ppo/gradient_steps"] = steps  # RL_b takes about n_t times RL_f's
+    summary["ppo/early_stop"] = float(stopped)
     return summary
 
 

@@ -7,6 +7,12 @@ At each step the classifier gives p(true) for every vocabulary query of every en
 pass; all decisions are sampled up front and each env's executor reads only the ones its
 traversal visits. That is the same distribution as sampling lazily, since node decisions are
 independent given the state (the paper's Eq. 4), and it keeps model calls out of the tree loop.
+
+With ``normalize_rewards`` the buffers get rewards divided by the running std of the discounted
+return (gymnasium's ``NormalizeReward``, done here so that the episode statistics stay in the
+env's own units). It is off by default: on EZPoints it kept CERL's seed 1 at 100% (0% without),
+but on BlackJack it scaled the +-1 rewards up and cost CERL 16 points of decision accuracy; the
+CPU profile's Huber value loss (``training.ppo``) fixes EZPoints without that.
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ from dataclasses import dataclass, field
 from functools import partial
 
 import gymnasium as gym
+from gymnasium.wrappers.utils import RunningMeanStd
 import numpy as np
 import torch
 
@@ -72,7 +79,8 @@ class EpisodeStats:
 class RolloutRunner:
     """Keeps the vector env's current observations between iterations and fills the buffers."""
 
-    def __init__(self, vec: gym.vector.SyncVectorEnv, spec: TreeSpec, seed: int, gamma: float):
+    def __init__(self, vec: gym.vector.SyncVectorEnv, spec: TreeSpec, seed: int, gamma: float,
+                 normalize_rewards: bool = False):
         self.vec = vec
         self.spec = spec
         self.num_envs = vec.num_envs
@@ -82,6 +90,9 @@ class RolloutRunner:
         self.obs, _ = vec.reset(seed=seed)
         self._returns = np.zeros(self.num_envs)
         self._lengths = np.zeros(self.num_envs, dtype=np.int64)
+        # gymnasium's NormalizeReward, applied here so that the episode statistics stay in raw reward
+        self.reward_rms = RunningMeanStd(shape=()) if normalize_rewards else None
+        self._discounted = np.zeros(self.num_envs)
 
     def _sample(self, logits: torch.Tensor) -> tuple[np.ndarray, torch.Tensor]:
         log_p = torch.log_softmax(logits.float(), dim=-1)
@@ -102,7 +113,22 @@ class RolloutRunner:
         time_limited = truncated & ~terminated
         final_obs = np.stack([info["final_obs"][i] for i in np.flatnonzero(time_limited)]) if time_limited.any() else None
         self.obs = obs
-        return rewards.astype(np.float32), done, time_limited, final_obs
+        return self._scaled(rewards, terminated, done).astype(np.float32), done, time_limited, final_obs
+
+    def state(self) -> dict:
+        """What --resume needs besides the model: the reward scale's running moments."""
+        rms = self.reward_rms
+        return {} if rms is None else {"reward_rms": [float(rms.mean), float(rms.var), float(rms.count)]}
+
+    def _scaled(self, rewards: np.ndarray, terminated: np.ndarray, done: np.ndarray) -> np.ndarray:
+        """Rewards divided by the running std of the discounted return when normalizing, exactly as
+        ``gymnasium.wrappers.vector.NormalizeReward`` does with SAME_STEP autoreset."""
+        if self.reward_rms is None:
+            return rewards
+        self._discounted = self._discounted * self.gamma * (1 - terminated) + rewards
+        self.reward_rms.update(self._discounted)
+        self._discounted[done] = 0.0
+        return rewards / np.sqrt(self.reward_rms.var + 1e-8)
 
     @torch.no_grad()
     @inference_threads()

@@ -115,12 +115,15 @@ def plot(results: dict[str, dict[str, dict]], path: Path) -> None:
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--profile", type=click.Choice(["cpu", "paper"]), default="cpu", show_default=True)
 @click.option("--threads", type=click.IntRange(min=1), default=None, help="torch threads per run.")
+@click.option("--value-loss", type=click.Choice(["mse", "huber"]), default=None, help="Critic loss (default: the profile's).")
+@click.option("--normalize-rewards/--raw-rewards", default=None, help="PPO reward scaling (default: the profile's).")
 @reports_errors
-def main(tasks, rows, out, seed, profile, threads) -> None:
+def main(tasks, rows, out, seed, profile, threads, value_loss, normalize_rewards) -> None:
     """Run Table 1 rows and write OUT/table.md and OUT/table.png."""
     out = Path(out)
-    results = {task: {row: run_row(task, row, out / task / slug(row), seed, profile, threads) for row in (rows or ROWS)}
-               for task in tasks}
+    ppo = {"value_loss": value_loss, "normalize_rewards": normalize_rewards}
+    results = {task: {row: run_row(task, row, out / task / slug(row), seed, profile, threads, **ppo)
+                      for row in (rows or ROWS)} for task in tasks}
     table = markdown_table(results)
     (out / "table.md").write_text(table + "\n")
     plot(results, out / "table.png")

@@ -16,7 +16,8 @@ Run folder (``--out``)::
 Metric names (fixed): ``phase`` (``bc``, ``dagger``, ``rl``, ``final``), ``iteration``,
 ``env_steps``, ``wall_time_s``, ``sps`` (env steps per second of the iteration), ``lr``,
 ``labels_spent``, ``loss/policy``, ``loss/value``, ``loss/entropy``, ``loss/er``, ``ppo/approx_kl``,
-``ppo/clipfrac``, ``ppo/gradient_steps`` (optimizer steps of the iteration), ``rollout/episodes``,
+``ppo/clipfrac``, ``ppo/gradient_steps`` (optimizer steps of the iteration), ``ppo/early_stop`` (1 when
+``--target-kl`` cut the iteration's updates short), ``rollout/episodes``,
 ``rollout/return``, ``rollout/length``, ``rollout/success_rate``, ``sup/val_loss``,
 ``sup/val_accuracy`` (per supervised epoch), ``eval/success_rate``, ``eval/decision_accuracy``,
 ``eval/distinct_decision_accuracy`` (over distinct image-query pairs), ``eval/mean_return``,
@@ -98,11 +99,23 @@ def changed_settings(before: dict, now: dict) -> list[str]:
     now = json.loads(json.dumps(now))
     imitation = now["method"] in ("bc", "dagger") or now["init"] != "none"
     ignored = _RESUMABLE if imitation else (*_RESUMABLE, "supervised", "dagger")
-    # a key that a folder written by an older version lacks is unchanged when it is at its default
-    changed = sorted(k for k in now if k not in ignored
-                     and (now[k] not in ([], None) if k not in before else before[k] != now[k]))
+    changed = sorted(k for k in now if k not in ignored and _differs(before, now, k))
     vlm_before, vlm_now = before.get("vlm") or {}, now.get("vlm") or {}
     return changed + [f"vlm.{k}" for k in _VLM_FIXED if vlm_before.get(k) != vlm_now.get(k)]
+
+
+# Settings added after run folders were first written, with the behaviour of the versions before.
+_BEFORE_ADDED = {"normalize_rewards": False, "value_loss": "mse"}
+
+
+def _differs(before: dict, now: dict, key: str) -> bool:
+    # a key that a folder written by an older version lacks is unchanged when it has the value
+    # that reproduces the older behaviour (empty or None when not listed); nested dicts likewise
+    if key not in before:
+        return now[key] not in ([], None) and now[key] != _BEFORE_ADDED.get(key)
+    if isinstance(now[key], dict) and isinstance(before[key], dict):
+        return any(_differs(before[key], now[key], k) for k in now[key])
+    return before[key] != now[key]
 
 
 def run_config(cfg: ResolvedArgs, tree: TreeSpec) -> dict:
@@ -315,7 +328,11 @@ def _rl_phase(cfg: ResolvedArgs, spec, model, expert_pairs, session, log: Metric
         start, env_steps = int(state.extra["iteration"]), int(state.extra["env_steps"])
     steps_per_env = max(1, cfg.rollout_steps // cfg.num_envs)
     vec = make_vector_env(cfg.task, cfg.num_envs, cfg.image_size)
-    runner = RolloutRunner(vec, spec, seed=cfg.seed * 1_000_003 + start, gamma=cfg.gamma)
+    runner = RolloutRunner(vec, spec, seed=cfg.seed * 1_000_003 + start, gamma=cfg.gamma,
+                           normalize_rewards=cfg.normalize_rewards)
+    if start and runner.reward_rms is not None:
+        rms = runner.reward_rms
+        rms.mean, rms.var, rms.count = (np.float64(v) for v in state.extra["reward_rms"])
     collect = runner.collect_expanded if cfg.method == "rl_b" else runner.collect_factorized
     update = update_expanded if cfg.method == "rl_b" else update_factorized
     er_pairs = expert_pairs if cfg.er_coef > 0 else None
@@ -344,7 +361,7 @@ def _rl_phase(cfg: ResolvedArgs, spec, model, expert_pairs, session, log: Metric
                                 acc=f"{row['eval/decision_accuracy']:.3f}")
                 Checkpoint(model, spec.vocabulary, spec, cfg.task, cfg.requested_method,
                            extra={"optimizer": optimizer.state_dict(), "iteration": iteration + 1,
-                                  "env_steps": env_steps}).save(state_path)
+                                  "env_steps": env_steps, **runner.state()}).save(state_path)
             log.write(**row)
             bar.update(1)
     finally:

@@ -87,3 +87,33 @@ def test_er_term_adds_lambda_times_the_expert_cross_entropy_gradient():
     pair_cross_entropy(model, expert.take(index)).backward()
     grad = torch.cat([p.grad.flatten() if p.grad is not None else torch.zeros(p.numel()) for p in model.parameters()])
     torch.testing.assert_close(with_er - without, -lr * lam * grad, atol=1e-6, rtol=1e-3)
+
+
+def test_target_kl_stops_the_updates_before_the_minibatch_that_passes_it():
+    model = _model()
+    batch = _batch(n=8)
+    with torch.no_grad():  # the rollout policy is the model itself: the first minibatch has KL 0
+        logits, _ = model.logits_and_value(torch.from_numpy(batch.images))
+        batch.log_probs[:] = factorized_log_prob(logits, torch.from_numpy(batch.decisions),
+                                                 torch.from_numpy(batch.visited).float()).numpy()
+
+    def run(target_kl):
+        m = copy.deepcopy(model)
+        cfg = PPOConfig(epochs=2, minibatch_size=4, target_kl=target_kl)
+        out = update_factorized(m, torch.optim.Adam(m.parameters(), lr=1e-2), batch, cfg, np.random.default_rng(0), "fp32")
+        return out["ppo/gradient_steps"], out["ppo/early_stop"]
+
+    assert run(None) == (4, 0.0)
+    assert run(1e-9) == (1, 1.0)  # one step from the rollout policy, then any change exceeds 1.5e-9
+    assert run(1e3) == (4, 0.0)
+
+
+def test_huber_value_loss_is_the_mse_below_one_and_bounds_the_gradient_beyond():
+    from training.ppo import _value_loss
+
+    returns = torch.tensor([0.0, 0.0, 0.0])
+    small = torch.tensor([0.3, -0.5, 0.9], requires_grad=True)
+    torch.testing.assert_close(_value_loss(small, returns, "huber"), _value_loss(small, returns, "mse"))
+    big = torch.tensor([10.0, -4.0, 0.5], requires_grad=True)
+    _value_loss(big, returns, "huber").backward()
+    torch.testing.assert_close(big.grad, torch.tensor([1.0, -1.0, 0.5]) / 3)  # mse's would be [10, -4, 0.5] / 3

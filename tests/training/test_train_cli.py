@@ -88,6 +88,25 @@ def test_resume_refuses_other_settings_and_fresh_runs_refuse_old_folders(tmp_pat
     assert changed.exit_code == 2 and "different settings (budget)" in changed.output
 
 
+def test_reward_scale_is_kept_for_resume_and_old_folders_resume_unchanged(tmp_path):
+    args = ["--task", "ezpoints", "--method", "rl_f", "--iterations", "2", "--normalize-rewards", "--target-kl", "0.05"]
+    assert train(tmp_path / "n", *args).exit_code == 0
+    config = json.loads((tmp_path / "n" / "config.json").read_text())
+    assert config["normalize_rewards"] is True and config["ppo"]["target_kl"] == 0.05
+    count = Checkpoint.load(tmp_path / "n" / "state.pt").extra["reward_rms"][2]
+    assert count == pytest.approx(2 * 16, abs=1e-3)  # every env step of the 2 iterations of 16 (+ epsilon 1e-4)
+    raw = train(tmp_path / "n", "--task", "ezpoints", "--method", "rl_f", "--iterations", "3", "--raw-rewards",
+                "--target-kl", "0.05", "--resume")
+    assert raw.exit_code == 2 and "normalize_rewards" in raw.output
+
+    from training.train import changed_settings
+
+    older = {k: v for k, v in config.items() if k != "normalize_rewards"}  # written before the setting existed
+    older["ppo"] = {k: v for k, v in config["ppo"].items() if k not in ("target_kl", "value_loss")}
+    off = {**config, "normalize_rewards": False, "ppo": {**config["ppo"], "target_kl": None, "value_loss": "mse"}}
+    assert changed_settings(older, off) == [] and changed_settings(older, config) == ["normalize_rewards", "ppo"]
+
+
 @pytest.mark.parametrize("content,message", [
     (b"hello", "not a torch checkpoint file"),
     (None, "holds pickled Python objects, not plain weights"),

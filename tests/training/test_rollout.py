@@ -1,0 +1,31 @@
+import gymnasium as gym
+import numpy as np
+
+from cerl_deploy.tree import TreeSpec
+from training.rollout import EpisodeStats, RolloutRunner, make_vector_env
+from training.train import default_tree
+
+
+def test_reward_normalization_matches_gymnasiums_normalize_reward_and_keeps_raw_statistics():
+    # EZPoints: -1 / 0 / +10 rewards, episodes end by termination and by the length limit.
+    spec = TreeSpec.load(default_tree("ezpoints"))
+    runner = RolloutRunner(make_vector_env("ezpoints", 3, 16), spec, seed=7, gamma=0.99, normalize_rewards=True)
+    reference = gym.wrappers.vector.NormalizeReward(make_vector_env("ezpoints", 3, 16), gamma=0.99, epsilon=1e-8)
+    reference.reset(seed=7)
+    raw = RolloutRunner(make_vector_env("ezpoints", 3, 16), spec, seed=7, gamma=0.99)
+    rng = np.random.default_rng(0)
+    stats, raw_stats, n_actions = EpisodeStats(), EpisodeStats(), runner.vec.single_action_space.n
+    scaled_all, raw_all = [], []
+    for _ in range(60):
+        actions = rng.integers(0, n_actions, 3)
+        scaled, done, _, _ = runner._step_envs(actions, stats)
+        _, expected, *_ = reference.step(actions)
+        unscaled, *_ = raw._step_envs(actions, raw_stats)
+        np.testing.assert_allclose(scaled, expected, rtol=1e-6)
+        scaled_all.append(scaled)
+        raw_all.append(unscaled)
+    scaled_all, raw_all = np.concatenate(scaled_all), np.concatenate(raw_all)
+    nonzero = raw_all != 0
+    assert nonzero.sum() > 10 and not np.allclose(scaled_all[nonzero], raw_all[nonzero])
+    assert stats.returns == raw_stats.returns and len(stats.returns) > 5  # statistics in the env's units
+    assert runner.state()["reward_rms"][2] > 60 and raw.state() == {}
