@@ -94,7 +94,8 @@ PROFILES = {
         num_envs=16, lr=2.5e-4, anneal_lr=True, eval_interval=5, eval_episodes=100,
         # Huber value loss: EZPoints' +10 rewards gave value errors near 10, whose MSE gradient through
         # the shared image encoder wrecked a perfect BC policy on seed 1 (100% -> 0% success; 100% with
-        # Huber). Below an error of 1 it is the MSE, so the tasks with rewards in [0, 1] train as before.
+        # Huber). Below an error of 1 it is the MSE, so tasks with rewards in [0, 1] see nearly the
+        # same loss (FrozenLake 4x4's CERL from the same BC policy: 98% success, 97% with the MSE).
         ppo=PPOConfig(epochs=4, minibatch_size=256, clip=0.2, value_coef=0.5, entropy_coef=0.05, value_loss="huber"),
         # Table 5's 100 epochs and patience 30: FrozenLake 8x8's BC sat on the per-query base rates
         # (82.2% validation accuracy) for 25 epochs before it learned the images; patience 15 had
