@@ -120,6 +120,11 @@ class RolloutRunner:
         rms = self.reward_rms
         return {} if rms is None else {"reward_rms": [float(rms.mean), float(rms.var), float(rms.count)]}
 
+    def load_state(self, state: dict) -> None:
+        if self.reward_rms is not None:
+            rms = self.reward_rms
+            rms.mean, rms.var, rms.count = (np.float64(v) for v in state["reward_rms"])
+
     def _scaled(self, rewards: np.ndarray, terminated: np.ndarray, done: np.ndarray) -> np.ndarray:
         """Rewards divided by the running std of the discounted return when normalizing, exactly as
         ``gymnasium.wrappers.vector.NormalizeReward`` does with SAME_STEP autoreset."""

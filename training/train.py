@@ -330,9 +330,8 @@ def _rl_phase(cfg: ResolvedArgs, spec, model, expert_pairs, session, log: Metric
     vec = make_vector_env(cfg.task, cfg.num_envs, cfg.image_size)
     runner = RolloutRunner(vec, spec, seed=cfg.seed * 1_000_003 + start, gamma=cfg.gamma,
                            normalize_rewards=cfg.normalize_rewards)
-    if start and runner.reward_rms is not None:
-        rms = runner.reward_rms
-        rms.mean, rms.var, rms.count = (np.float64(v) for v in state.extra["reward_rms"])
+    if start:
+        runner.load_state(state.extra)
     collect = runner.collect_expanded if cfg.method == "rl_b" else runner.collect_factorized
     update = update_expanded if cfg.method == "rl_b" else update_factorized
     er_pairs = expert_pairs if cfg.er_coef > 0 else None

@@ -29,3 +29,16 @@ def test_reward_normalization_matches_gymnasiums_normalize_reward_and_keeps_raw_
     assert nonzero.sum() > 10 and not np.allclose(scaled_all[nonzero], raw_all[nonzero])
     assert stats.returns == raw_stats.returns and len(stats.returns) > 5  # statistics in the env's units
     assert runner.state()["reward_rms"][2] > 60 and raw.state() == {}
+
+
+def test_reward_scale_state_round_trips_for_resume():
+    spec = TreeSpec.load(default_tree("ezpoints"))
+    first = RolloutRunner(make_vector_env("ezpoints", 2, 16), spec, seed=3, gamma=0.99, normalize_rewards=True)
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        first._step_envs(rng.integers(0, first.vec.single_action_space.n, 2), EpisodeStats())
+    resumed = RolloutRunner(make_vector_env("ezpoints", 2, 16), spec, seed=3, gamma=0.99, normalize_rewards=True)
+    resumed.load_state(first.state())
+    assert resumed.state() == first.state() and first.state()["reward_rms"][1] != 1.0  # moved off its initial var
+    reward, done = np.array([10.0, -1.0]), np.array([True, True])
+    np.testing.assert_allclose(resumed._scaled(reward, done, done), first._scaled(reward, done, done))
