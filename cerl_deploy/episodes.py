@@ -250,6 +250,11 @@ class RunReport:
         }
 
 
+def image_digest(image: np.ndarray) -> bytes:
+    """A key for "the same image" when counting distinct (image, query) pairs of one run."""
+    return hashlib.blake2b(np.ascontiguousarray(image).data, digest_size=16).digest()
+
+
 def run_episodes(env: CerlEnv, spec: TreeSpec, decider: Answerer | Stepper, episodes: int,
                  seed_base: int = EVAL_SEED_BASE, executor: Executor | None = None, *,
                  check_oracle: bool = False, hooks: Iterable[TickHook] = ()) -> RunReport:
@@ -279,7 +284,7 @@ def run_episodes(env: CerlEnv, spec: TreeSpec, decider: Answerer | Stepper, epis
             oracle = None
             if check_oracle:
                 oracle = [env.answer(vocabulary[v.query_id]) for v in visits]
-                image_key = hashlib.blake2b(np.ascontiguousarray(obs).data, digest_size=16).digest()
+                image_key = image_digest(obs)
                 for v, truth in zip(visits, oracle):
                     checked[v.node_id] += 1
                     report.pair_agreed[image_key, v.query_id] = v.decision == truth

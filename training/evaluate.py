@@ -20,9 +20,8 @@ import numpy as np
 import torch
 
 from cerl_deploy.envs import make_env
-from cerl_deploy.episodes import EVAL_SEED_BASE
+from cerl_deploy.episodes import EVAL_SEED_BASE, image_digest
 from cerl_deploy.tree import TreeSpec
-from training.label_store import LabelStore
 from training.model import ConditionClassifier
 from training.precision import inference_threads
 from training.rollout import TreeDriver
@@ -61,7 +60,7 @@ def evaluate(model: ConditionClassifier, spec: TreeSpec, task: str, image_size: 
     successes, returns, lengths = [], [], []
     running_return, running_length = np.zeros(pool), np.zeros(pool, dtype=np.int64)
     agree = total = 0
-    agrees_on: dict[tuple[str, int], bool] = {}  # per distinct (image, query) pair
+    agrees_on: dict[tuple[bytes, int], bool] = {}  # per distinct (image, query) pair
     inference = 0.0
 
     def start(slot: int) -> None:
@@ -84,7 +83,7 @@ def evaluate(model: ConditionClassifier, spec: TreeSpec, task: str, image_size: 
         inference += time.perf_counter() - t0
         for s, result in zip(active, results):
             env = envs[s]
-            image_key = LabelStore.image_key(obs[s])
+            image_key = image_digest(obs[s])
             for v in result.visits:
                 agrees = v.decision == env.answer(vocabulary[v.query_id])
                 agree += int(agrees)
