@@ -31,6 +31,8 @@ from training.precision import PRECISIONS
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None, help="PPO learning rate.")
 @click.option("--minibatch-size", type=click.IntRange(min=1), default=None,
               help="PPO transitions per gradient step (RL_f: env steps; RL_b: decisions).")
+@click.option("--minibatches", "num_minibatches", type=click.IntRange(min=1), default=None,
+              help="Split each rollout into this many minibatches instead (the same optimizer steps for RL_f and RL_b).")
 @click.option("--normalize-rewards/--raw-rewards", default=None,
               help="Scale PPO rewards by the running std of the discounted return (default: the profile's).")
 @click.option("--value-loss", type=click.Choice(["mse", "huber"]), default=None,

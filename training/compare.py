@@ -3,6 +3,7 @@
     python -m training.compare --task frozenlake-4x4 --row RL_f --row RL_b --seed 0 --seed 1 --seed 2 \\
         --out runs/rl_f_vs_rl_b
     python -m training.compare --task frozenlake-4x4 --row RL_f --minibatch-size 64 --out runs/rl_f_mb64
+    python -m training.compare --task frozenlake-4x4 --row RL_f --row RL_b --minibatches 4 --out runs/equal_steps
 
 Each (row, seed) is an ordinary ``cerl-train`` run in ``OUT/<task>/<row>/seed<k>``, skipped when its
 ``report.json`` exists, so an interrupted comparison continues where it stopped. Every row evaluates
@@ -138,17 +139,21 @@ def plot_curves(task: str, rows: dict[str, SeedCurves], path: Path) -> None:
 @click.option("--iterations", type=click.IntRange(min=1), default=None, help="PPO iterations (default: the profile's).")
 @click.option("--minibatch-size", type=click.IntRange(min=1), default=None,
               help="PPO transitions per gradient step for every row (default: the profile's).")
+@click.option("--minibatches", "num_minibatches", type=click.IntRange(min=1), default=None,
+              help="Split every row's rollouts into this many minibatches instead (equal optimizer steps).")
 @click.option("--eval-interval", type=click.IntRange(min=1), default=None,
               help="PPO iterations between evaluations (default: the profile's).")
 @click.option("--value-loss", type=click.Choice(["mse", "huber"]), default=None, help="Critic loss (default: the profile's).")
 @click.option("--normalize-rewards/--raw-rewards", default=None, help="PPO reward scaling (default: the profile's).")
 @reports_errors
-def main(task, rows, seeds, out, profile, threads, iterations, minibatch_size, eval_interval, value_loss,
-         normalize_rewards) -> None:
+def main(task, rows, seeds, out, profile, threads, iterations, minibatch_size, num_minibatches, eval_interval,
+         value_loss, normalize_rewards) -> None:
     """Run every (row, seed), then write OUT/TASK/curves.md and OUT/TASK/curves.png."""
+    if minibatch_size is not None and num_minibatches is not None:
+        raise click.UsageError("give --minibatch-size or --minibatches, not both")
     folder = Path(out) / task
-    given = (("iterations", iterations), ("minibatch_size", minibatch_size), ("eval_interval", eval_interval),
-             ("value_loss", value_loss), ("normalize_rewards", normalize_rewards))
+    given = (("iterations", iterations), ("minibatch_size", minibatch_size), ("num_minibatches", num_minibatches),
+             ("eval_interval", eval_interval), ("value_loss", value_loss), ("normalize_rewards", normalize_rewards))
     overrides = {k: v for k, v in given if v is not None}
     table = compare(task, rows, seeds, folder, profile, threads, **overrides)
     click.echo(table)

@@ -138,6 +138,8 @@ class TrainArgs:
     """PPO learning rate (annealed linearly to 0 when the profile anneals)."""
     minibatch_size: int | None = None
     """PPO transitions per gradient step (RL_f: env steps; RL_b: decisions)."""
+    num_minibatches: int | None = None
+    """Split each rollout into this many minibatches instead of using ``minibatch_size``."""
     normalize_rewards: bool | None = None
     """Scale PPO rewards by the running std of the discounted return (see :class:`Profile`)."""
     value_loss: str | None = None
@@ -185,6 +187,8 @@ class TrainArgs:
             raise ValueError("VLM settings need --expert vlm")
         if self.expert != "oracle" and (self.expert_noise or self.expert_noise_query):
             raise ValueError("--expert-noise and --expert-noise-query apply to --expert oracle")
+        if self.minibatch_size is not None and self.num_minibatches is not None:
+            raise ValueError("give --minibatch-size or --minibatches, not both")
         pick = lambda mine, default: default if mine is None else mine  # noqa: E731
         sup = replace(profile.supervised, epochs=pick(self.sup_epochs, profile.supervised.epochs))
         return ResolvedArgs(
@@ -198,6 +202,7 @@ class TrainArgs:
             gamma=profile.gamma, gae_lambda=profile.gae_lambda,
             normalize_rewards=pick(self.normalize_rewards, profile.normalize_rewards),
             ppo=replace(profile.ppo, er_coef=er, minibatch_size=pick(self.minibatch_size, profile.ppo.minibatch_size),
+                        num_minibatches=pick(self.num_minibatches, profile.ppo.num_minibatches),
                         target_kl=pick(self.target_kl, profile.ppo.target_kl),
                         value_loss=pick(self.value_loss, profile.ppo.value_loss)),
             supervised=sup, dagger=profile.dagger(self.task), precision=self.precision, threads=self.threads,

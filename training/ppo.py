@@ -32,6 +32,11 @@ class PPOConfig:
     """Passes over each rollout."""
     minibatch_size: int = 256
     """Transitions per gradient step."""
+    num_minibatches: int | None = None
+    """Split every rollout into this many equal minibatches per epoch instead (CleanRL's
+    ``num_minibatches``). RL_b's rollout holds one row per decision, about n_t per env step, so the
+    same minibatch *size* gives it n_t times RL_f's optimizer steps; the same count gives both the
+    same. None: use ``minibatch_size``."""
     clip: float = 0.2
     """Clip range of the probability ratio."""
     value_coef: float = 0.5
@@ -101,6 +106,14 @@ def _step(model, optimizer, loss: torch.Tensor, cfg: PPOConfig) -> None:
     optimizer.step()
 
 
+def minibatch_indices(rows: int, cfg: PPOConfig, rng: np.random.Generator) -> list[np.ndarray]:
+    """One epoch's shuffled minibatches of row indices, per ``minibatch_size`` or ``num_minibatches``."""
+    order = rng.permutation(rows)
+    if cfg.num_minibatches is not None:
+        return [mb for mb in np.array_split(order, min(cfg.num_minibatches, rows)) if len(mb)]
+    return [order[start:start + cfg.minibatch_size] for start in range(0, rows, cfg.minibatch_size)]
+
+
 def _run_epochs(model, optimizer, batch, cfg: PPOConfig, rng: np.random.Generator, precision: str,
                 expert: LabeledPairs | None, forward) -> dict[str, float]:
     """The PPO epochs shared by both methods. ``forward(mb) -> (new_log_p, entropy, values)``."""
@@ -108,9 +121,7 @@ def _run_epochs(model, optimizer, batch, cfg: PPOConfig, rng: np.random.Generato
     logs: dict[str, list[float]] = {k: [] for k in METRICS}
     steps, stopped = 0, False
     for _ in range(cfg.epochs):
-        order = rng.permutation(len(batch))
-        for start in range(0, len(batch), cfg.minibatch_size):
-            mb = order[start:start + cfg.minibatch_size]
+        for mb in minibatch_indices(len(batch), cfg, rng):
             with autocast(precision):
                 new_log_p, entropy, values = forward(mb)
                 er = _er_term(model, expert, cfg, rng).float()

@@ -117,3 +117,24 @@ def test_huber_value_loss_is_the_mse_below_one_and_bounds_the_gradient_beyond():
     big = torch.tensor([10.0, -4.0, 0.5], requires_grad=True)
     _value_loss(big, returns, "huber").backward()
     torch.testing.assert_close(big.grad, torch.tensor([1.0, -1.0, 0.5]) / 3)  # mse's would be [10, -4, 0.5] / 3
+
+
+def test_num_minibatches_splits_every_rollout_into_that_many_whatever_its_length():
+    from training.ppo import minibatch_indices
+
+    rng = np.random.default_rng(0)
+    for rows in (1024, 2970, 7):  # an RL_f rollout, an RL_b rollout of ~2.9 decisions per step, a tiny one
+        parts = minibatch_indices(rows, PPOConfig(num_minibatches=4), rng)
+        assert len(parts) == min(4, rows)
+        assert sorted(np.concatenate(parts).tolist()) == list(range(rows))  # each row exactly once
+        assert max(map(len, parts)) - min(map(len, parts)) <= 1
+    by_size = minibatch_indices(2970, PPOConfig(minibatch_size=256), rng)
+    assert [len(p) for p in by_size] == [256] * 11 + [154]
+
+
+def test_num_minibatches_sets_the_optimizer_steps_per_epoch():
+    model = _model()
+    cfg = PPOConfig(epochs=3, minibatch_size=2, num_minibatches=2)
+    out = update_factorized(model, torch.optim.Adam(model.parameters(), lr=1e-3), _batch(n=10), cfg,
+                            np.random.default_rng(0), "fp32")
+    assert out["ppo/gradient_steps"] == 6  # minibatch_size 2 alone would give 3 x 5

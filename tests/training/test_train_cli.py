@@ -54,6 +54,19 @@ def test_rl_b_runs(tmp_path):
     assert decisions >= 16 / 8  # one row per decision: at least one decision per env step here
 
 
+def test_minibatches_gives_rl_f_and_rl_b_the_same_optimizer_steps(tmp_path):
+    steps = {}
+    for method in ("rl_f", "rl_b"):
+        result = train(tmp_path / method, "--task", "frozenlake-4x4", "--method", method, "--iterations", "1",
+                       "--minibatches", "3")
+        assert result.exit_code == 0, result.output
+        rl = [json.loads(l) for l in (tmp_path / method / "metrics.jsonl").read_text().splitlines() if '"rl"' in l]
+        steps[method] = rl[-1]["ppo/gradient_steps"]
+    assert steps == {"rl_f": 12, "rl_b": 12}  # 4 epochs x 3, though RL_b's rollout has more rows
+    both = train(tmp_path / "x", "--task", "frozenlake-4x4", "--method", "rl_f", "--minibatch-size", "8", "--minibatches", "3")
+    assert both.exit_code == 2 and "not both" in both.output
+
+
 def test_resume_continues_without_buying_labels(tmp_path, monkeypatch):
     import training.train as train_module
 
