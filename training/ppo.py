@@ -110,7 +110,7 @@ def minibatch_indices(rows: int, cfg: PPOConfig, rng: np.random.Generator) -> li
     """One epoch's shuffled minibatches of row indices, per ``minibatch_size`` or ``num_minibatches``."""
     order = rng.permutation(rows)
     if cfg.num_minibatches is not None:
-        return [mb for mb in np.array_split(order, min(cfg.num_minibatches, rows)) if len(mb)]
+        return np.array_split(order, min(cfg.num_minibatches, rows))
     return [order[start:start + cfg.minibatch_size] for start in range(0, rows, cfg.minibatch_size)]
 
 
