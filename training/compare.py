@@ -27,6 +27,7 @@ import numpy as np
 from cerl_deploy.cli import reports_errors
 from cerl_deploy.envs import TASKS
 from cerl_deploy.errors import CerlError
+from training.config import TrainArgs
 from training.plots import read_metrics
 from training.table import ROWS, run_row, slug
 
@@ -149,12 +150,14 @@ def plot_curves(task: str, rows: dict[str, SeedCurves], path: Path) -> None:
 def main(task, rows, seeds, out, profile, threads, iterations, minibatch_size, num_minibatches, eval_interval,
          value_loss, normalize_rewards) -> None:
     """Run every (row, seed), then write OUT/TASK/curves.md and OUT/TASK/curves.png."""
-    if minibatch_size is not None and num_minibatches is not None:
-        raise click.UsageError("give --minibatch-size or --minibatches, not both")
     folder = Path(out) / task
     given = (("iterations", iterations), ("minibatch_size", minibatch_size), ("num_minibatches", num_minibatches),
              ("eval_interval", eval_interval), ("value_loss", value_loss), ("normalize_rewards", normalize_rewards))
     overrides = {k: v for k, v in given if v is not None}
+    try:  # cerl-train's own checks of the settings, before any run starts
+        TrainArgs(task=task, profile=profile, **overrides).resolved()
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
     table = compare(task, rows, seeds, folder, profile, threads, **overrides)
     click.echo(table)
     click.echo(f"wrote {folder / 'curves.md'} and {folder / 'curves.png'}")

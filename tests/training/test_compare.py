@@ -76,3 +76,14 @@ def test_compare_runs_each_row_and_seed_once(tmp_path):
     assert (tmp_path / "rl_f" / "seed0" / "metrics.jsonl").stat().st_mtime_ns == before  # found, not rerun
     with pytest.raises(CerlError, match=r"other settings \(iterations\)"):
         compare("frozenlake-4x4", ["RL_f"], [0], tmp_path, **{**tiny, "iterations": 3})
+
+
+def test_settings_that_cerl_train_refuses_are_refused_before_any_run(tmp_path):
+    from click.testing import CliRunner
+
+    from training.compare import main
+
+    result = CliRunner().invoke(main, ["--task", "frozenlake-4x4", "--row", "RL_f", "--minibatch-size", "8",
+                                       "--minibatches", "2", "--out", str(tmp_path)])
+    assert result.exit_code == 2 and "not both" in result.output
+    assert not any(tmp_path.iterdir())  # nothing was started
