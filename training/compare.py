@@ -4,6 +4,8 @@
         --out runs/rl_f_vs_rl_b
     python -m training.compare --task frozenlake-4x4 --row RL_f --minibatch-size 64 --out runs/rl_f_mb64
     python -m training.compare --task frozenlake-4x4 --row RL_f --row RL_b --minibatches 4 --out runs/equal_steps
+    python -m training.compare --task frozenlake-4x4 --row RL_f --row RL_b --seed 0 --profile paper \\
+        --image-size 64 --num-envs 16 --out runs/paper64
 
 Each (row, seed) is an ordinary ``cerl-train`` run in ``OUT/<task>/<row>/seed<k>``, skipped when its
 ``report.json`` exists, so an interrupted comparison continues where it stopped. Every row evaluates
@@ -138,6 +140,8 @@ def plot_curves(task: str, rows: dict[str, SeedCurves], path: Path) -> None:
 @click.option("--profile", type=click.Choice(["cpu", "paper"]), default="cpu", show_default=True)
 @click.option("--threads", type=click.IntRange(min=1), default=None, help="torch threads per run.")
 @click.option("--iterations", type=click.IntRange(min=1), default=None, help="PPO iterations (default: the profile's).")
+@click.option("--image-size", type=click.IntRange(min=6), default=None, help="Image side in pixels (default: the profile's).")
+@click.option("--num-envs", type=click.IntRange(min=1), default=None, help="Vectorized envs (default: the profile's).")
 @click.option("--minibatch-size", type=click.IntRange(min=1), default=None,
               help="PPO transitions per gradient step for every row (default: the profile's).")
 @click.option("--minibatches", "num_minibatches", type=click.IntRange(min=1), default=None,
@@ -147,12 +151,13 @@ def plot_curves(task: str, rows: dict[str, SeedCurves], path: Path) -> None:
 @click.option("--value-loss", type=click.Choice(["mse", "huber"]), default=None, help="Critic loss (default: the profile's).")
 @click.option("--normalize-rewards/--raw-rewards", default=None, help="PPO reward scaling (default: the profile's).")
 @reports_errors
-def main(task, rows, seeds, out, profile, threads, iterations, minibatch_size, num_minibatches, eval_interval,
-         value_loss, normalize_rewards) -> None:
+def main(task, rows, seeds, out, profile, threads, iterations, image_size, num_envs, minibatch_size, num_minibatches,
+         eval_interval, value_loss, normalize_rewards) -> None:
     """Run every (row, seed), then write OUT/TASK/curves.md and OUT/TASK/curves.png."""
     folder = Path(out) / task
-    given = (("iterations", iterations), ("minibatch_size", minibatch_size), ("num_minibatches", num_minibatches),
-             ("eval_interval", eval_interval), ("value_loss", value_loss), ("normalize_rewards", normalize_rewards))
+    given = (("iterations", iterations), ("image_size", image_size), ("num_envs", num_envs),
+             ("minibatch_size", minibatch_size), ("num_minibatches", num_minibatches), ("eval_interval", eval_interval),
+             ("value_loss", value_loss), ("normalize_rewards", normalize_rewards))
     overrides = {k: v for k, v in given if v is not None}
     try:  # cerl-train's own checks of the settings, before any run starts
         TrainArgs(task=task, profile=profile, **overrides).resolved()

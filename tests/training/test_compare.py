@@ -87,3 +87,17 @@ def test_settings_that_cerl_train_refuses_are_refused_before_any_run(tmp_path):
                                        "--minibatches", "2", "--out", str(tmp_path)])
     assert result.exit_code == 2 and "not both" in result.output
     assert not any(tmp_path.iterdir())  # nothing was started
+
+
+def test_cli_passes_the_profile_overrides_to_every_run(tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    import training.compare as module
+
+    seen = {}
+    monkeypatch.setattr(module, "compare", lambda *args, **overrides: seen.update(overrides) or "table")
+    result = CliRunner().invoke(module.main, ["--task", "frozenlake-4x4", "--row", "RL_f", "--profile", "paper",
+                                              "--image-size", "64", "--num-envs", "16", "--minibatches", "4",
+                                              "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    assert seen == {"image_size": 64, "num_envs": 16, "num_minibatches": 4}
