@@ -151,14 +151,10 @@ def plot_curves(task: str, rows: dict[str, SeedCurves], path: Path) -> None:
 @click.option("--value-loss", type=click.Choice(["mse", "huber"]), default=None, help="Critic loss (default: the profile's).")
 @click.option("--normalize-rewards/--raw-rewards", default=None, help="PPO reward scaling (default: the profile's).")
 @reports_errors
-def main(task, rows, seeds, out, profile, threads, iterations, image_size, num_envs, minibatch_size, num_minibatches,
-         eval_interval, value_loss, normalize_rewards) -> None:
+def main(task, rows, seeds, out, profile, threads, **settings) -> None:
     """Run every (row, seed), then write OUT/TASK/curves.md and OUT/TASK/curves.png."""
     folder = Path(out) / task
-    given = (("iterations", iterations), ("image_size", image_size), ("num_envs", num_envs),
-             ("minibatch_size", minibatch_size), ("num_minibatches", num_minibatches), ("eval_interval", eval_interval),
-             ("value_loss", value_loss), ("normalize_rewards", normalize_rewards))
-    overrides = {k: v for k, v in given if v is not None}
+    overrides = {k: v for k, v in settings.items() if v is not None}  # the options are named after TrainArgs fields
     try:  # cerl-train's own checks of the settings, before any run starts
         TrainArgs(task=task, profile=profile, **overrides).resolved()
     except ValueError as exc:
