@@ -7,7 +7,8 @@ import click
 from cerl_deploy.cli import reports_errors
 from cerl_deploy.envs import TASKS
 from cerl_deploy.vlm.options import EXPERTS, noise_from_options, noise_options, pop_vlm_config, vlm_options
-from training.config import INITS, METHODS, PROFILES, TrainArgs
+from training import options
+from training.config import INITS, METHODS, TrainArgs
 from training.precision import PRECISIONS
 
 
@@ -22,28 +23,23 @@ from training.precision import PRECISIONS
 @click.option("--out", type=click.Path(file_okay=False), required=True, help="Run folder.")
 @click.option("--tree", "tree_path", type=click.Path(dir_okay=False), default=None,
               help="Behavior tree (default: the paper's tree for the task).")
-@click.option("--profile", type=click.Choice(list(PROFILES)), default="cpu", show_default=True,
-              help="paper = Table 5; cpu = minutes on a 2-core CPU.")
-@click.option("--iterations", type=click.IntRange(min=1), default=None, help="PPO iterations.")
+@options.profile
+@options.iterations
 @click.option("--rollout-steps", type=click.IntRange(min=1), default=None, help="Env steps per PPO iteration.")
-@click.option("--num-envs", type=click.IntRange(min=1), default=None)
-@click.option("--image-size", type=click.IntRange(min=6), default=None)
+@options.num_envs
+@options.image_size
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None, help="PPO learning rate.")
-@click.option("--minibatch-size", type=click.IntRange(min=1), default=None,
-              help="PPO transitions per gradient step (RL_f: env steps; RL_b: decisions).")
-@click.option("--minibatches", "num_minibatches", type=click.IntRange(min=1), default=None,
-              help="Split each rollout into this many minibatches instead (the same optimizer steps for RL_f and RL_b).")
-@click.option("--normalize-rewards/--raw-rewards", default=None,
-              help="Scale PPO rewards by the running std of the discounted return (default: the profile's).")
-@click.option("--value-loss", type=click.Choice(["mse", "huber"]), default=None,
-              help="Critic loss: mse, or huber (the MSE below an error of 1, linear beyond; default: the profile's).")
+@options.minibatch_size
+@options.minibatches
+@options.normalize_rewards
+@options.value_loss
 @click.option("--target-kl", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Stop a PPO iteration's updates once approx-KL passes 1.5x this (default: never).")
-@click.option("--eval-interval", type=click.IntRange(min=1), default=None, help="PPO iterations between evaluations.")
+@options.eval_interval
 @click.option("--eval-episodes", type=click.IntRange(min=1), default=None)
 @click.option("--sup-epochs", type=click.IntRange(min=1), default=None, help="Maximum supervised epochs.")
 @click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True)
-@click.option("--threads", type=click.IntRange(min=1), default=None, help="torch intra-op threads.")
+@options.threads
 @click.option("--expert", type=click.Choice(EXPERTS), default="oracle", show_default=True,
               help="oracle: the env's ground truth; vlm: an OpenAI-compatible server (--vlm-base-url, --vlm-model).")
 @noise_options
@@ -51,15 +47,15 @@ from training.precision import PRECISIONS
 @click.option("--resume", is_flag=True, help="Continue the run in --out without buying labels again.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @reports_errors
-def main(tree_path, quiet, **options) -> None:
+def main(tree_path, quiet, **settings) -> None:
     """Buy expert labels, train, evaluate on the fixed evaluation episodes, write model.pt."""
     from training.train import train  # torch loads here, after the arguments are checked
 
-    options["vlm"] = pop_vlm_config(options["expert"], options)
-    noise = noise_from_options(options["expert"], options["expert_noise"], options.pop("expert_noise_query"))
-    options["expert_noise_query"] = tuple(noise.per_query.items())
+    settings["vlm"] = pop_vlm_config(settings["expert"], settings)
+    noise = noise_from_options(settings["expert"], settings["expert_noise"], settings.pop("expert_noise_query"))
+    settings["expert_noise_query"] = tuple(noise.per_query.items())
     try:
-        args = TrainArgs(**options)
+        args = TrainArgs(**settings)
         args.resolved()
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None

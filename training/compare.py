@@ -29,6 +29,7 @@ import numpy as np
 from cerl_deploy.cli import reports_errors
 from cerl_deploy.envs import TASKS
 from cerl_deploy.errors import CerlError
+from training import options
 from training.config import TrainArgs
 from training.plots import read_metrics
 from training.table import ROWS, run_row, slug
@@ -137,19 +138,16 @@ def plot_curves(task: str, rows: dict[str, SeedCurves], path: Path) -> None:
 @click.option("--row", "rows", multiple=True, required=True, type=click.Choice(list(ROWS)))
 @click.option("--seed", "seeds", multiple=True, type=int, default=(0, 1, 2), show_default=True)
 @click.option("--out", type=click.Path(file_okay=False), default="runs/compare", show_default=True)
-@click.option("--profile", type=click.Choice(["cpu", "paper"]), default="cpu", show_default=True)
-@click.option("--threads", type=click.IntRange(min=1), default=None, help="torch threads per run.")
-@click.option("--iterations", type=click.IntRange(min=1), default=None, help="PPO iterations (default: the profile's).")
-@click.option("--image-size", type=click.IntRange(min=6), default=None, help="Image side in pixels (default: the profile's).")
-@click.option("--num-envs", type=click.IntRange(min=1), default=None, help="Vectorized envs (default: the profile's).")
-@click.option("--minibatch-size", type=click.IntRange(min=1), default=None,
-              help="PPO transitions per gradient step for every row (default: the profile's).")
-@click.option("--minibatches", "num_minibatches", type=click.IntRange(min=1), default=None,
-              help="Split every row's rollouts into this many minibatches instead (equal optimizer steps).")
-@click.option("--eval-interval", type=click.IntRange(min=1), default=None,
-              help="PPO iterations between evaluations (default: the profile's).")
-@click.option("--value-loss", type=click.Choice(["mse", "huber"]), default=None, help="Critic loss (default: the profile's).")
-@click.option("--normalize-rewards/--raw-rewards", default=None, help="PPO reward scaling (default: the profile's).")
+@options.profile
+@options.threads
+@options.iterations
+@options.image_size
+@options.num_envs
+@options.minibatch_size
+@options.minibatches
+@options.eval_interval
+@options.value_loss
+@options.normalize_rewards
 @reports_errors
 def main(task, rows, seeds, out, profile, threads, **settings) -> None:
     """Run every (row, seed), then write OUT/TASK/curves.md and OUT/TASK/curves.png."""

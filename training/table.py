@@ -20,6 +20,7 @@ from cerl_deploy.cli import reports_errors
 from cerl_deploy.envs import TASKS
 from cerl_deploy.errors import CerlError
 from cerl_deploy.tree import TreeSpec
+from training import options
 from training.config import TrainArgs
 
 # (row name as in Table 1, TrainArgs overrides)
@@ -113,10 +114,10 @@ def plot(results: dict[str, dict[str, dict]], path: Path) -> None:
 @click.option("--row", "rows", multiple=True, type=click.Choice(list(ROWS)), help="Default: every row.")
 @click.option("--out", type=click.Path(file_okay=False), default="runs/table1", show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--profile", type=click.Choice(["cpu", "paper"]), default="cpu", show_default=True)
-@click.option("--threads", type=click.IntRange(min=1), default=None, help="torch threads per run.")
-@click.option("--value-loss", type=click.Choice(["mse", "huber"]), default=None, help="Critic loss (default: the profile's).")
-@click.option("--normalize-rewards/--raw-rewards", default=None, help="PPO reward scaling (default: the profile's).")
+@options.profile
+@options.threads
+@options.value_loss
+@options.normalize_rewards
 @reports_errors
 def main(tasks, rows, out, seed, profile, threads, value_loss, normalize_rewards) -> None:
     """Run Table 1 rows and write OUT/table.md and OUT/table.png."""

@@ -1,0 +1,36 @@
+"""The training options shared by ``cerl-train``, ``training.table`` and ``training.compare``.
+
+Each decorator adds one option named after its ``TrainArgs`` field, so a command can hand what it
+receives to ``TrainArgs`` (or to ``cerl-train``) unchanged. ``None`` means "the profile's value".
+"""
+
+from __future__ import annotations
+
+import click
+
+from training.config import PROFILES
+
+profile = click.option("--profile", type=click.Choice(list(PROFILES)), default="cpu", show_default=True,
+                       help="paper = Table 5; cpu = minutes on a 2-core CPU.")
+threads = click.option("--threads", type=click.IntRange(min=1), default=None,
+                       help="torch intra-op threads (per run).")
+iterations = click.option("--iterations", type=click.IntRange(min=1), default=None,
+                          help="PPO iterations (default: the profile's).")
+image_size = click.option("--image-size", type=click.IntRange(min=6), default=None,
+                          help="Image side in pixels (default: the profile's).")
+num_envs = click.option("--num-envs", type=click.IntRange(min=1), default=None,
+                        help="Vectorized envs (default: the profile's).")
+minibatch_size = click.option(
+    "--minibatch-size", type=click.IntRange(min=1), default=None,
+    help="PPO transitions per gradient step (RL_f: env steps; RL_b: decisions; default: the profile's).")
+minibatches = click.option(
+    "--minibatches", "num_minibatches", type=click.IntRange(min=1), default=None,
+    help="Split each rollout into this many minibatches instead (the same optimizer steps for RL_f and RL_b).")
+eval_interval = click.option("--eval-interval", type=click.IntRange(min=1), default=None,
+                             help="PPO iterations between evaluations (default: the profile's).")
+value_loss = click.option(
+    "--value-loss", type=click.Choice(["mse", "huber"]), default=None,
+    help="Critic loss: mse, or huber (the MSE below an error of 1, linear beyond; default: the profile's).")
+normalize_rewards = click.option(
+    "--normalize-rewards/--raw-rewards", default=None,
+    help="Scale PPO rewards by the running std of the discounted return (default: the profile's).")
