@@ -119,10 +119,9 @@ def plot(results: dict[str, dict[str, dict]], path: Path) -> None:
 @options.value_loss
 @options.normalize_rewards
 @reports_errors
-def main(tasks, rows, out, seed, profile, threads, value_loss, normalize_rewards) -> None:
+def main(tasks, rows, out, seed, profile, threads, **ppo) -> None:
     """Run Table 1 rows and write OUT/table.md and OUT/table.png."""
-    out = Path(out)
-    ppo = {"value_loss": value_loss, "normalize_rewards": normalize_rewards}
+    out = Path(out)  # ppo: the TrainArgs-named PPO options (None = the profile's)
     results = {task: {row: run_row(task, row, out / task / slug(row), seed, profile, threads, **ppo)
                       for row in (rows or ROWS)} for task in tasks}
     table = markdown_table(results)

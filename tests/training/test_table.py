@@ -10,3 +10,24 @@ def test_markdown_rows_and_runs_without_the_distinct_metric():
     assert lines[0].count("|") == lines[1].count("|") == 9
     assert lines[2] == "| frozenlake-4x4 | CERL | 97.0 | 97.56 | 97.10 | 484 | 523 | 1000 |"
     assert lines[3] == "| frozenlake-4x4 | BC | 97.0 | 97.56 | - | 484 | - | 1000 |"
+
+
+def test_cli_passes_the_ppo_options_to_every_row(tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    import training.table as module
+
+    calls = []
+
+    def fake_run_row(task, row, folder, seed, profile, threads, **overrides):
+        calls.append((task, row, seed, profile, threads, overrides))
+        return {"success_rate": 1.0, "decision_accuracy": 1.0, "wall_time_s": 1.0, "mean_sps": 1.0, "labels_spent": 0}
+
+    monkeypatch.setattr(module, "run_row", fake_run_row)
+    result = CliRunner().invoke(module.main, ["--task", "numberline", "--row", "BC", "--row", "RL_f", "--seed", "3",
+                                              "--threads", "1", "--value-loss", "mse", "--raw-rewards",
+                                              "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    options = {"value_loss": "mse", "normalize_rewards": False}
+    assert calls == [("numberline", "BC", 3, "cpu", 1, options), ("numberline", "RL_f", 3, "cpu", 1, options)]
+    assert (tmp_path / "table.md").read_text().count("| numberline |") == 2
