@@ -77,17 +77,20 @@ class EpisodeStats:
 
 
 class RolloutRunner:
-    """Keeps the vector env's current observations between iterations and fills the buffers."""
+    """Keeps the vector env's current observations between iterations and fills the buffers.
+
+    ``seed`` seeds the decision sampling, and the envs' reset too unless ``env_seed`` is given.
+    """
 
     def __init__(self, vec: gym.vector.SyncVectorEnv, spec: TreeSpec, seed: int, gamma: float,
-                 normalize_rewards: bool = False):
+                 normalize_rewards: bool = False, env_seed: int | None = None):
         self.vec = vec
         self.spec = spec
         self.num_envs = vec.num_envs
         self.driver = TreeDriver(spec, vec.envs[0], self.num_envs)
         self.gamma = gamma
         self.generator = torch.Generator().manual_seed(seed)
-        self.obs, _ = vec.reset(seed=seed)
+        self.obs, _ = vec.reset(seed=seed if env_seed is None else env_seed)
         self._returns = np.zeros(self.num_envs)
         self._lengths = np.zeros(self.num_envs, dtype=np.int64)
         # gymnasium's NormalizeReward, applied here so that the episode statistics stay in raw reward

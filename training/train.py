@@ -50,6 +50,7 @@ import torch
 from tqdm import tqdm
 
 from cerl_deploy.envs import get_task
+from cerl_deploy.episodes import EVAL_SEED_BASE
 from cerl_deploy.errors import CerlError, ExpertUnavailable
 from cerl_deploy.tree import TreeSpec
 from training.checkpoint import Checkpoint
@@ -183,6 +184,17 @@ def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool =
     from training.plots import plot_learning_curve  # matplotlib only when a run finishes
     plot_learning_curve(out / "metrics.jsonl", out / "learning_curve.png", f"{cfg.requested_method} on {cfg.task}")
     return report
+
+
+def rl_env_seed(seed: int, iteration: int, num_envs: int) -> int:
+    """The seed the RL vector env is reset with (env k gets it + k) when run ``seed`` starts or
+    resumes at ``iteration``: ``seed * 1_000_003 + iteration``, which keeps runs apart, except
+    that a range reaching into the evaluation seeds ``[EVAL_SEED_BASE, EVAL_SEED_BASE + 10**6)``
+    (seed 1 lands there) moves 10**9 up, so no training episode replays an evaluation episode."""
+    base = seed * 1_000_003 + iteration
+    if base < EVAL_SEED_BASE + 10**6 and base + num_envs > EVAL_SEED_BASE:
+        base += 10**9
+    return base
 
 
 def make_expert(cfg: ResolvedArgs, spec: TreeSpec) -> Expert:
@@ -329,7 +341,8 @@ def _rl_phase(cfg: ResolvedArgs, spec, model, expert_pairs, session, log: Metric
     steps_per_env = max(1, cfg.rollout_steps // cfg.num_envs)
     vec = make_vector_env(cfg.task, cfg.num_envs, cfg.image_size)
     runner = RolloutRunner(vec, spec, seed=cfg.seed * 1_000_003 + start, gamma=cfg.gamma,
-                           normalize_rewards=cfg.normalize_rewards)
+                           normalize_rewards=cfg.normalize_rewards,
+                           env_seed=rl_env_seed(cfg.seed, start, cfg.num_envs))
     if start:
         runner.load_state(state.extra)
     collect = runner.collect_expanded if cfg.method == "rl_b" else runner.collect_factorized

@@ -42,3 +42,15 @@ def test_reward_scale_state_round_trips_for_resume():
     assert resumed.state() == first.state() and first.state()["reward_rms"][1] != 1.0  # moved off its initial var
     reward, done = np.array([10.0, -1.0]), np.array([True, True])
     np.testing.assert_allclose(resumed._scaled(reward, done, done), first._scaled(reward, done, done))
+
+
+def test_rl_env_seeds_never_reach_the_evaluation_episodes():
+    from cerl_deploy.episodes import EVAL_SEED_BASE
+    from training.train import rl_env_seed
+
+    eval_seeds = range(EVAL_SEED_BASE, EVAL_SEED_BASE + 10**6)
+    starts = {(seed, it): rl_env_seed(seed, it, 16) for seed in range(8) for it in range(0, 600, 7)}
+    for start in starts.values():
+        assert start + 15 < eval_seeds.start or start >= eval_seeds.stop
+    assert rl_env_seed(0, 0, 16) == 0 and rl_env_seed(2, 5, 16) == 2_000_011  # runs outside it are unchanged
+    assert len(set(starts.values())) == len(starts)
