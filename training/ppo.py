@@ -114,10 +114,26 @@ def minibatch_indices(rows: int, cfg: PPOConfig, rng: np.random.Generator) -> li
     return [order[start:start + cfg.minibatch_size] for start in range(0, rows, cfg.minibatch_size)]
 
 
+def _old_log_probs(batch, cfg: PPOConfig, precision: str, forward) -> torch.Tensor:
+    """The rollout policy's log-probs, as the updates will compute them.
+
+    The rollout samples in fp32; under bf16 autocast the same weights give log-probs that differ
+    by up to about 0.1 (bf16 logits), so the ratio would be off 1 before any step. Recomputing them
+    once under the update's precision makes the first minibatch's ratio 1 (approx-KL 0).
+    """
+    if precision == "fp32":
+        return torch.from_numpy(batch.log_probs)
+    rows = np.arange(len(batch))
+    with torch.no_grad(), autocast(precision):
+        return torch.cat([forward(chunk)[0].float() for chunk in np.array_split(
+            rows, max(1, -(-len(rows) // cfg.minibatch_size)))])
+
+
 def _run_epochs(model, optimizer, batch, cfg: PPOConfig, rng: np.random.Generator, precision: str,
                 expert: LabeledPairs | None, forward) -> dict[str, float]:
     """The PPO epochs shared by both methods. ``forward(mb) -> (new_log_p, entropy, values)``."""
     model.train()
+    old_log_p = _old_log_probs(batch, cfg, precision, forward)
     logs: dict[str, list[float]] = {k: [] for k in METRICS}
     steps, stopped = 0, False
     for _ in range(cfg.epochs):
@@ -125,7 +141,7 @@ def _run_epochs(model, optimizer, batch, cfg: PPOConfig, rng: np.random.Generato
             with autocast(precision):
                 new_log_p, entropy, values = forward(mb)
                 er = _er_term(model, expert, cfg, rng).float()
-            pg, kl, clipfrac = clipped_surrogate(new_log_p, torch.from_numpy(batch.log_probs[mb]),
+            pg, kl, clipfrac = clipped_surrogate(new_log_p, old_log_p[mb],
                                                  _normalize(torch.from_numpy(batch.advantages[mb])), cfg.clip)
             v_loss = _value_loss(values.float(), torch.from_numpy(batch.returns[mb]), cfg.value_loss)
             for key, value in zip(METRICS, (pg.item(), v_loss.item(), entropy.item(), er.item(), kl, clipfrac)):

@@ -138,3 +138,20 @@ def test_num_minibatches_sets_the_optimizer_steps_per_epoch():
     out = update_factorized(model, torch.optim.Adam(model.parameters(), lr=1e-3), _batch(n=10), cfg,
                             np.random.default_rng(0), "fp32")
     assert out["ppo/gradient_steps"] == 6  # minibatch_size 2 alone would give 3 x 5
+
+
+def test_the_ratio_starts_at_one_under_bf16_autocast():
+    # The rollout samples in fp32; the updates run under bf16 autocast. With lr 0 the policy never
+    # moves, so every minibatch must see ratio 1: the old log-probs are recomputed in bf16.
+    model = _model(vocab=6, size=32)
+    batch = _batch(n=64, vocab=6, size=32)
+    with torch.no_grad():
+        logits, _ = model.logits_and_value(torch.from_numpy(batch.images))
+        batch.log_probs[:] = factorized_log_prob(logits, torch.from_numpy(batch.decisions),
+                                                 torch.from_numpy(batch.visited).float()).numpy()
+    cfg = PPOConfig(epochs=2, minibatch_size=16)
+    for precision in ("fp32", "bf16"):
+        m = copy.deepcopy(model)
+        out = update_factorized(m, torch.optim.SGD(m.parameters(), lr=0.0), batch, cfg, np.random.default_rng(0), precision)
+        assert abs(out["ppo/approx_kl"]) < 1e-9, (precision, out["ppo/approx_kl"])
+        assert out["ppo/clipfrac"] == 0.0
