@@ -8,9 +8,10 @@ Two layouts, one per RL method of the paper:
 - :class:`DecisionBuffer` (RL_b): one transition per condition decision, with state
   (image, query), the env reward on the last decision of its step and zero on the others.
 
-Time limits: a truncated episode is not a terminal state, so its last reward is bootstrapped with
-the value of the final observation (``reward += gamma * V(final_obs)``) and the GAE recursion is
-then cut there like at a terminal step. Terminated episodes get no bootstrap.
+Time limits: an episode cut by the step limit is not in a terminal state, so its last reward is
+bootstrapped with the value of the final observation (``reward += gamma * V(final_obs)``, done by
+``training.rollout``) and the GAE recursion is then cut there like at a terminal step. Terminated
+episodes get no bootstrap, nor does EZPoints' formula-length truncation (a dead end of the game).
 """
 
 from __future__ import annotations

@@ -87,6 +87,7 @@ class RolloutRunner:
         self.vec = vec
         self.spec = spec
         self.num_envs = vec.num_envs
+        self.max_steps = vec.envs[0].unwrapped.max_steps
         self.driver = TreeDriver(spec, vec.envs[0], self.num_envs)
         self.gamma = gamma
         self.generator = torch.Generator().manual_seed(seed)
@@ -108,12 +109,14 @@ class RolloutRunner:
         done = terminated | truncated
         self._returns += rewards
         self._lengths += 1
+        # Only the step limit is a time limit. EZPoints' other truncation (GymCards' formula length
+        # limit) ends the game in a dead end: bootstrapping it would give a failure the value of play.
+        time_limited = truncated & ~terminated & (self._lengths >= self.max_steps)
         for i in np.flatnonzero(done):
             stats.returns.append(float(self._returns[i]))
             stats.lengths.append(int(self._lengths[i]))
             stats.successes.append(bool(info["final_info"]["success"][i]))
             self._returns[i], self._lengths[i] = 0.0, 0
-        time_limited = truncated & ~terminated
         final_obs = np.stack([info["final_obs"][i] for i in np.flatnonzero(time_limited)]) if time_limited.any() else None
         self.obs = obs
         return self._scaled(rewards, terminated, done).astype(np.float32), done, time_limited, final_obs

@@ -54,3 +54,21 @@ def test_rl_env_seeds_never_reach_the_evaluation_episodes():
         assert start + 15 < eval_seeds.start or start >= eval_seeds.stop
     assert rl_env_seed(0, 0, 16) == 0 and rl_env_seed(2, 5, 16) == 2_000_011  # runs outside it are unchanged
     assert len(set(starts.values())) == len(starts)
+
+
+def _plus_presses(runner, presses):
+    plus = runner.vec.envs[0].unwrapped.action_names.index("+")
+    return [runner._step_envs(np.array([plus]), EpisodeStats())[1:3] for _ in range(presses)]
+
+
+def test_only_the_step_limit_is_bootstrapped_not_ezpoints_length_limit():
+    spec = TreeSpec.load(default_tree("ezpoints"))
+    # '+' is always appended; the 7th press finds 6 tokens and GymCards' length limit truncates
+    outcomes = _plus_presses(RolloutRunner(make_vector_env("ezpoints", 1, 16), spec, seed=0, gamma=0.99), 7)
+    assert [bool(done[0]) for done, _ in outcomes] == [False] * 6 + [True]
+    assert not outcomes[-1][1][0]  # a dead end of the game: no bootstrap
+    vec = make_vector_env("ezpoints", 1, 16)
+    vec.envs[0].unwrapped.max_steps = 3
+    outcomes = _plus_presses(RolloutRunner(vec, spec, seed=0, gamma=0.99), 3)
+    assert [bool(done[0]) for done, _ in outcomes] == [False, False, True]
+    assert outcomes[-1][1][0]  # the step limit: bootstrapped with V(final obs)
