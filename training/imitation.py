@@ -236,7 +236,8 @@ def run_dagger(model: ConditionClassifier, task: str, spec: TreeSpec, session: L
     """Roll out the beta-mixture, label every visited query, refit on the aggregate; spend the budget.
 
     ``initial`` is what earlier iterations aggregated (DAgger keeps every label it bought, so a
-    resumed run passes the store's contents); the iteration count restarts at ``spent // quota``.
+    resumed run passes the store's contents): the learner is refit on it first, and the iteration
+    count restarts at ``spent // quota``.
     """
     env = make_env(task, image_size=image_size)
     executor = Executor(spec)
@@ -246,9 +247,12 @@ def run_dagger(model: ConditionClassifier, task: str, spec: TreeSpec, session: L
     stats, aggregate, idle, episode = CollectStats(), [initial] if initial is not None else [], 0, 0
     split = GrowingSplit()  # one for all iterations: a validation row is never trained on later
     iteration = session.spent // max(1, cfg.quota)
+    if initial is not None:  # resumed: the learner acts as the last refit on the aggregate left it
+        fit_supervised(model, initial, sup_cfg, rng, precision, split=split)
     while session.remaining > 0 and idle < max_idle_episodes:
         beta = dagger_beta(cfg, iteration)
-        limit = session.spent + min(cfg.quota, session.remaining)
+        # the iteration's quota ends at a multiple of it, also when resumed part-way through one
+        limit = min(session.spent + session.remaining, (iteration + 1) * max(1, cfg.quota))
         while session.spent < limit and idle < max_idle_episodes:
             spent_before = session.spent
             labeler = _EpisodeLabeler(env, session, spec.vocabulary, episode, limit)

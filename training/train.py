@@ -34,7 +34,7 @@ run with one line (``cerl-train`` exits 2); every label bought before it is in t
 
 Resume: a finished imitation phase is loaded from ``init.pt`` and ``dsup.npz``; an unfinished one
 is replayed with the same seeds, finding its labels in the store, so nothing is bought twice (a
-DAgger phase continues from the labels in the store). The RL phase restarts from ``state.pt``.
+DAgger phase refits the learner on the labels in the store and continues from them). The RL phase restarts from ``state.pt``.
 Each PPO iteration draws its randomness from (seed, iteration), so a resumed run samples like an
 uninterrupted one, except that the envs are reset at the resume point.
 """

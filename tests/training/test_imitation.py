@@ -192,3 +192,30 @@ def test_best_epoch_by_validation_accuracy_or_loss(monkeypatch, select, best_epo
 def test_unknown_selection_metric_is_refused():
     with pytest.raises(ValueError, match="select"):
         SupervisedConfig(select="f1")
+
+
+def test_resumed_dagger_refits_the_learner_first_and_keeps_the_quota_boundaries(tmp_path, monkeypatch):
+    import training.imitation as imitation
+    from training.train import _store_pairs
+
+    fits = []  # labels spent when each refit starts
+
+    def recording_fit(model, pairs, cfg, rng, precision, split):
+        fits.append(session.spent)
+        return fit_supervised(model, pairs, cfg, rng, precision, split=split)
+
+    monkeypatch.setattr(imitation, "fit_supervised", recording_fit)
+    cfg, sup = DaggerConfig(quota=30), SupervisedConfig(epochs=1)
+    with LabelStore.open(tmp_path / "labels.sqlite") as store:
+        session = LabelingSession(OracleExpert(), store, budget=45)  # a run killed part-way into iteration 1
+        run_dagger(ConditionClassifier(ClassifierConfig(vocab_size=len(FROZENLAKE.vocabulary), image_size=16)),
+                   "frozenlake-4x4", FROZENLAKE, session, cfg, sup, image_size=16, seed=0, precision="fp32")
+        fits.clear()
+        session = LabelingSession(OracleExpert(), store, budget=95)
+        records = []
+        run_dagger(ConditionClassifier(ClassifierConfig(vocab_size=len(FROZENLAKE.vocabulary), image_size=16)),
+                   "frozenlake-4x4", FROZENLAKE, session, cfg, sup, image_size=16, seed=0, precision="fp32",
+                   on_iteration=records.append, initial=_store_pairs(session, FROZENLAKE))
+    assert fits[0] == 45  # the fresh learner is fitted on the stored 45 labels before it acts
+    assert [r["labels_spent"] for r in records] == [60, 90, 95]
+    assert [r["iteration"] for r in records] == [1, 2, 3]
