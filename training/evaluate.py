@@ -4,9 +4,11 @@ Episode ``i`` is reset with seed ``EVAL_SEED_BASE + i`` (the same list ``cerl-ru
 of envs plays them in parallel with one batched forward per step; each env takes the next episode
 of the list when its current one ends, so results do not depend on the pool size.
 
-Metrics: success rate; decision accuracy (agreement of the greedy decisions with the oracle over
-the conditions the policy evaluated, the paper's metric); distinct decision accuracy (the same over
-the distinct (image, query) pairs evaluated, each counted once); mean return and length;
+Metrics: success rate; decision accuracy (agreement of the greedy decisions with the env's oracle
+over the conditions the policy evaluated: the paper's metric when the oracle is the expert; NaN
+when the oracle cannot answer every query of the tree, e.g. a custom tree labelled by a VLM);
+distinct decision accuracy (the same over the distinct (image, query) pairs evaluated, each counted
+once); mean return and length;
 inference time per episode (model forward plus tree ticks, wall time divided by episodes: with a
 pool of 1 this is the single-agent latency the paper reports).
 """
@@ -54,6 +56,7 @@ def evaluate(model: ConditionClassifier, spec: TreeSpec, task: str, image_size: 
     envs = [make_env(task, image_size=image_size) for _ in range(pool)]
     driver = TreeDriver(spec, envs[0], pool)
     vocabulary = spec.vocabulary
+    graded = all(q in envs[0].ORACLE for q in vocabulary)  # as cerl-run: all or no decisions graded
     obs = [None] * pool
     episode_of = [-1] * pool
     next_episode = 0
@@ -84,7 +87,7 @@ def evaluate(model: ConditionClassifier, spec: TreeSpec, task: str, image_size: 
         for s, result in zip(active, results):
             env = envs[s]
             image_key = image_digest(obs[s])
-            for v in result.visits:
+            for v in result.visits if graded else ():
                 agrees = v.decision == env.answer(vocabulary[v.query_id])
                 agree += int(agrees)
                 total += 1
@@ -99,6 +102,7 @@ def evaluate(model: ConditionClassifier, spec: TreeSpec, task: str, image_size: 
                 episode_of[s] = -1
                 if next_episode < episodes:
                     start(s)
-    distinct = sum(agrees_on.values()) / max(1, len(agrees_on))
-    return EvalResult(episodes, float(np.mean(successes)), agree / max(1, total), distinct, float(np.mean(returns)),
+    accuracy = agree / total if total else float("nan")
+    distinct = sum(agrees_on.values()) / len(agrees_on) if agrees_on else float("nan")
+    return EvalResult(episodes, float(np.mean(successes)), accuracy, distinct, float(np.mean(returns)),
                       float(np.mean(lengths)), inference / episodes)

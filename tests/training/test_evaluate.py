@@ -51,3 +51,14 @@ def test_distinct_accuracy_counts_a_repeated_mistake_once():
     assert result.mean_length == length
     assert np.isclose(result.decision_accuracy, accuracy) and np.isclose(result.distinct_decision_accuracy, distinct)
     assert result.distinct_decision_accuracy > result.decision_accuracy + 0.1  # the stuck repeats count once
+
+
+def test_a_query_the_oracle_cannot_answer_leaves_the_accuracy_ungraded():
+    # a custom tree labelled by a VLM may ask what the oracle does not know: evaluation still runs
+    text = (TREES / "frozenlake.json").read_text()
+    asked = FROZENLAKE.vocabulary[0]
+    custom = TreeSpec.from_json(text.replace(asked, "Is the sky blue?"), source="custom.json")
+    answers = np.array(["DOWN" in q for q in custom.vocabulary])
+    result = evaluate(ConstantAnswers(answers), custom, "frozenlake-4x4", image_size=16, episodes=2, pool=2)
+    assert np.isnan(result.decision_accuracy) and np.isnan(result.distinct_decision_accuracy)
+    assert result.episodes == 2 and result.mean_length > 0
