@@ -9,19 +9,19 @@ exists is not run again, so an interrupted table continues where it stopped. The
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import click
 
-from cerl_deploy.cli import reports_errors
+from cerl_deploy.cli import reports_errors, write_json
 from cerl_deploy.envs import TASKS
 from cerl_deploy.errors import CerlError
 from cerl_deploy.tree import TreeSpec
 from training import options
 from training.config import TrainArgs
+from training.run_files import read_json, read_metrics
 
 # (row name as in Table 1, TrainArgs overrides)
 ROWS: dict[str, dict] = {
@@ -54,16 +54,15 @@ def run_row(task: str, row: str, folder: Path, seed: int, profile: str, threads:
     report_path = folder / "report.json"
     if report_path.exists():
         config = run_config(args.resolved(), TreeSpec.load(default_tree(task)))
-        changed = changed_settings(json.loads((folder / "config.json").read_text()), config)
+        changed = changed_settings(read_json(folder / "config.json"), config)
         if changed:
             raise CerlError(f"{folder}: a finished run with other settings ({', '.join(changed)}); use another --out")
-        return json.loads(report_path.read_text())
+        return read_json(report_path)
     start = time.time()
     report = train(replace(args, resume=(folder / "config.json").exists()), progress=True)
-    metrics = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
-    sps = [m["sps"] for m in metrics if "sps" in m]
+    sps = [m["sps"] for m in read_metrics(folder / "metrics.jsonl") if "sps" in m]
     report.update(wall_time_s=round(time.time() - start, 1), mean_sps=round(sum(sps) / len(sps), 1) if sps else None)
-    report_path.write_text(json.dumps(report, indent=2) + "\n")
+    write_json(report_path, report)
     return report
 
 

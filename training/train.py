@@ -13,19 +13,30 @@ Run folder (``--out``)::
     expert_usage.json    with ``--expert vlm``: requests, tokens and cost, summed over resumed runs
                          (saved at every answer, before its label is committed)
 
-Metric names (fixed): ``phase`` (``bc``, ``dagger``, ``rl``, ``final``), ``iteration``,
-``env_steps``, ``wall_time_s``, ``sps`` (env steps per second of the iteration), ``lr``,
-``labels_spent``, ``loss/policy``, ``loss/value``, ``loss/entropy``, ``loss/er``, ``ppo/approx_kl``,
-``ppo/clipfrac``, ``ppo/gradient_steps`` (optimizer steps of the iteration), ``ppo/early_stop`` (1 when
-``--target-kl`` cut the iteration's updates short), ``rollout/episodes``,
-``rollout/return``, ``rollout/length``, ``rollout/success_rate``, ``sup/val_loss``,
-``sup/val_accuracy`` (per supervised epoch), ``eval/success_rate``, ``eval/decision_accuracy``,
-``eval/distinct_decision_accuracy`` (over distinct image-query pairs), ``eval/mean_return``,
-``eval/mean_length``, ``eval/inference_s_per_episode``, ``eval/episodes``; with ``--expert vlm``
-the ``final`` row (and a ``phase: "expert_failure"`` row when the VLM stops answering) also has
-``expert/answers``, ``expert/failures``, ``expert/http_requests``, ``expert/http_retries``,
-``expert/reasks``, ``expert/prompt_tokens``, ``expert/completion_tokens``, ``expert/cost_usd``
-(this run folder's totals, over resumes).
+Metric names (fixed), by ``phase``:
+
+- every row: ``phase`` (``bc``, ``dagger``, ``rl``, ``final``, ``expert_failure``), ``wall_time_s``;
+- ``bc``: the collection row ``labels_spent``, ``collect_episodes``, ``collect_successful_episodes``,
+  ``pairs_kept``, ``stopped_idle``; per supervised epoch ``epoch``, ``sup/val_loss``,
+  ``sup/val_accuracy``; the fit's row ``bc_best_epoch``, ``bc_epochs_run``, ``bc_val_accuracy``,
+  ``bc_test_accuracy``, ``bc_split`` (train/val/test sizes);
+- ``dagger``, per iteration: ``iteration``, ``beta``, ``labels_spent``, ``pairs`` (aggregate size),
+  ``val_accuracy`` (of that iteration's refit);
+- ``rl``, per iteration: ``iteration``, ``env_steps``, ``sps`` (env steps per second of the
+  iteration), ``lr``, ``labels_spent``, ``loss/policy``, ``loss/value``, ``loss/entropy``,
+  ``loss/er``, ``ppo/approx_kl``, ``ppo/clipfrac``, ``ppo/gradient_steps`` (optimizer steps of the
+  iteration), ``ppo/early_stop`` (1 when ``--target-kl`` cut the iteration's updates short),
+  ``rollout/episodes``, ``rollout/return``, ``rollout/length``, ``rollout/success_rate``; the
+  evaluation iterations (and the iteration-0 row of an initialized run) also
+  ``eval/success_rate``, ``eval/decision_accuracy``, ``eval/distinct_decision_accuracy`` (over
+  distinct image-query pairs), ``eval/mean_return``, ``eval/mean_length``,
+  ``eval/inference_s_per_episode``, ``eval/episodes``;
+- ``final``: ``labels_spent`` and the ``eval/`` names.
+
+With ``--expert vlm`` the ``final`` row (and the ``expert_failure`` row, with ``error``, when the
+VLM stops answering) also has ``expert/answers``, ``expert/failures``, ``expert/http_requests``,
+``expert/http_retries``, ``expert/reasks``, ``expert/prompt_tokens``, ``expert/completion_tokens``,
+``expert/cost_usd`` (this run folder's totals, over resumes).
 
 Expert failures: when the VLM expert cannot answer (server down after its retries, a refused
 request, answers that stay unreadable), :class:`~cerl_deploy.errors.ExpertUnavailable` ends the
@@ -34,13 +45,16 @@ run with one line (``cerl-train`` exits 2); every label bought before it is in t
 
 Resume: a finished imitation phase is loaded from ``init.pt`` and ``dsup.npz``; an unfinished one
 is replayed with the same seeds, finding its labels in the store, so nothing is bought twice (a
-DAgger phase refits the learner on the labels in the store and continues from them). The RL phase restarts from ``state.pt``.
+DAgger phase refits the learner on the labels in the store and continues from them). The RL
+phase restarts from ``state.pt``, and the metric rows a resumed phase writes again are removed
+first (``training.run_files``).
 Each PPO iteration draws its randomness from (seed, iteration), so a resumed run samples like an
 uninterrupted one, except that the envs are reset at the resume point.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from pathlib import Path
@@ -49,6 +63,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from cerl_deploy.cli import write_json
 from cerl_deploy.envs import get_task
 from cerl_deploy.episodes import EVAL_SEED_BASE
 from cerl_deploy.errors import CerlError, ExpertUnavailable
@@ -63,25 +78,10 @@ from training.model import ClassifierConfig, ConditionClassifier, parameter_coun
 from training.ppo import update_expanded, update_factorized
 from training.precision import prepare_model, resolve_precision
 from training.rollout import RolloutRunner, make_vector_env
+from training.run_files import MetricsLog, read_json
 from training.supervised import LabeledPairs, fit_supervised
 
 TREES_DIR = Path(__file__).resolve().parents[1] / "examples" / "trees"
-
-
-class MetricsLog:
-    """Appends one JSON object per line and flushes it (a killed run keeps its metrics)."""
-
-    def __init__(self, path: Path, start: float):
-        self.path, self.start = path, start
-        self._fh = path.open("a", encoding="utf-8")
-
-    def write(self, **row) -> None:
-        row = {"wall_time_s": round(time.time() - self.start, 3), **row}
-        self._fh.write(json.dumps(row) + "\n")
-        self._fh.flush()
-
-    def close(self) -> None:
-        self._fh.close()
 
 
 def default_tree(task: str) -> Path:
@@ -128,12 +128,12 @@ def _write_config(cfg: ResolvedArgs, tree: TreeSpec, out: Path, resume: bool) ->
     config = run_config(cfg, tree)
     path = out / "config.json"
     if resume and path.exists():
-        changed = changed_settings(json.loads(path.read_text()), config)
+        changed = changed_settings(read_json(path), config)
         if changed:
             raise CerlError(f"{path}: --resume with different settings ({', '.join(changed)}); use a new --out")
     elif not resume and (out / "metrics.jsonl").exists():
         raise CerlError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
-    path.write_text(json.dumps(config, indent=2) + "\n")
+    write_json(path, config)
 
 
 def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool = True) -> dict:
@@ -141,24 +141,25 @@ def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool =
     out = Path(cfg.out)
     spec = TreeSpec.load(tree_path or default_tree(cfg.task))
     expert = make_expert(cfg, spec)  # checks the noise queries and the prompt before anything is written
-    try:
+    with contextlib.ExitStack() as resources:  # closed in reverse order, whatever fails
+        client = getattr(expert, "client", None)
+        if client is not None:
+            resources.callback(client.close)
         out.mkdir(parents=True, exist_ok=True)
         _write_config(cfg, spec, out, args.resume)
-    except BaseException:
-        if getattr(expert, "client", None) is not None:
-            expert.client.close()
-        raise
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.seed)
-    precision = resolve_precision(cfg.precision)
-    model = prepare_model(ConditionClassifier(ClassifierConfig(
-        vocab_size=len(spec.vocabulary), image_size=cfg.image_size,
-        critic="image_query" if cfg.method == "rl_b" else "image")))
-    log = MetricsLog(out / "metrics.jsonl", time.time())
-    store = LabelStore.open(out / "labels.sqlite")
-    usage = _ExpertUsage(expert, out / "expert_usage.json", args.resume)
-    try:
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        torch.manual_seed(cfg.seed)
+        precision = resolve_precision(cfg.precision)
+        model = prepare_model(ConditionClassifier(ClassifierConfig(
+            vocab_size=len(spec.vocabulary), image_size=cfg.image_size,
+            critic="image_query" if cfg.method == "rl_b" else "image")))
+        log = MetricsLog(out / "metrics.jsonl", time.time())
+        resources.callback(log.close)
+        store = LabelStore.open(out / "labels.sqlite")
+        resources.callback(store.close)
+        usage = _ExpertUsage(expert, out / "expert_usage.json", args.resume)
+        resources.callback(usage.save)
         session = LabelingSession(expert, store, cfg.budget)
         try:
             expert_pairs = (_imitation_phase(cfg, spec, model, session, log, out, precision, progress)
@@ -174,13 +175,8 @@ def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool =
         report = _final_report(cfg, model, result, session)
         report.update(usage.report())
         log.write(phase="final", labels_spent=session.spent, **result.metrics(), **usage.metrics())
-    finally:
-        usage.save()
-        usage.close()
-        store.close()
-        log.close()
     Checkpoint(model, spec.vocabulary, spec, cfg.task, cfg.requested_method, report).save(out / "model.pt")
-    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    write_json(out / "report.json", report)
     from training.plots import plot_learning_curve  # matplotlib only when a run finishes
     plot_learning_curve(out / "metrics.jsonl", out / "learning_curve.png", f"{cfg.requested_method} on {cfg.task}")
     return report
@@ -215,7 +211,7 @@ class _ExpertUsage:
     def __init__(self, expert: Expert, path: Path, resume: bool):
         self.expert, self.path = expert, path
         self.client = getattr(expert, "client", None)
-        self.before = json.loads(path.read_text()) if resume and self.client is not None and path.exists() else {}
+        self.before = read_json(path) if resume and self.client is not None and path.exists() else {}
         if self.client is not None and hasattr(expert, "on_answer"):
             expert.on_answer = self.save  # on disk before the label is: a killed run's spending is kept
 
@@ -224,9 +220,7 @@ class _ExpertUsage:
 
     def save(self) -> None:
         if self.client is not None:
-            tmp = self.path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(self.total().to_dict(), indent=2) + "\n")
-            tmp.replace(self.path)
+            write_json(self.path, self.total().to_dict())
 
     def metrics(self) -> dict:
         return {} if self.client is None else {f"expert/{k}": v for k, v in self.total().to_dict().items()}
@@ -237,10 +231,6 @@ class _ExpertUsage:
         cfg = self.client.config
         return {"expert": self.expert.name, "expert_usage": self.total().to_dict(),
                 "expert_prices_per_1m_tokens": {"input": cfg.price_input, "output": cfg.price_output}}
-
-    def close(self) -> None:
-        if self.client is not None:
-            self.client.close()
 
 
 def _final_report(cfg: ResolvedArgs, model, result: EvalResult, session: LabelingSession) -> dict:
@@ -264,6 +254,8 @@ def _imitation_phase(cfg: ResolvedArgs, spec, model, session, log: MetricsLog, o
         if init_path.exists():
             model.load_state_dict(Checkpoint.load(init_path).model.state_dict())
         return _load_pairs(dsup_path)
+    if not dagger:  # BC is replayed from its start (DAgger continues, so its rows stay)
+        log.drop(lambda row: row.get("phase") == "bc")
     if dagger:
         bar = tqdm(total=cfg.budget, initial=session.spent, desc="dagger labels", disable=not progress, unit="label")
 
@@ -338,6 +330,8 @@ def _rl_phase(cfg: ResolvedArgs, spec, model, expert_pairs, session, log: Metric
         model.load_state_dict(state.model.state_dict())
         optimizer.load_state_dict(state.extra["optimizer"])
         start, env_steps = int(state.extra["iteration"]), int(state.extra["env_steps"])
+    # rows after the checkpoint (or all, from the start) are about to be written again
+    log.drop(lambda row: row.get("phase") == "rl" and (start == 0 or row["iteration"] > start))
     steps_per_env = max(1, cfg.rollout_steps // cfg.num_envs)
     vec = make_vector_env(cfg.task, cfg.num_envs, cfg.image_size)
     runner = RolloutRunner(vec, spec, seed=cfg.seed * 1_000_003 + start, gamma=cfg.gamma,

@@ -31,6 +31,22 @@ def test_small_cerl_run_through_the_cli(tmp_path):
     assert torch.load(tmp_path / "run" / "model.pt", weights_only=True)["format"] == "cerl-checkpoint"
 
 
+def test_every_metric_name_written_is_one_the_module_documents(tmp_path):
+    import re
+
+    import training.train as train_module
+
+    documented = set(re.findall(r"``([a-z_/]+)``", train_module.__doc__))
+    written = set()
+    for method in ("cerl", "dagger"):
+        result = train(tmp_path / method, "--task", "numberline", "--method", method, "--budget", "30", "--iterations", "1")
+        assert result.exit_code == 0, result.output
+        for line in (tmp_path / method / "metrics.jsonl").read_text().splitlines():
+            written |= set(json.loads(line))
+    assert written - documented == set()
+    assert {"bc_split", "beta", "ppo/approx_kl", "eval/success_rate"} <= written  # every phase was seen
+
+
 def test_same_seed_same_run(tmp_path):
     args = ["--task", "frozenlake-4x4", "--method", "rl_f", "--er-coef", "0.1", "--budget", "30", "--iterations", "2"]
     for name in ("a", "b"):
@@ -50,8 +66,9 @@ def test_rl_b_runs(tmp_path):
     assert Checkpoint.load(tmp_path / "b" / "model.pt").model.config.critic == "image_query"
     assert json.loads((tmp_path / "b" / "config.json").read_text())["ppo"]["minibatch_size"] == 8
     rl = [json.loads(l) for l in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines() if '"rl"' in l]
-    decisions = rl[-1]["ppo/gradient_steps"] / 4  # 4 epochs of ceil(decisions / 8) minibatches
-    assert decisions >= 16 / 8  # one row per decision: at least one decision per env step here
+    # one row per decision, and the untrained policy visits more than one condition on some of the
+    # 16 env steps: more than RL_f's 4 epochs x 16 / 8 minibatches
+    assert rl[-1]["ppo/gradient_steps"] > 4 * 16 // 8
 
 
 def test_minibatches_gives_rl_f_and_rl_b_the_same_optimizer_steps(tmp_path):
@@ -71,23 +88,25 @@ def test_resume_continues_without_buying_labels(tmp_path, monkeypatch):
     import training.train as train_module
 
     out = tmp_path / "run"
-    args = ["--task", "frozenlake-4x4", "--method", "cerl", "--budget", "30", "--iterations", "3"]
+    args = ["--task", "frozenlake-4x4", "--method", "cerl", "--budget", "30", "--iterations", "4", "--eval-interval", "2"]
     real_evaluate, calls = train_module.evaluate, []
 
-    def crash_on_second_eval(*a, **k):
+    def crash_on_third_eval(*a, **k):
         calls.append(1)
-        if len(calls) == 3:  # evaluations: after BC, iteration 1, iteration 2
-            raise _Killed  # the process dies during iteration 2
+        if len(calls) == 3:  # evaluations: after BC, iteration 2, iteration 4
+            raise _Killed  # the process dies in iteration 4, two iterations after its checkpoint
         return real_evaluate(*a, **k)
 
-    monkeypatch.setattr(train_module, "evaluate", crash_on_second_eval)
+    monkeypatch.setattr(train_module, "evaluate", crash_on_third_eval)
     assert isinstance(train(out, *args).exception, _Killed)
     monkeypatch.setattr(train_module, "evaluate", real_evaluate)
+    with (out / "metrics.jsonl").open("a") as fh:
+        fh.write('{"phase": "rl", "iter')  # and a row the kill cut short
     stored = (out / "labels.sqlite").stat().st_size
     result = train(out, *args, "--resume")
     assert result.exit_code == 0, result.output
     rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
-    assert [r["iteration"] for r in rows if r.get("phase") == "rl"] == [0, 1, 2, 3]
+    assert [r["iteration"] for r in rows if r.get("phase") == "rl"] == [0, 1, 2, 3, 4]  # iteration 3 once
     assert all(r["labels_spent"] == 30 for r in rows if "labels_spent" in r)
     assert (out / "labels.sqlite").stat().st_size == stored
 

@@ -1,0 +1,74 @@
+"""Reading and writing a run folder's JSON files, so that a killed run leaves them readable.
+
+``metrics.jsonl`` is appended one flushed line per row; a row that a kill cut short is dropped when
+the log is opened again, and a resumed phase first removes the rows it is about to write again.
+(JSON files are written atomically with ``cerl_deploy.cli.write_json``.) A file that does not
+parse is reported in one line that names it, and the line for the metrics.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from cerl_deploy.errors import CerlError
+
+def read_json(path: str | Path) -> Any:
+    path = Path(path)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise CerlError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+
+
+def read_metrics(path: str | Path) -> list[dict]:
+    """The rows of a ``metrics.jsonl``."""
+    path = Path(path)
+    rows = []
+    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError as exc:
+                raise CerlError(f"{path}:{number}: not a JSON row ({exc.msg})") from None
+    return rows
+
+
+class MetricsLog:
+    """Appends one JSON object per line and flushes it (a killed run keeps its metrics)."""
+
+    def __init__(self, path: Path, start: float):
+        self.path, self.start = path, start
+        _drop_partial_last_line(path)
+        self._fh = path.open("a", encoding="utf-8")
+
+    def write(self, **row) -> None:
+        row = {"wall_time_s": round(time.time() - self.start, 3), **row}
+        self._fh.write(json.dumps(row) + "\n")
+        self._fh.flush()
+
+    def drop(self, repeated: Callable[[dict], bool]) -> None:
+        """Remove the rows a resumed phase is about to write again (rewritten atomically)."""
+        self._fh.close()
+        rows = read_metrics(self.path)
+        fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.writelines(json.dumps(row) + "\n" for row in rows if not repeated(row))
+        os.replace(tmp, self.path)
+        self._fh = self.path.open("a", encoding="utf-8")
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+def _drop_partial_last_line(path: Path) -> None:
+    if not path.exists():
+        return
+    with path.open("rb+") as fh:
+        data = fh.read()
+        if data and not data.endswith(b"\n"):
+            fh.truncate(data.rfind(b"\n") + 1)
