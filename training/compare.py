@@ -31,8 +31,10 @@ from cerl_deploy.envs import TASKS
 from cerl_deploy.errors import CerlError
 from training import options
 from training.config import TrainArgs
-from training.plots import read_metrics
+from training.run_files import read_metrics
 from training.table import ROWS, run_row, slug
+
+RL_ROWS = [row for row, settings in ROWS.items() if settings["method"] not in ("bc", "dagger")]
 
 
 @dataclass
@@ -45,7 +47,7 @@ class Curve:
     accuracy: np.ndarray
 
     @classmethod
-    def from_metrics(cls, rows: list[dict]) -> "Curve":
+    def from_metrics(cls, rows: list[dict], source: str | Path = "metrics") -> "Curve":
         """From ``metrics.jsonl`` rows. A resumed run may repeat iterations: the last row of each counts.
         Runs written before ``ppo/gradient_steps`` existed get NaN optimizer steps."""
         by_iteration = {r["iteration"]: r for r in rows if r.get("phase") == "rl"}
@@ -59,7 +61,7 @@ class Curve:
                 success.append(r["eval/success_rate"])
                 accuracy.append(r["eval/decision_accuracy"])
         if not steps:
-            raise CerlError("no RL evaluations in these metrics")
+            raise CerlError(f"{source}: no RL evaluations")
         return cls(*(np.asarray(a, dtype=float) for a in (steps, grads, success, accuracy)))
 
 
@@ -135,7 +137,8 @@ def plot_curves(task: str, rows: dict[str, SeedCurves], path: Path) -> None:
 
 @click.command()
 @click.option("--task", required=True, type=click.Choice(list(TASKS)))
-@click.option("--row", "rows", multiple=True, required=True, type=click.Choice(list(ROWS)))
+@click.option("--row", "rows", multiple=True, required=True, type=click.Choice(RL_ROWS),
+              help="A Table 1 row with an RL phase (BC and DAgger have no learning curve).")
 @click.option("--seed", "seeds", multiple=True, type=int, default=(0, 1, 2), show_default=True)
 @click.option("--out", type=click.Path(file_okay=False), default="runs/compare", show_default=True)
 @options.profile
@@ -171,7 +174,7 @@ def compare(task: str, rows, seeds, folder: Path, profile: str = "cpu", threads:
         for seed in seeds:
             run = folder / slug(row) / f"seed{seed}"
             run_row(task, row, run, seed, profile, threads, **overrides)
-            runs.append(Curve.from_metrics(read_metrics(run / "metrics.jsonl")))
+            runs.append(Curve.from_metrics(read_metrics(run / "metrics.jsonl"), run / "metrics.jsonl"))
         curves[row] = SeedCurves.stack(runs)
     table = curves_table(task, curves)
     (folder / "curves.md").write_text(table + "\n")

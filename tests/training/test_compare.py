@@ -39,8 +39,8 @@ def test_a_resumed_run_counts_each_iteration_once_and_old_runs_have_no_optimizer
 
 
 def test_curve_without_rl_evaluations_is_an_error():
-    with pytest.raises(CerlError, match="no RL evaluations"):
-        Curve.from_metrics([{"phase": "bc"}, {"phase": "final", "eval/success_rate": 1.0}])
+    with pytest.raises(CerlError, match="run/metrics.jsonl: no RL evaluations"):
+        Curve.from_metrics([{"phase": "bc"}, {"phase": "final", "eval/success_rate": 1.0}], "run/metrics.jsonl")
 
 
 def test_seeds_are_cut_to_the_steps_all_of_them_reached():
@@ -87,6 +87,16 @@ def test_settings_that_cerl_train_refuses_are_refused_before_any_run(tmp_path):
                                        "--minibatches", "2", "--out", str(tmp_path)])
     assert result.exit_code == 2 and "not both" in result.output
     assert not any(tmp_path.iterdir())  # nothing was started
+
+
+def test_rows_without_an_rl_phase_are_refused_before_any_run(tmp_path):
+    from click.testing import CliRunner
+
+    from training.compare import main
+
+    result = CliRunner().invoke(main, ["--task", "numberline", "--row", "RL_f", "--row", "BC", "--out", str(tmp_path)])
+    assert result.exit_code == 2 and "'BC' is not one of" in result.output
+    assert not any(tmp_path.iterdir())
 
 
 def test_cli_passes_the_profile_overrides_to_every_run(tmp_path, monkeypatch):
