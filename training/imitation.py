@@ -43,7 +43,7 @@ class CollectStats:
     episodes: int = 0
     successful_episodes: int = 0
     env_steps: int = 0
-    labels_bought: int = 0
+    labels_bought: int = 0  # by this call (a resumed run found the others in the store)
     pairs_kept: int = 0
     stopped_idle: bool = False
     per_iteration: list[dict] = field(default_factory=list)
@@ -246,7 +246,7 @@ def run_dagger(model: ConditionClassifier, task: str, spec: TreeSpec, session: L
     seeds = _episode_seeds(seed + 1)
     stats, aggregate, idle, episode = CollectStats(), [initial] if initial is not None else [], 0, 0
     split = GrowingSplit()  # one for all iterations: a validation row is never trained on later
-    iteration = session.spent // max(1, cfg.quota)
+    iteration, spent_at_start = session.spent // max(1, cfg.quota), session.spent
     if initial is not None:  # resumed: the learner acts as the last refit on the aggregate left it
         fit_supervised(model, initial, sup_cfg, rng, precision, split=split)
     while session.remaining > 0 and idle < max_idle_episodes:
@@ -256,7 +256,7 @@ def run_dagger(model: ConditionClassifier, task: str, spec: TreeSpec, session: L
         while session.spent < limit and idle < max_idle_episodes:
             spent_before = session.spent
             labeler = _EpisodeLabeler(env, session, spec.vocabulary, episode, limit)
-            steps = _dagger_episode(env, executor, action_index, labeler, model, rng, beta, next(seeds), precision)
+            steps = _dagger_episode(env, executor, action_index, labeler, model, rng, beta, next(seeds))
             episode += 1
             stats.episodes += 1
             stats.env_steps += steps
@@ -272,7 +272,7 @@ def run_dagger(model: ConditionClassifier, task: str, spec: TreeSpec, session: L
         if on_iteration is not None:
             on_iteration(record)
         iteration += 1
-    stats.labels_bought = session.spent
+    stats.labels_bought = session.spent - spent_at_start
     stats.stopped_idle = session.remaining > 0
     pairs = LabeledPairs.concat(aggregate) if aggregate else None
     stats.pairs_kept = len(pairs) if pairs is not None else 0
@@ -281,7 +281,7 @@ def run_dagger(model: ConditionClassifier, task: str, spec: TreeSpec, session: L
 
 @inference_threads()
 def _dagger_episode(env, executor, action_index, labeler: _EpisodeLabeler, model, rng, beta: float,
-                    episode_seed: int, precision: str) -> int:
+                    episode_seed: int) -> int:
     """One mixture episode; returns its env steps. Each tick, the expert acts with probability beta."""
     obs, _ = env.reset(seed=episode_seed)
     done, step = False, 0

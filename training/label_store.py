@@ -271,19 +271,22 @@ class LabelStore:
         All images must share one shape (a store per image size); an empty store gives
         ``[0, 0, 0, 3]`` images.
         """
-        rows = self._select("height, width, pixels, query, label", source).fetchall()
-        shapes = sorted({(h, w) for h, w, *_ in rows})
+        sizes = self._select("height, width", source).fetchall()  # first without the pixels
+        shapes = sorted(set(sizes))
         if len(shapes) > 1:
             raise LabelStoreError(
                 f"{self.path}: images of {len(shapes)} shapes {shapes[:3]} in one dataset; "
                 "keep one label store per image size"
             )
         h, w = shapes[0] if shapes else (0, 0)
-        images = np.empty((len(rows), h, w, 3), np.uint8)
-        for i, (_, _, pixels, _, _) in enumerate(rows):
+        # one image blob at a time into the array: D_sup is held once, not twice
+        images = np.empty((len(sizes), h, w, 3), np.uint8)
+        queries, labels = [], np.empty(len(sizes), dtype=np.bool_)
+        rows = self._select("pixels, query, label", source)
+        for i, (pixels, query, label) in zip(range(len(sizes)), rows):  # rows added since then come last
             images[i] = np.frombuffer(pixels, np.uint8).reshape(h, w, 3)
-        queries = [r[3] for r in rows]
-        labels = np.array([bool(r[4]) for r in rows], dtype=np.bool_)
+            queries.append(query)
+            labels[i] = bool(label)
         return images, queries, labels
 
     def integrity_check(self) -> str:

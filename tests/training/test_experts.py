@@ -89,7 +89,7 @@ def test_spent_survives_reopening_the_store(tmp_path):
         assert LabelingSession(OracleExpert(), store, budget=2).remaining == 0  # never negative
 
 
-def test_dagger_style_loop_spends_exactly_the_budget(store):
+def test_labelling_every_visit_trims_the_last_batch_and_spends_exactly_the_budget(store):
     """Label every query of every step, trimming the last batch to fit: exactly ``budget`` bought."""
     env = make_env("numberline", image_size=32)
     session = LabelingSession(OracleExpert(), store, budget=25)
