@@ -33,6 +33,8 @@ TARGETS = {
     "torch_over_runtime": 1.3,  # the runtime at least 1.3x faster than torch eager
     "cold_start_s": 1.0,        # Runtime.load -> first action
 }
+COLD_START_TIMEOUT_S = 120
+"""The cold-start interpreter is given up on after this long (the target is 1 s)."""
 
 
 @dataclass
@@ -105,20 +107,23 @@ def generate_observations(runtime: Runtime, env_name: str | None, count: int, se
         from cerl_deploy.episodes import AnswererStepper, OracleAnswerer
 
         env = make_env(env_name, image_size=runtime.model.image_size)
-        if all(q in env.ORACLE for q in runtime.tree.vocabulary):
-            stepper = AnswererStepper(runtime.tree, OracleAnswerer(env, runtime.tree), profile_nodes=False)
-            index = {a: env.action_index(a) for a in runtime.tree.actions}
-            frames = []
-            episode = 0
-            while len(frames) < count:
-                obs, _ = env.reset(seed=seed + episode)
-                episode += 1
-                done = False
-                while not done and len(frames) < count:
-                    frames.append(obs)
-                    obs, _, terminated, truncated, _ = env.step(index[stepper.step(obs).action])
-                    done = terminated or truncated
-            return np.stack(frames), f"{len(frames)} frames of {env_name} oracle rollouts ({episode} episodes)"
+        try:
+            if all(q in env.ORACLE for q in runtime.tree.vocabulary):
+                stepper = AnswererStepper(runtime.tree, OracleAnswerer(env, runtime.tree), profile_nodes=False)
+                index = {a: env.action_index(a) for a in runtime.tree.actions}
+                frames = []
+                episode = 0
+                while len(frames) < count:
+                    obs, _ = env.reset(seed=seed + episode)
+                    episode += 1
+                    done = False
+                    while not done and len(frames) < count:
+                        frames.append(obs)
+                        obs, _, terminated, truncated, _ = env.step(index[stepper.step(obs).action])
+                        done = terminated or truncated
+                return np.stack(frames), f"{len(frames)} frames of {env_name} oracle rollouts ({episode} episodes)"
+        finally:
+            env.close()
     rng = np.random.default_rng(seed)
     side = runtime.model.image_size
     return rng.integers(0, 256, (count, side, side, 3), dtype=np.uint8), f"{count} random images"
@@ -157,11 +162,24 @@ print(json.dumps({"import_s": t1 - t0, "cold_start_s": t3 - t2, "rss_before_load
 """
     args = dict(load_args, threads=threads)
     env = dict(os.environ)
-    proc = subprocess.run([sys.executable, "-c", script, json.dumps(args)], capture_output=True, text=True,
-                          timeout=120, env=env)
+    try:
+        proc = subprocess.run([sys.executable, "-c", script, json.dumps(args)], capture_output=True, text=True,
+                              timeout=COLD_START_TIMEOUT_S, env=env)
+    except subprocess.TimeoutExpired:
+        return {"error": f"no first action within {COLD_START_TIMEOUT_S} s"}
     if proc.returncode != 0:
         return {"error": (proc.stderr.strip().splitlines() or ["failed"])[-1]}
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    # The figures are the child's last stdout line; anything else (nothing at all, or a stray
+    # print from a library) is a failed measurement, reported like the others.
+    lines = proc.stdout.strip().splitlines()
+    try:
+        figures = json.loads(lines[-1]) if lines else None
+    except json.JSONDecodeError:
+        figures = None
+    if not isinstance(figures, dict):
+        return {"error": f"the measuring interpreter printed no figures (last line: {lines[-1][:200]!r})"
+                if lines else "the measuring interpreter printed no figures"}
+    return figures
 
 
 def run_benchmark(runtime: Runtime, obs: np.ndarray, *, int8: ConditionModel | None = None,

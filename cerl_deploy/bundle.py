@@ -52,6 +52,7 @@ MAX_ENTRIES = 64
 
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)  # fixed timestamps: the same inputs give the same bytes
 _CHUNK = 1 * MiB
+_TOO_DEEP = "JSON nested too deeply to parse"  # json recurses per level: 100k '[' exhaust the stack
 
 
 class BundleError(CerlError):
@@ -89,7 +90,9 @@ def write_bundle(path: str | Path, *, tree_json: str, vocabulary: list[str], mod
         json.loads(tree_json)
     except json.JSONDecodeError as exc:
         raise BundleError(f"{source}: {TREE}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
-    _check_vocabulary(vocabulary, source)
+    except RecursionError:
+        raise BundleError(f"{source}: {TREE}: {_TOO_DEEP}") from None
+    check_vocabulary(vocabulary, source)
     if not isinstance(model_onnx, (bytes, bytearray, memoryview)) or not len(model_onnx):
         raise BundleError(f"{source}: {MODEL}: expected the non-empty bytes of an ONNX model")
     info = {} if info is None else info
@@ -129,6 +132,11 @@ def write_bundle(path: str | Path, *, tree_json: str, vocabulary: list[str], mod
 # --- reading -----------------------------------------------------------------------------------
 def read_bundle(path: str | Path) -> Bundle:
     """Open and verify a bundle; any problem is a one-line :class:`BundleError`."""
+    return _read_verified(path)[0]
+
+
+def _read_verified(path: str | Path) -> tuple[Bundle, dict[str, bytes]]:
+    """The verified bundle and the raw bytes of its four members, exactly as hashed."""
     source = str(path)
     p = Path(path)
     if not p.exists():
@@ -145,7 +153,8 @@ def read_bundle(path: str | Path) -> Bundle:
         raise BundleError(f"{source}: not a cerl bundle (damaged zip: {_first_line(exc)})") from None
     with zf:
         entries = _checked_entries(zf, source)
-        manifest = _read_manifest(zf, entries, source)
+        manifest_raw = _read_member(zf, entries[MANIFEST], source)
+        manifest = _read_manifest(manifest_raw, source)
         data = {name: _read_member(zf, entries[name], source) for name in MEMBERS}
     for name in MEMBERS:
         actual = sha256_hex(data[name])
@@ -153,20 +162,15 @@ def read_bundle(path: str | Path) -> Bundle:
         if not hmac.compare_digest(actual, expected):
             raise BundleError(f"{source}: {name}: sha256 mismatch (manifest {expected[:16]}..., "
                               f"content {actual[:16]}...): the bundle was modified or damaged")
-    try:
-        tree_json = data[TREE].decode("utf-8")
-        json.loads(tree_json)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise BundleError(f"{source}: {TREE}: not valid UTF-8 JSON ({_first_line(exc)})") from None
-    try:
-        vocabulary = json.loads(data[VOCAB].decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise BundleError(f"{source}: {VOCAB}: not valid UTF-8 JSON ({_first_line(exc)})") from None
-    _check_vocabulary(vocabulary, f"{source}: {VOCAB}")
+    _parse_json(data[TREE], f"{source}: {TREE}")
+    tree_json = data[TREE].decode("utf-8")  # valid UTF-8: it just parsed
+    vocabulary = _parse_json(data[VOCAB], f"{source}: {VOCAB}")
+    check_vocabulary(vocabulary, f"{source}: {VOCAB}")
     if not data[MODEL]:
         raise BundleError(f"{source}: {MODEL}: empty member")
-    return Bundle(tree_json=tree_json, vocabulary=list(vocabulary), model_onnx=data[MODEL],
-                  manifest=manifest, source=source)
+    bundle = Bundle(tree_json=tree_json, vocabulary=list(vocabulary), model_onnx=data[MODEL],
+                    manifest=manifest, source=source)
+    return bundle, {MANIFEST: manifest_raw, **data}
 
 
 def extract_bundle(path: str | Path, target_dir: str | Path) -> dict[str, Path]:
@@ -176,23 +180,17 @@ def extract_bundle(path: str | Path, target_dir: str | Path) -> dict[str, Path]:
     the same name is replaced (a symlink there is replaced itself, never followed). Returns
     name -> path.
     """
-    bundle = read_bundle(path)
-    source = str(path)
+    # The bytes the manifest's hashes were checked against, not a re-serialisation: the
+    # extracted vocab.json must still match its sha256 in the extracted manifest.json.
+    _, contents = _read_verified(path)
     target = Path(target_dir)
     target.mkdir(parents=True, exist_ok=True)
     root = target.resolve()
-    contents = {
-        MANIFEST: json.dumps(bundle.manifest, indent=2, sort_keys=True).encode("utf-8"),
-        TREE: bundle.tree_json.encode("utf-8"),
-        VOCAB: json.dumps(bundle.vocabulary, ensure_ascii=False, indent=1).encode("utf-8"),
-        MODEL: bundle.model_onnx,
-    }
     written: dict[str, Path] = {}
+    # The names are the fixed MANIFEST and MEMBERS constants (read_bundle refuses any other
+    # member), so ``root / name`` is always directly inside the target folder.
     for name, data in contents.items():
-        _check_name(name, source)
         dest = root / name
-        if "/" in name or dest.parent.resolve() != root:
-            raise BundleError(f"{source}: {name}: would be written outside {root}; refusing")
         fd, tmp = tempfile.mkstemp(dir=root, prefix=f".{name}.", suffix=".tmp")
         try:
             with os.fdopen(fd, "wb") as fh:
@@ -276,13 +274,9 @@ def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, source: str) -> byt
     return b"".join(chunks)
 
 
-def _read_manifest(zf: zipfile.ZipFile, entries: dict[str, zipfile.ZipInfo], source: str) -> dict[str, Any]:
-    raw = _read_member(zf, entries[MANIFEST], source)
+def _read_manifest(raw: bytes, source: str) -> dict[str, Any]:
     where = f"{source}: {MANIFEST}"
-    try:
-        manifest = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise BundleError(f"{where}: not valid UTF-8 JSON ({_first_line(exc)})") from None
+    manifest = _parse_json(raw, where)
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise BundleError(f"{where}: not a cerl bundle manifest (no \"format\": \"{FORMAT}\")")
     version = manifest.get("format_version")
@@ -306,7 +300,18 @@ def _read_manifest(zf: zipfile.ZipFile, entries: dict[str, zipfile.ZipInfo], sou
     return manifest
 
 
-def _check_vocabulary(vocabulary: Any, where: str) -> None:
+def _parse_json(raw: bytes, where: str) -> Any:
+    """A member's UTF-8 JSON, or a one-line :class:`BundleError` naming ``where``."""
+    try:
+        return json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise BundleError(f"{where}: not valid UTF-8 JSON ({_first_line(exc)})") from None
+    except RecursionError:
+        raise BundleError(f"{where}: {_TOO_DEEP}") from None
+
+
+def check_vocabulary(vocabulary: Any, where: str) -> None:
+    """What a deployable vocabulary is: a non-empty list of distinct, non-empty query strings."""
     if (not isinstance(vocabulary, (list, tuple)) or not vocabulary
             or not all(isinstance(q, str) and q for q in vocabulary)):
         raise BundleError(f"{where}: the vocabulary must be a non-empty list of query strings")

@@ -152,6 +152,8 @@ class ModelMetadata:
             vocabulary = json.loads(get("vocabulary"))
         except json.JSONDecodeError as exc:
             raise ModelError(f"{source}: cerl.vocabulary is not valid JSON ({exc.msg})") from None
+        except RecursionError:  # json recurses per nesting level
+            raise ModelError(f"{source}: cerl.vocabulary is not valid JSON (nested too deeply to parse)") from None
         if (not isinstance(vocabulary, list) or not vocabulary
                 or not all(isinstance(q, str) and q for q in vocabulary)):
             raise ModelError(f"{source}: cerl.vocabulary must be a non-empty JSON list of query strings")

@@ -67,7 +67,8 @@ class OracleAnswerer:
 
 class NoisyOracleAnswerer:
     """The oracle with its answers flipped at random: an imperfect expert (``cerl-run --expert oracle
-    --expert-noise P``). One draw per answered condition from a generator seeded with ``seed``."""
+    --expert-noise P``). One draw per answered query from a generator seeded with ``seed`` (through
+    :class:`AnswererStepper`, once per query and tick)."""
 
     def __init__(self, env: CerlEnv, spec: TreeSpec, noise: LabelNoise, seed: int = 0):
         self.name = f"oracle{noise.tag()}"
@@ -89,6 +90,7 @@ class NoisyOracleAnswerer:
 class AnswererStepper:
     """An :class:`Answerer` and an executor as a stepper: ``model`` time = the answering time.
 
+    A query is asked at most once per tick; a condition node that repeats it gets the same answer.
     ``Decision.probs`` holds 1.0 / 0.0 for the answered queries and NaN for the others.
     """
 
@@ -109,11 +111,16 @@ class AnswererStepper:
         times: list[float] = []
         add = times.append
         answering = 0.0
+        # One answer per query per tick, as the checker assumes and a model's row of answers gives:
+        # asked again, a noisy oracle would draw fresh noise and a VLM would be paid again.
+        answers: dict[int, bool] = {}
 
         def timed_decide(query_id: int) -> bool:
             nonlocal answering
             s = pc()
-            answer = bool(decide(query_id))
+            answer = answers.get(query_id)
+            if answer is None:
+                answer = answers[query_id] = bool(decide(query_id))
             e = pc()
             answering += e - s
             add(s)

@@ -21,6 +21,15 @@ class TickError(CerlError):
     """A tick that did not end at exactly one action (the paper's no-dead-end assumption broke)."""
 
 
+class TreeCheckError(CerlError):
+    """A valid tree that the checker proves can tick into a dead end or run two actions.
+
+    Exit code 1, as ``cerl-check`` gives such a tree (2 stays for files that are not trees).
+    """
+
+    exit_code = 1
+
+
 class UnknownQueryError(CerlError):
     """A condition query that an oracle (or a model's vocabulary) cannot answer."""
 

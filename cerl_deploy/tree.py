@@ -114,6 +114,10 @@ class TreeSpec:
             data = json.loads(text, object_pairs_hook=_Object.from_pairs)
         except json.JSONDecodeError as exc:
             raise TreeError(source, f"line {exc.lineno} column {exc.colno}", f"invalid JSON: {exc.msg}") from None
+        except RecursionError:
+            # json recurses once per nesting level, so e.g. 100k '[' exhaust the stack before
+            # MAX_DEPTH can be checked; it is still a bad file, not a crash.
+            raise TreeError(source, "", "invalid JSON: nested too deeply to parse") from None
         return cls.from_dict(data, source)
 
     @classmethod

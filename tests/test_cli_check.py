@@ -68,3 +68,13 @@ def test_console_script_has_no_traceback(write_tree):
     assert proc.returncode == 2
     assert proc.stderr.strip() == f"Error: {path}: line 1 column 48: invalid JSON: Expecting value"
     assert "Traceback" not in proc.stderr + proc.stdout
+
+
+@pytest.mark.parametrize("opening", ["[", '{"a":'])
+def test_deeply_nested_json_is_one_line_exit_2(write_tree, opening):
+    # json recurses once per level: this many levels raise RecursionError inside json.loads
+    path = write_tree(opening * 100_000)
+    proc = subprocess.run([sys.executable, "-m", "cerl_deploy.cli.check", str(path)], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == f"Error: {path}: invalid JSON: nested too deeply to parse"
+    assert "Traceback" not in proc.stderr + proc.stdout

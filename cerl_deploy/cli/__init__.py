@@ -23,14 +23,17 @@ class UserError(click.ClickException):
 
 
 def reports_errors(fn: F) -> F:
-    """Turn the project's errors (and unreadable files) into a one-line message with exit code 2."""
+    """Turn the project's errors (and unreadable files) into a one-line message with exit code 2
+    (or the error's own ``exit_code``)."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
         except CerlError as exc:
-            raise UserError(str(exc)) from None
+            error = UserError(str(exc))
+            error.exit_code = getattr(exc, "exit_code", UserError.exit_code)
+            raise error from None
         except OSError as exc:
             raise UserError(f"{exc.filename or ''}: {exc.strerror or exc}".lstrip(": ")) from None
 

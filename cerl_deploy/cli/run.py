@@ -14,6 +14,7 @@ from contextlib import ExitStack
 
 import click
 
+from cerl_deploy.checker import check_tree
 from cerl_deploy.cli import reports_errors, write_json
 from cerl_deploy.envs import TASKS, get_task, make_env
 from cerl_deploy.episodes import (
@@ -24,7 +25,7 @@ from cerl_deploy.episodes import (
     RunReport,
     run_episodes,
 )
-from cerl_deploy.errors import CerlError, ExpertUnavailable
+from cerl_deploy.errors import CerlError, ExpertUnavailable, TreeCheckError
 from cerl_deploy.profiling import PERCENTILES, format_latency_table
 from cerl_deploy.tree import TreeSpec
 from cerl_deploy.vlm.options import EXPERTS, noise_from_options, noise_options, pop_vlm_config, vlm_options
@@ -63,13 +64,21 @@ DEFAULT_IMAGE_SIZE = 128
               help="Write Chrome trace events (open in Perfetto).")
 @click.option("--rerun", "rerun_path", type=click.Path(dir_okay=False), help="Log every tick to a rerun .rrd file.")
 @click.option("--rerun-spawn", is_flag=True, help="Log every tick to a live rerun viewer.")
+@click.option("--no-check", is_flag=True,
+              help="Skip cerl-check's proof before the first episode (it takes the conditions as "
+                   "independent; a tree whose conditions exclude each other may fail it and still run).")
 @reports_errors
 def main(tree_path: str | None, model_path: str | None, bundle_path: str | None, env_name: str | None,
          expert: str | None, expert_noise: float, expert_noise_query: tuple[str, ...], expert_seed: int,
          episodes: int, seed_base: int, image_size: int | None, mode: str,
          threads: int | None, threshold: float, node_profile: bool, json_path: str | None,
-         trace_path: str | None, rerun_path: str | None, rerun_spawn: bool, **vlm_settings) -> None:
-    """Run greedy episodes and report success, decision accuracy, return, length and latency."""
+         trace_path: str | None, rerun_path: str | None, rerun_spawn: bool, no_check: bool,
+         **vlm_settings) -> None:
+    """Run greedy episodes and report success, decision accuracy, return, length and latency.
+
+    Exit codes: 0 done, 1 the tree can tick into a dead end or two actions (found before the first
+    episode, as cerl-check finds it), 2 bad input or an expert that could not answer.
+    """
     use_model = model_path is not None or bundle_path is not None
     vlm_config = pop_vlm_config(expert or "", vlm_settings)
     noise = noise_from_options(expert or "oracle", expert_noise, expert_noise_query)
@@ -97,33 +106,38 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
         image_size = image_size or DEFAULT_IMAGE_SIZE
         runtime, decider, who = None, None, f"expert {expert}"
 
-    env = make_env(env_name, image_size=image_size)
-    for label in spec.actions:
-        env.action_index(label)  # fail before the first episode, naming the label
-    unanswerable = [q for q in spec.vocabulary if q not in env.ORACLE]
-    if unanswerable and not use_model and expert == "oracle":
-        raise CerlError(f"{spec.source}: {env_name}'s oracle cannot answer {unanswerable[0]!r}")
-    client = None
-    if decider is None and expert == "vlm":
-        from cerl_deploy.vlm.answerer import VLMAnswerer
-        from cerl_deploy.vlm.client import VLMClient
-        from cerl_deploy.vlm.prompts import load_template, task_template
-
-        template = load_template(vlm_config.prompt_file) if vlm_config.prompt_file else task_template(env_name)
-        client = VLMClient(vlm_config, seed=expert_seed)
-        answerer = VLMAnswerer(client, env, spec, template)
-        who = f"expert {answerer.name} at {vlm_config.base_url}"
-    elif decider is None and not noise.is_clean:
-        noise.check_queries(spec.vocabulary, spec.source)
-        answerer = NoisyOracleAnswerer(env, spec, noise, seed=expert_seed)
-        who = f"expert {answerer.name} (seed {expert_seed})"
-    elif decider is None:
-        answerer = OracleAnswerer(env, spec)
-    if decider is None:
-        decider = AnswererStepper(spec, answerer, profile_nodes=node_profile)
-    graded = use_model or expert == "vlm" or not noise.is_clean  # a decider that can disagree with the oracle
+    if not no_check:
+        _check_tree(spec)  # a tree that can dead-end fails here, not with a TickError mid-run
 
     with ExitStack() as stack:
+        env = make_env(env_name, image_size=image_size)
+        stack.callback(env.close)
+        for label in spec.actions:
+            env.action_index(label)  # fail before the first episode, naming the label
+        unanswerable = [q for q in spec.vocabulary if q not in env.ORACLE]
+        if unanswerable and not use_model and expert == "oracle":
+            raise CerlError(f"{spec.source}: {env_name}'s oracle cannot answer {unanswerable[0]!r}")
+        client = None
+        if decider is None and expert == "vlm":
+            from cerl_deploy.vlm.answerer import VLMAnswerer
+            from cerl_deploy.vlm.client import VLMClient
+            from cerl_deploy.vlm.prompts import load_template, task_template
+
+            template = load_template(vlm_config.prompt_file) if vlm_config.prompt_file else task_template(env_name)
+            client = VLMClient(vlm_config, seed=expert_seed)
+            stack.callback(client.close)
+            answerer = VLMAnswerer(client, env, spec, template)
+            who = f"expert {answerer.name} at {vlm_config.base_url}"
+        elif decider is None and not noise.is_clean:
+            noise.check_queries(spec.vocabulary, spec.source)
+            answerer = NoisyOracleAnswerer(env, spec, noise, seed=expert_seed)
+            who = f"expert {answerer.name} (seed {expert_seed})"
+        elif decider is None:
+            answerer = OracleAnswerer(env, spec)
+        if decider is None:
+            decider = AnswererStepper(spec, answerer, profile_nodes=node_profile)
+        graded = use_model or expert == "vlm" or not noise.is_clean  # a decider that can disagree with the oracle
+
         hooks = []
         tracer = None
         if trace_path:
@@ -137,8 +151,6 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
             logger = RerunLogger(spec, save=rerun_path, spawn=rerun_spawn)
             stack.callback(logger.close)
             hooks.append(logger)
-        if client is not None:
-            stack.callback(client.close)
         try:
             report = run_episodes(env, spec, decider, episodes, seed_base,
                                   check_oracle=graded and not unanswerable, hooks=hooks)
@@ -176,6 +188,15 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
         data.update(report.to_dict())
         write_json(json_path, data)
         click.echo(f"wrote {json_path}")
+
+
+def _check_tree(spec: TreeSpec) -> None:
+    """What cerl-check proves, before any episode: every tick ends at exactly one action."""
+    cx = check_tree(spec).counterexample
+    if cx is not None:
+        when = ", ".join(f"{spec.nodes[v.node_id].path}={v.decision}" for v in cx.traversal.visits)
+        raise TreeCheckError(f"{spec.source}: {cx.reason}" + (f" (when {when})" if when else "")
+                             + f"; cerl-check {spec.source} prints the counterexample, --no-check runs it anyway")
 
 
 def _load_model(tree_path, model_path, bundle_path, env_name, image_size, mode, threads, threshold, node_profile):

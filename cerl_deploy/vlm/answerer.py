@@ -1,4 +1,5 @@
-"""``cerl-run --expert vlm``: the VLM answers every condition the traversal visits, one request each.
+"""``cerl-run --expert vlm``: the VLM answers every condition the traversal visits, one request per
+query and tick (:class:`~cerl_deploy.episodes.AnswererStepper` reuses the answer when a tick asks again).
 
 A tick's conditions are asked one after the other (the answer to one decides which is next), so
 ``cerl-run`` makes sequential requests; the previous answer's reasoning fills the prompt's

@@ -68,6 +68,22 @@ def test_extract_writes_inside_target(good, tmp_path):
     assert json.loads((target / "vocab.json").read_text()) == list(SPEC.vocabulary)
 
 
+def test_extract_writes_the_verified_bytes(good, tmp_path):
+    """A bundle from another writer (compact vocab.json, no "info"): the files are its bytes."""
+    members = zip_members(good)
+    vocab = json.dumps(list(SPEC.vocabulary), separators=(",", ":")).encode()
+    manifest = json.loads(members["manifest.json"])
+    manifest["members"]["vocab.json"] = sha256_hex(vocab)
+    del manifest["info"]
+    members.update({"vocab.json": vocab, "manifest.json": json.dumps(manifest).encode()})
+    foreign = zip_with(tmp_path / "foreign.cerl", members)
+    written = extract_bundle(foreign, tmp_path / "out")
+    assert {name: path.read_bytes() for name, path in written.items()} == members
+    extracted = json.loads(written["manifest.json"].read_bytes())
+    for name in ("tree.json", "vocab.json", "model.onnx"):
+        assert sha256_hex(written[name].read_bytes()) == extracted["members"][name], name
+
+
 def test_extract_replaces_a_planted_symlink_instead_of_following_it(good, tmp_path):
     target = tmp_path / "t"
     target.mkdir()
@@ -109,11 +125,16 @@ def test_dotdot_member_is_refused_and_nothing_escapes(good, tmp_path, name):
     bad = rewritten(good, tmp_path, members={name: b"pwned"})
     with pytest.raises(BundleError) as exc:
         read_bundle(bad)
-    one_line_error(exc, str(bad), "'..'")
+    message = one_line_error(exc, str(bad), f"{name}: '..' in member path")
     target = tmp_path / "deep" / "target"
-    with pytest.raises(BundleError):
+    target.mkdir(parents=True)
+    (target / "keep.txt").write_text("keep me")
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    with pytest.raises(BundleError) as exc:
         extract_bundle(bad, target)
-    assert not (tmp_path / "evil.txt").exists() and not (tmp_path / "deep" / "evil.txt").exists()
+    assert str(exc.value) == message  # refused by the same check, before anything is written
+    after = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    assert after == before  # nothing written anywhere, inside the target or next to it
 
 
 @pytest.mark.parametrize("name", ["/etc/evil.txt", "/tmp/model.onnx", "C:/evil.txt"])
@@ -273,3 +294,17 @@ def test_bundle_module_is_torch_free_and_pickle_free():
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert "ok" in proc.stdout
+
+
+@pytest.mark.parametrize("member", ["manifest.json", "tree.json", "vocab.json"])
+def test_deeply_nested_json_member(good, tmp_path, member):
+    deep = b"[" * 100_000  # json.loads raises RecursionError on this, not JSONDecodeError
+    members = {member: deep}
+    if member != "manifest.json":
+        manifest = json.loads(zip_members(good)["manifest.json"])
+        manifest["members"][member] = sha256_hex(deep)
+        members["manifest.json"] = json.dumps(manifest).encode()
+    bad = rewritten(good, tmp_path, members=members)
+    with pytest.raises(BundleError) as exc:
+        read_bundle(bad)
+    assert str(exc.value) == f"{bad}: {member}: JSON nested too deeply to parse"

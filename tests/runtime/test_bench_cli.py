@@ -113,3 +113,41 @@ def test_embedding_example_runs(files, tmp_path):
     bad = subprocess.run([sys.executable, str(script), "--tree", str(tree), "--model", str(tmp_path / "x.onnx")],
                          capture_output=True, text=True, timeout=60, env=env)
     assert bad.returncode == 2 and bad.stderr.startswith("Error: ") and "Traceback" not in bad.stderr
+
+
+@pytest.mark.parametrize("outcome, error", [
+    ("timeout", "no first action within 120 s"),
+    ("", "the measuring interpreter printed no figures"),
+    ("loading...\n", "the measuring interpreter printed no figures (last line: 'loading...')"),
+])
+def test_cold_start_failures_are_reported_not_raised(monkeypatch, outcome, error):
+    from cerl_deploy import benchmark
+
+    def fake_run(cmd, **kwargs):
+        if outcome == "timeout":
+            raise subprocess.TimeoutExpired(cmd, kwargs["timeout"])
+        return subprocess.CompletedProcess(cmd, 0, stdout=outcome, stderr="")
+
+    monkeypatch.setattr(benchmark.subprocess, "run", fake_run)
+    result = benchmark.measure_cold_start({"bundle": "x.cerl"}, threads=1)
+    assert result == {"error": error}  # the form format_benchmark prints as "cold start: failed (...)"
+
+
+def test_generated_observations_close_their_env(monkeypatch, tmp_path):
+    from cerl_deploy import envs
+    from cerl_deploy.benchmark import generate_observations
+    from cerl_deploy.runtime import Runtime
+
+    closed = []
+    real = envs.make_env
+
+    def make(*args, **kwargs):
+        env = real(*args, **kwargs)
+        monkeypatch.setattr(env, "close", lambda: closed.append(env))
+        return env
+
+    monkeypatch.setattr(envs, "make_env", make)  # generate_observations imports it when called
+    spec = TreeSpec.load(TREES / "frozenlake.json")
+    rt = Runtime.from_files(tree=spec, model=write_toy_model(tmp_path / "m.onnx", spec.vocabulary, SIDE))
+    obs, _ = generate_observations(rt, "frozenlake-4x4", 5)
+    assert obs.shape == (5, SIDE, SIDE, 3) and len(closed) == 1
