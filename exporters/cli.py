@@ -12,13 +12,20 @@ Steps, each of which must pass before the next runs and before anything is repor
    compared with fp32 (decision agreement, gated by ``--min-agreement``) and with the expert
    labels (accuracy), and timed against fp32 one image per call, side by side;
 5. ``--bundle out.cerl``: tree + vocabulary + model (the int8 one when quantized), read back and
-   verified after writing.
+   verified before it is moved into place.
 
-``cerl-export --verify-bundle out.cerl`` checks an existing bundle and prints its manifest.
+Every model and bundle passes the deployment runtime's own loading (``cerl_deploy``: metadata,
+signature, vocabulary against the tree) before it is moved into place, so "verified" means
+``cerl-run`` accepts it. Before anything is written, the checkpoint's vocabulary and tree are
+checked against what the runtime will require, and every output path must be distinct.
+
+``cerl-export --verify-bundle out.cerl`` checks an existing bundle as ``Runtime.load`` does and
+prints its manifest; it needs neither torch nor onnx.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -43,8 +50,24 @@ def _size(path: Path) -> str:
     return f"{n / 2**20:.1f} MiB" if n >= 2**20 else f"{n / 1024:.1f} KiB"
 
 
-def _temp_sibling(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}.{time.monotonic_ns()}.tmp.onnx")
+def _temp_sibling(path: Path, suffix: str = ".tmp.onnx") -> Path:
+    return path.with_name(f".{path.name}.{os.getpid()}.{time.monotonic_ns()}{suffix}")
+
+
+TRAIN_MODULES = ("torch", "onnx", "onnxscript", "tqdm", "matplotlib")
+"""What only the ``[train]`` extra installs (see pyproject.toml)."""
+
+
+@contextlib.contextmanager
+def _needs_train_extra():
+    """A base install has the exporter's code but not torch and onnx: say so in one line."""
+    try:
+        yield
+    except ModuleNotFoundError as exc:
+        if (exc.name or "").split(".")[0] not in TRAIN_MODULES:
+            raise
+        raise CerlError(f"cerl-export needs torch and onnx ({exc.name} is not installed): "
+                        "pip install 'cerl-deploy[train]'") from None
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -84,39 +107,38 @@ def main(checkpoint: str | None, output: str | None, quantize: str | None, bundl
         return
     if checkpoint is None:
         raise CerlError("missing the checkpoint argument (cerl-export model.pt)")
-    report = export(checkpoint, output=output, quantize=quantize, bundle_path=bundle_path,
-                    parity_samples=parity_samples, calibration_samples=calibration_samples, env_name=env_name,
-                    use_label_store=not no_label_store, atol=atol, min_agreement=min_agreement,
-                    bench_repeats=bench_repeats, threads=threads, echo=click.echo)
-    if json_path:
-        write_json(json_path, report)
-        click.echo(f"wrote {json_path}")
+    export(checkpoint, output=output, quantize=quantize, bundle_path=bundle_path,
+           parity_samples=parity_samples, calibration_samples=calibration_samples, env_name=env_name,
+           use_label_store=not no_label_store, atol=atol, min_agreement=min_agreement,
+           bench_repeats=bench_repeats, threads=threads, json_path=json_path, echo=click.echo)
 
 
 def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize: str | None = None,
            bundle_path: str | Path | None = None, parity_samples: int = 256, calibration_samples: int = 256,
            env_name: str | None = None, use_label_store: bool = True, atol: float = 1e-5,
-           min_agreement: float = 0.99, bench_repeats: int = 300, threads: int = 1, echo=print) -> dict:
-    """The whole of ``cerl-export`` as a function; returns the report as plain data."""
+           min_agreement: float = 0.99, bench_repeats: int = 300, threads: int = 1,
+           json_path: str | Path | None = None, echo=print) -> dict:
+    """The whole of ``cerl-export`` as a function; returns the report as plain data (and writes
+    it to ``json_path`` when given)."""
     # Heavy imports here, so `--help` and argument errors stay instant.
-    from exporters.observations import gather_observations
-    from exporters.onnx_export import ExportError, export_onnx, read_metadata
-    from exporters.parity import check_parity
-    from exporters.quantize import QuantConfig, evaluate_int8, op_histogram, quantize_int8
-    from training.checkpoint import Checkpoint
+    with _needs_train_extra():
+        from exporters.observations import gather_observations
+        from exporters.onnx_export import ExportError, export_onnx, read_metadata
+        from exporters.parity import check_parity
+        from exporters.quantize import QuantConfig, evaluate_int8, op_histogram, quantize_int8
+        from training.checkpoint import Checkpoint
 
     ckpt_path = Path(checkpoint)
     if ckpt_path.is_dir():
         raise CerlError(f"{ckpt_path}: is a directory, expected a checkpoint file (model.pt)")
     _precheck_checkpoint(ckpt_path)
     ck = Checkpoint.load(ckpt_path)
+    _check_vocabulary(ck, ckpt_path)
     out = Path(output) if output else ckpt_path.parent / "model.onnx"
     int8_out = int8_path_for(out) if quantize else None
-    for target in filter(None, (out, int8_out, Path(bundle_path) if bundle_path else None)):
-        if target.resolve() == ckpt_path.resolve():
-            raise CerlError(f"{target}: would overwrite the checkpoint; choose another output path")
-        if target.is_dir():
-            raise CerlError(f"{target}: is a directory, expected a file path")
+    _check_targets(ckpt_path, {"-o/--output": out, "the int8 model": int8_out,
+                               "--bundle": Path(bundle_path) if bundle_path else None,
+                               "--json": Path(json_path) if json_path else None})
     size = ck.model.config.image_size
     task = env_name or ck.task
     if env_name:
@@ -143,6 +165,7 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
         parity = check_parity(ck.model, tmp, evaluation.images, atol=atol)
         if not parity.passed:
             raise ExportError(f"{out}: parity check failed, model not written: {parity.line()}")
+        _runtime_accepts_model(tmp, ck.tree, shown=out)
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
@@ -168,6 +191,7 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
                 raise ExportError(f"{int8_out}: int8 decisions agree with fp32 on only {100 * q.agreement_vs_fp32:.2f}%"
                                   f" ({q.agreeing}/{q.pairs}), below --min-agreement {100 * min_agreement:.2f}%; "
                                   "int8 model not written")
+            _runtime_accepts_model(tmp8, ck.tree, shown=int8_out)
             os.replace(tmp8, int8_out)
         finally:
             tmp8.unlink(missing_ok=True)
@@ -190,13 +214,76 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
         info = {"precision": bundle_precision, "task": ck.task, "method": ck.method, "image_size": size,
                 "tree_sha256": ck.tree.sha256, "package_version": model_meta.get("cerl.package_version", ""),
                 "export_time": model_meta.get("cerl.export_time", ""), "checkpoint": ckpt_path.name}
-        write_bundle(bundle, tree_json=ck.tree.canonical_json(), vocabulary=list(ck.vocabulary),
-                     model_onnx=bundle_model.read_bytes(), info=info)
-        b = read_bundle(bundle)  # verify what was written: hashes, members, sizes
+        tmpb = _temp_sibling(bundle, ".tmp")
+        try:
+            write_bundle(tmpb, tree_json=ck.tree.canonical_json(), vocabulary=list(ck.vocabulary),
+                         model_onnx=bundle_model.read_bytes(), info=info)
+            b = read_bundle(tmpb)  # verify what was written: hashes, members, sizes
+            _runtime_accepts_bundle(tmpb, shown=bundle)
+            os.replace(tmpb, bundle)
+        finally:
+            tmpb.unlink(missing_ok=True)
         echo(f"wrote {bundle} ({_size(bundle)}: manifest.json, tree.json, vocab.json, model.onnx [{bundle_precision}]); "
              "read back and verified")
         report["bundle"] = {"path": str(bundle), "bytes": bundle.stat().st_size, "manifest": b.manifest}
+    if json_path:
+        write_json(json_path, report)
+        echo(f"wrote {json_path}")
     return report
+
+
+def _check_vocabulary(ck, path: Path) -> None:
+    """What the runtime will require of the exported vocabulary, before anything is written
+    (Checkpoint.load only compares its length with the model's)."""
+    from cerl_deploy.bundle import BundleError, check_vocabulary
+    from training.checkpoint import CheckpointError
+
+    try:
+        check_vocabulary(list(ck.vocabulary), str(path))
+    except BundleError as exc:
+        raise CheckpointError(str(exc)) from None
+    missing = [q for q in ck.tree.vocabulary if q not in set(ck.vocabulary)]
+    if missing:
+        raise CheckpointError(f"{path}: the vocabulary lacks {len(missing)} of the {len(ck.tree.vocabulary)} queries "
+                              "of the checkpoint's tree: " + "; ".join(repr(q) for q in missing))
+
+
+def _check_targets(checkpoint: Path, targets: dict[str, Path | None]) -> None:
+    """Every output its own file, none of them the checkpoint: one would silently replace another."""
+    taken = {checkpoint.resolve(): "the checkpoint"}
+    for role, target in targets.items():
+        if target is None:
+            continue
+        resolved = target.resolve()
+        if taken.get(resolved) == "the checkpoint":
+            raise CerlError(f"{target}: would overwrite the checkpoint; choose another output path")
+        if resolved in taken:
+            raise CerlError(f"{target}: given as both {taken[resolved]} and {role}; each output needs its own path")
+        if target.is_dir():
+            raise CerlError(f"{target}: is a directory, expected a file path")
+        taken[resolved] = role
+
+
+def _runtime_accepts_model(path: Path, tree, *, shown: Path) -> None:
+    """The deployment runtime's own loading: metadata, signature, a warm-up run, the tree's queries."""
+    from cerl_deploy.condition_model import ConditionModel
+    from cerl_deploy.runtime import Runtime
+    from exporters.onnx_export import ExportError
+
+    try:
+        Runtime(tree, ConditionModel.load(path, source=str(shown)))
+    except CerlError as exc:
+        raise ExportError(f"{exc} (the runtime refuses it; not written)") from None
+
+
+def _runtime_accepts_bundle(path: Path, *, shown: Path) -> None:
+    from cerl_deploy.runtime import Runtime
+    from exporters.onnx_export import ExportError
+
+    try:
+        Runtime.load(path)
+    except CerlError as exc:
+        raise ExportError(f"{shown}: the runtime refuses the bundle, not written: {exc}") from None
 
 
 def _precheck_checkpoint(path: Path) -> None:
@@ -220,18 +307,12 @@ def _opset(path: Path) -> int:
 
 
 def _verify_bundle(path: str) -> None:
-    """Hashes and members (read_bundle), then the model: parseable ONNX whose metadata matches."""
-    from exporters.onnx_export import ExportError, load_onnx
+    """What Runtime.load checks (hashes and members, the model's metadata, signature and a warm-up
+    run, vocabulary against vocab.json and the tree), torch-free; then the manifest."""
+    from cerl_deploy.runtime import Runtime
 
+    Runtime.load(path)
     b = read_bundle(path)
-    model = load_onnx(b.model_onnx, source=f"{path}:model.onnx")
-    meta = {p.key: p.value for p in model.metadata_props}
-    try:
-        vocabulary = json.loads(meta.get("cerl.vocabulary", "null"))
-    except json.JSONDecodeError:
-        vocabulary = None
-    if vocabulary != b.vocabulary:
-        raise ExportError(f"{path}: model.onnx's cerl.vocabulary differs from vocab.json")
     click.echo(f"{path}: valid cerl bundle (format version {b.manifest['format_version']}), "
                f"{len(b.vocabulary)} queries, model {len(b.model_onnx) / 2**20:.1f} MiB")
     click.echo(json.dumps(b.manifest, indent=2, sort_keys=True))

@@ -64,35 +64,38 @@ def rollout_observations(task: str, image_size: int, vocabulary: Sequence[str], 
     if count < 1:
         raise CerlError("need at least one observation")
     env = make_env(task, image_size=image_size)
-    policy = _oracle_tree_policy(env, tree)
-    rng = np.random.default_rng(seed_base)
-    images = np.empty((count, image_size, image_size, 3), np.uint8)
-    labels = np.zeros((count, len(vocabulary)), bool)
-    mask = np.zeros((count, len(vocabulary)), bool)
-    answerable = [q in env.ORACLE for q in vocabulary]
-    n, episode = 0, 0
-    while n < count:
-        seed = seed_base + episode
-        if seed >= SEED_LIMIT:
-            raise CerlError(f"rollout seeds must stay below {SEED_LIMIT} (the evaluation seeds); "
-                            f"seed base {seed_base} and {count} observations run past it")
-        obs, _ = env.reset(seed=seed)
-        episode += 1
-        for _ in range(MAX_EPISODE_STEPS):
-            images[n] = obs
-            for j, query in enumerate(vocabulary):
-                if answerable[j]:
-                    labels[n, j] = env.answer(query)
-                    mask[n, j] = True
-            n += 1
-            if n >= count:
-                break
-            action = policy() if policy is not None and rng.random() >= random_share else None
-            if action is None:
-                action = int(rng.integers(env.action_space.n))
-            obs, _, terminated, truncated, _ = env.step(action)
-            if terminated or truncated:
-                break
+    try:
+        policy = _oracle_tree_policy(env, tree)
+        rng = np.random.default_rng(seed_base)
+        images = np.empty((count, image_size, image_size, 3), np.uint8)
+        labels = np.zeros((count, len(vocabulary)), bool)
+        mask = np.zeros((count, len(vocabulary)), bool)
+        answerable = [q in env.ORACLE for q in vocabulary]
+        n, episode = 0, 0
+        while n < count:
+            seed = seed_base + episode
+            if seed >= SEED_LIMIT:
+                raise CerlError(f"rollout seeds must stay below {SEED_LIMIT} (the evaluation seeds); "
+                                f"seed base {seed_base} and {count} observations run past it")
+            obs, _ = env.reset(seed=seed)
+            episode += 1
+            for _ in range(MAX_EPISODE_STEPS):
+                images[n] = obs
+                for j, query in enumerate(vocabulary):
+                    if answerable[j]:
+                        labels[n, j] = env.answer(query)
+                        mask[n, j] = True
+                n += 1
+                if n >= count:
+                    break
+                action = policy() if policy is not None and rng.random() >= random_share else None
+                if action is None:
+                    action = int(rng.integers(env.action_space.n))
+                obs, _, terminated, truncated, _ = env.step(action)
+                if terminated or truncated:
+                    break
+    finally:
+        env.close()
     what = "tree+oracle policy with random actions" if policy else "random actions"
     return Observations(images, labels, mask,
                         f"rollouts of {task} ({what}, seeds {seed_base}..{seed_base + episode - 1})")

@@ -30,16 +30,14 @@ import torch
 from torch import nn
 
 import cerl_deploy
+# The graph's contract is the runtime's: one definition, in the torch-free reader.
+from cerl_deploy.condition_model import FORMAT_VERSION, INPUT_NAME, META_PREFIX, OUTPUT_NAME
 from cerl_deploy.errors import CerlError
 from training.checkpoint import Checkpoint
 from training.model import ConditionClassifier
 
-INPUT_NAME = "images"
-OUTPUT_NAME = "probs"
 BATCH_DIM = "batch"
 OPSET = 18
-FORMAT_VERSION = "1"
-META_PREFIX = "cerl."
 METADATA_KEYS = ("format_version", "vocabulary", "image_size", "task", "tree_sha256", "method",
                  "parameter_count", "package_version", "export_time", "precision")
 PRECISIONS = ("fp32", "int8")

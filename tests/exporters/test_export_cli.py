@@ -102,7 +102,17 @@ def test_bundle_with_a_foreign_model_through_the_cli(tmp_path):
     ck_tree = '{"type": "action", "name": "a", "function": "LEFT"}'
     bad = tmp_path / "foreign.cerl"
     write_bundle(bad, tree_json=ck_tree, vocabulary=["q"], model_onnx=b"not an onnx model at all")
-    assert_one_line_error(run("--verify-bundle", bad), "model.onnx", "not an ONNX model")
+    assert_one_line_error(run("--verify-bundle", bad), f"{bad}:model.onnx: not a loadable ONNX model")
+
+
+def test_verify_bundle_refuses_what_the_runtime_refuses(small_bundle, tmp_path):
+    """Hashes and vocab.json agree with the model here, but the tree asks a query the model lacks."""
+    b = read_bundle(small_bundle)
+    tree = json.loads(b.tree_json)
+    tree["children"][0]["children"][0]["function"] = "Is it raining?"
+    bad = tmp_path / "unanswerable.cerl"
+    write_bundle(bad, tree_json=json.dumps(tree), vocabulary=b.vocabulary, model_onnx=b.model_onnx)
+    assert_one_line_error(run("--verify-bundle", bad), "lacks 1 of the", "'Is it raining?'")
 
 
 def test_not_a_checkpoint(tmp_path):
@@ -226,3 +236,130 @@ def test_runtime_loads_the_bundle(small_bundle):
     rt = Runtime.load(small_bundle)
     assert rt.tree_matches_model
     assert rt.act(real_images(1)[0]) in rt.actions
+
+
+# --- checked before anything is written ----------------------------------------------------------
+def _with_vocabulary(checkpoint_file, path, change):
+    payload = torch.load(checkpoint_file, weights_only=True)
+    payload["vocabulary"] = change(list(payload["vocabulary"]))
+    torch.save(payload, path)
+
+
+@pytest.mark.parametrize("change, needle", [
+    (lambda v: v[:-1] + ["Is it raining?"], "the vocabulary lacks 1 of the {n_all} queries of the checkpoint's tree: "
+                                            "'{last}'"),
+    (lambda v: v[:-1] + [v[0]], "the vocabulary lists the query '{first}' twice"),
+    (lambda v: v[:-1] + [7], "the vocabulary must be a non-empty list of query strings"),
+    (lambda v: v[:-1] + [""], "the vocabulary must be a non-empty list of query strings"),
+])
+def test_a_vocabulary_the_runtime_would_refuse_is_refused_up_front(checkpoint_file, tmp_path, change, needle):  # noqa: F811
+    from training.checkpoint import Checkpoint
+
+    original = list(Checkpoint.load(checkpoint_file).vocabulary)
+    ckpt = tmp_path / "model.pt"
+    _with_vocabulary(checkpoint_file, ckpt, change)
+    result = run(ckpt, "--bundle", tmp_path / "m.cerl", "--json", tmp_path / "r.json", "--parity-samples", 4)
+    assert_one_line_error(result, f"Error: {ckpt}: " + needle.format(
+        last=original[-1], first=original[0], n=len(original) - 1, n_all=len(original)))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.pt"]  # nothing written, no temp file
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["-o", "x.onnx", "--bundle", "x.onnx"], "x.onnx: given as both -o/--output and --bundle"),
+    (["-o", "m.onnx", "--json", "m.onnx"], "m.onnx: given as both -o/--output and --json"),
+    (["--bundle", "r.json", "--json", "r.json"], "r.json: given as both --bundle and --json"),
+    (["-o", "m.onnx", "--quantize", "int8", "--bundle", "m.int8.onnx"],
+     "m.int8.onnx: given as both the int8 model and --bundle"),
+    (["-o", "m.onnx", "--bundle", "sub/../m.onnx"], "given as both -o/--output and --bundle"),
+])
+def test_output_paths_must_be_distinct(checkpoint_file, tmp_path, monkeypatch, args, needle):  # noqa: F811
+    ckpt = tmp_path / "model.pt"
+    ckpt.write_bytes(checkpoint_file.read_bytes())
+    (tmp_path / "sub").mkdir()
+    for name in ("x.onnx", "m.onnx", "r.json"):
+        (tmp_path / name).write_text("keep me")
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}
+    monkeypatch.chdir(tmp_path)
+    assert_one_line_error(run(ckpt, *args, "--parity-samples", 4), needle)
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()} == before
+
+
+def test_the_final_gates_are_the_runtimes_own(small_bundle, tmp_path):
+    """What cerl-export moves into place must load in cerl_deploy, with the checkpoint's tree."""
+    from cerl_deploy.tree import TreeSpec
+    from exporters.cli import _runtime_accepts_bundle, _runtime_accepts_model
+    from exporters.onnx_export import ExportError
+
+    b = read_bundle(small_bundle)
+    model = tmp_path / "m.onnx"
+    model.write_bytes(b.model_onnx)
+    _runtime_accepts_model(model, TreeSpec.from_json(b.tree_json), shown=tmp_path / "final.onnx")
+    other = TreeSpec.from_dict({"type": "sequence", "name": "s", "children": [
+        {"type": "condition", "name": "c", "function": "Is it raining?"},
+        {"type": "action", "name": "a", "function": "LEFT"}]})
+    with pytest.raises(ExportError) as exc:
+        _runtime_accepts_model(model, other, shown=tmp_path / "final.onnx")
+    assert str(exc.value).startswith(f"{tmp_path / 'final.onnx'}: the model's vocabulary lacks 1 of the 1 queries")
+    assert str(exc.value).endswith("(the runtime refuses it; not written)") and "\n" not in str(exc.value)
+
+    _runtime_accepts_bundle(small_bundle, shown=small_bundle)
+    bad = tmp_path / "bad.cerl"
+    write_bundle(bad, tree_json=other.canonical_json(), vocabulary=b.vocabulary, model_onnx=b.model_onnx)
+    with pytest.raises(ExportError) as exc:
+        _runtime_accepts_bundle(bad, shown=tmp_path / "final.cerl")
+    assert str(exc.value).startswith(f"{tmp_path / 'final.cerl'}: the runtime refuses the bundle, not written: ")
+    assert "'Is it raining?'" in str(exc.value)
+
+
+# --- an install without the [train] extra ---------------------------------------------------------
+WITHOUT_TRAIN_EXTRA = """
+import sys
+
+class NotInstalled:
+    # what Python raises for a package that is not installed at all
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("torch", "onnx", "onnxscript"):
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+
+sys.meta_path.insert(0, NotInstalled())
+from exporters.cli import main
+sys.argv = ["cerl-export", *sys.argv[1:]]
+try:
+    main()
+finally:
+    assert not any(m.split(".")[0] in ("torch", "onnx") for m in sys.modules), "torch or onnx got imported"
+"""
+
+
+def test_export_without_the_train_extra_is_one_line(checkpoint_file):  # noqa: F811
+    proc = subprocess.run([sys.executable, "-c", WITHOUT_TRAIN_EXTRA, str(checkpoint_file)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip() == ("Error: cerl-export needs torch and onnx (onnx is not installed): "
+                                   "pip install 'cerl-deploy[train]'")
+
+
+def test_verify_bundle_needs_neither_torch_nor_onnx(small_bundle):
+    proc = subprocess.run([sys.executable, "-c", WITHOUT_TRAIN_EXTRA, "--verify-bundle", str(small_bundle)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert f"{small_bundle}: valid cerl bundle" in proc.stdout
+
+
+def test_rollout_observations_close_their_env(monkeypatch):
+    import exporters.observations as observations
+    from cerl_deploy.errors import CerlError
+
+    closed = []
+    real = observations.make_env
+
+    def make(*args, **kwargs):
+        env = real(*args, **kwargs)
+        monkeypatch.setattr(env, "close", lambda: closed.append(env))
+        return env
+
+    monkeypatch.setattr(observations, "make_env", make)
+    assert len(observations.rollout_observations("frozenlake-4x4", 16, ["q"], 3)) == 3
+    with pytest.raises(CerlError, match="seeds must stay below"):  # and when it fails part-way
+        observations.rollout_observations("frozenlake-4x4", 16, ["q"], 200, seed_base=999_999)
+    assert len(closed) == 2

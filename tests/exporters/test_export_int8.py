@@ -71,10 +71,24 @@ def test_evaluate_int8_report(quantized):
     obs = rollout_observations("frozenlake-4x4", IMAGE_SIZE, ck.vocabulary, 16, seed_base=960_000, tree=ck.tree)
     report = evaluate_int8(fp32, int8, obs.images, obs.labels, obs.mask, bench_repeats=5)
     assert report.pairs == 16 * len(ck.vocabulary) and report.labels == report.pairs
-    assert 0 <= report.accuracy_int8 <= 1 and 0 <= report.accuracy_fp32 <= 1
-    assert report.fp32_ms > 0 and report.int8_ms > 0 and report.speedup > 0
-    text = "\n".join(report.lines())
-    assert "decision agreement" in text and "accuracy vs expert labels" in text and "x" in text
+    # the figures are the models' own: recomputed here from their probabilities
+    d32 = onnx_probs(session(fp32), obs.images) >= 0.5
+    d8 = onnx_probs(session(int8), obs.images) >= 0.5
+    assert report.agreeing == int((d8 == d32).sum()) and report.agreement_vs_fp32 == report.agreeing / report.pairs
+    assert report.agreement_vs_fp32 >= 0.85  # 0.906 on these 16 frames; the steep test head flips a few
+    assert report.accuracy_int8 == float((d8 == obs.labels).mean())
+    assert report.accuracy_fp32 == float((d32 == obs.labels).mean())
+    # every label is on a pair, so the accuracies differ by at most the pairs where int8 disagrees
+    assert abs(report.accuracy_int8 - report.accuracy_fp32) <= 1 - report.agreement_vs_fp32 + 1e-9
+    assert report.fp32_ms > 0 and report.int8_ms > 0 and report.speedup == report.fp32_ms / report.int8_ms
+    assert report.lines() == [
+        f"int8 vs fp32 on 16 held-out observations: decision agreement {100 * report.agreement_vs_fp32:.2f}% "
+        f"({report.agreeing}/{report.pairs}), max |p_int8 - p_fp32| {report.max_abs_diff:.4f}",
+        f"accuracy vs expert labels ({report.pairs} labels): int8 {100 * report.accuracy_int8:.2f}%, "
+        f"fp32 {100 * report.accuracy_fp32:.2f}%",
+        f"speed, one image per call, 1 thread (median of 5, interleaved): fp32 {report.fp32_ms:.3f} ms, "
+        f"int8 {report.int8_ms:.3f} ms -> {report.speedup:.2f}x",
+    ]
 
 
 def test_per_tensor_and_all_ops_variants_run(quantized, tmp_path):
@@ -93,18 +107,26 @@ def test_cli_quantize_and_bundle(checkpoint_file, tmp_path):  # noqa: F811
     ckpt.write_bytes(checkpoint_file.read_bytes())
     result = CliRunner().invoke(main, [str(ckpt), "--quantize", "int8", "--bundle", str(tmp_path / "m.cerl"),
                                        "--parity-samples", "24", "--calibration-samples", "24",
-                                       "--bench-repeats", "20", "--min-agreement", "0.9"])
+                                       "--bench-repeats", "20", "--min-agreement", "0.9",
+                                       "--json", str(tmp_path / "r.json")])
     assert result.exit_code == 0, result.output
     out = result.output
     assert f"wrote {tmp_path / 'model.onnx'}" in out and f"wrote {tmp_path / 'model.int8.onnx'}" in out
     assert "onnx.checker (full check): ok" in out
     assert "parity vs torch on 24 observations" in out and "greedy decisions identical 100.00%" in out
-    assert "int8 vs fp32 on 24 held-out observations: decision agreement" in out
-    assert "accuracy vs expert labels" in out and "-> " in out and "x\n" in out
+    q = json.loads((tmp_path / "r.json").read_text())["int8"]
+    assert q["agreement_vs_fp32"] >= 0.9  # the --min-agreement gate it passed
+    # the printed figures are the reported ones
+    assert (f"int8 vs fp32 on 24 held-out observations: decision agreement {100 * q['agreement_vs_fp32']:.2f}% "
+            f"({q['agreeing']}/{q['pairs']})") in out
+    assert (f"accuracy vs expert labels ({q['labels']} labels): int8 {100 * q['accuracy_int8']:.2f}%, "
+            f"fp32 {100 * q['accuracy_fp32']:.2f}%\n") in out
+    assert f"int8 {q['int8_ms']:.3f} ms -> {q['speedup']:.2f}x\n" in out
     b = read_bundle(tmp_path / "m.cerl")
     assert b.manifest["info"]["precision"] == "int8"
     assert b.model_onnx == (tmp_path / "model.int8.onnx").read_bytes()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.cerl", "model.int8.onnx", "model.onnx", "model.pt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.cerl", "model.int8.onnx", "model.onnx", "model.pt",
+                                                          "r.json"]
 
 
 @pytest.mark.slow
