@@ -13,8 +13,12 @@ BLOCK_TORCH = """
 import sys
 
 class BlockTorch:
+    attempts = []  # a `try: import torch` that swallows the ImportError is still caught here
+
     def find_spec(self, name, path=None, target=None):
         if name == "torch" or name.startswith("torch."):
+            import traceback
+            BlockTorch.attempts.append("".join(traceback.format_stack(limit=8)))
             raise ImportError("torch is blocked in this test")
 
 sys.meta_path.insert(0, BlockTorch())
@@ -31,7 +35,7 @@ try:
     main()
 except SystemExit as exc:
     assert exc.code in (0, None), exc.code
-assert not any(m == "torch" or m.startswith("torch.") for m in sys.modules)
+assert not BlockTorch.attempts, BlockTorch.attempts[0]
 print("torch-free ok")
 """
 
@@ -50,7 +54,7 @@ try:
     main()
 except SystemExit as exc:
     assert exc.code in (0, None), exc.code
-assert not any(m == "torch" or m.startswith("torch.") for m in sys.modules)
+assert not BlockTorch.attempts, BlockTorch.attempts[0]
 print("runtime torch-free ok")
 """
 
