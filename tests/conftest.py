@@ -22,3 +22,26 @@ def write_tree(tmp_path):
         return path
 
     return write
+
+
+@pytest.fixture
+def track_envs(monkeypatch):
+    """``track_envs(module)`` patches ``module.make_env``; returns the list of the envs it made,
+    each with a ``closed`` flag that its ``close()`` sets."""
+
+    def track(module):
+        made = []
+        real = module.make_env
+
+        def make(*args, **kwargs):
+            env = real(*args, **kwargs)
+            env.closed = False
+            close = env.close
+            monkeypatch.setattr(env, "close", lambda: (setattr(env, "closed", True), close()))
+            made.append(env)
+            return env
+
+        monkeypatch.setattr(module, "make_env", make)
+        return made
+
+    return track

@@ -346,20 +346,12 @@ def test_verify_bundle_needs_neither_torch_nor_onnx(small_bundle):
     assert f"{small_bundle}: valid cerl bundle" in proc.stdout
 
 
-def test_rollout_observations_close_their_env(monkeypatch):
+def test_rollout_observations_close_their_env(track_envs):
     import exporters.observations as observations
     from cerl_deploy.errors import CerlError
 
-    closed = []
-    real = observations.make_env
-
-    def make(*args, **kwargs):
-        env = real(*args, **kwargs)
-        monkeypatch.setattr(env, "close", lambda: closed.append(env))
-        return env
-
-    monkeypatch.setattr(observations, "make_env", make)
+    made = track_envs(observations)
     assert len(observations.rollout_observations("frozenlake-4x4", 16, ["q"], 3)) == 3
     with pytest.raises(CerlError, match="seeds must stay below"):  # and when it fails part-way
         observations.rollout_observations("frozenlake-4x4", 16, ["q"], 200, seed_base=999_999)
-    assert len(closed) == 2
+    assert [env.closed for env in made] == [True, True]

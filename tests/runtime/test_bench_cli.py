@@ -133,21 +133,13 @@ def test_cold_start_failures_are_reported_not_raised(monkeypatch, outcome, error
     assert result == {"error": error}  # the form format_benchmark prints as "cold start: failed (...)"
 
 
-def test_generated_observations_close_their_env(monkeypatch, tmp_path):
+def test_generated_observations_close_their_env(track_envs, tmp_path):
     from cerl_deploy import envs
     from cerl_deploy.benchmark import generate_observations
     from cerl_deploy.runtime import Runtime
 
-    closed = []
-    real = envs.make_env
-
-    def make(*args, **kwargs):
-        env = real(*args, **kwargs)
-        monkeypatch.setattr(env, "close", lambda: closed.append(env))
-        return env
-
-    monkeypatch.setattr(envs, "make_env", make)  # generate_observations imports it when called
+    made = track_envs(envs)  # generate_observations imports make_env when called
     spec = TreeSpec.load(TREES / "frozenlake.json")
     rt = Runtime.from_files(tree=spec, model=write_toy_model(tmp_path / "m.onnx", spec.vocabulary, SIDE))
     obs, _ = generate_observations(rt, "frozenlake-4x4", 5)
-    assert obs.shape == (5, SIDE, SIDE, 3) and len(closed) == 1
+    assert obs.shape == (5, SIDE, SIDE, 3) and [env.closed for env in made] == [True]

@@ -207,26 +207,6 @@ def test_run_episodes_accepts_a_runtime_directly(numberline_model):
 
 
 # --- the tree is checked before the first episode; what cerl-run opens, it closes --------------
-class _Closed:
-    """Records the envs cerl-run makes and whether each was closed."""
-
-    def __init__(self, monkeypatch):
-        import cerl_deploy.cli.run as run_module
-
-        self.envs = []
-        real = run_module.make_env
-
-        def make(*args, **kwargs):
-            env = real(*args, **kwargs)
-            env.closed = False
-            close = env.close
-            env.close = lambda: (setattr(env, "closed", True), close())
-            self.envs.append(env)
-            return env
-
-        monkeypatch.setattr(run_module, "make_env", make)
-
-
 DEAD_END = {"type": "selector", "name": "Root", "children": [
     {"type": "sequence", "name": "Right", "children": [
         {"type": "condition", "name": "Less", "function": "Is current position less than target?"},
@@ -237,10 +217,12 @@ DEAD_END = {"type": "selector", "name": "Root", "children": [
 
 
 @pytest.mark.parametrize("with_model", [False, True])
-def test_a_tree_that_can_dead_end_fails_before_any_episode(tmp_path, monkeypatch, with_model):
+def test_a_tree_that_can_dead_end_fails_before_any_episode(tmp_path, track_envs, with_model):
     tree = tmp_path / "dead_end.json"
     tree.write_text(json.dumps(DEAD_END))
-    opened = _Closed(monkeypatch)
+    import cerl_deploy.cli.run as run_module
+
+    opened = track_envs(run_module)
     args = ["--model", write_toy_model(tmp_path / "m.onnx", TreeSpec.load(tree).vocabulary, SIDE, task="numberline")
             ] if with_model else ["--env", "numberline", "--image-size", SIDE]
     result = run("--tree", tree, *args, "--episodes", 3)
@@ -249,25 +231,29 @@ def test_a_tree_that_can_dead_end_fails_before_any_episode(tmp_path, monkeypatch
     assert result.output.strip() == (
         f"Error: {tree}: a tick can end without an action (when $.children[0].children[0]=False, "
         f"$.children[1].children[0]=False); cerl-check {tree} prints the counterexample, --no-check runs it anyway")
-    assert opened.envs == []  # refused before the env was even made
+    assert opened == []  # refused before the env was even made
     anyway = run("--tree", tree, *args, "--episodes", 3, "--no-check")
-    assert "cerl-check" not in anyway.output and len(opened.envs) == 1  # the episodes were started
+    assert "cerl-check" not in anyway.output and len(opened) == 1  # the episodes were started
 
 
-def test_the_env_is_closed_after_a_run_and_after_an_error(tmp_path, monkeypatch):
-    closed = _Closed(monkeypatch)
+def test_the_env_is_closed_after_a_run_and_after_an_error(tmp_path, track_envs):
+    import cerl_deploy.cli.run as run_module
+
+    closed = track_envs(run_module)
     assert run("--tree", NUMBERLINE, "--env", "numberline", "--episodes", 1, "--image-size", SIDE).exit_code == 0
     tree = tmp_path / "t.json"
     tree.write_text(json.dumps({"type": "action", "name": "a", "function": "JUMP"}))
     assert_one_line_exit_2(run("--tree", tree, "--env", "numberline", "--image-size", SIDE), "JUMP")
-    assert [env.closed for env in closed.envs] == [True, True]
+    assert [env.closed for env in closed] == [True, True]
 
 
-def test_the_vlm_client_is_closed_when_setting_up_the_expert_fails(monkeypatch):
+def test_the_vlm_client_is_closed_when_setting_up_the_expert_fails(monkeypatch, track_envs):
     from cerl_deploy.errors import CerlError
     from cerl_deploy.vlm import answerer, client
 
-    closed = _Closed(monkeypatch)
+    import cerl_deploy.cli.run as run_module
+
+    closed = track_envs(run_module)
     clients = []
     monkeypatch.setattr(client.VLMClient, "close", lambda self: clients.append(self))
 
@@ -278,4 +264,4 @@ def test_the_vlm_client_is_closed_when_setting_up_the_expert_fails(monkeypatch):
     result = run("--tree", NUMBERLINE, "--env", "numberline", "--image-size", SIDE, "--expert", "vlm",
                  "--vlm-base-url", "http://127.0.0.1:9", "--vlm-model", "m")
     assert_one_line_exit_2(result, "no answerer today")
-    assert len(clients) == 1 and [env.closed for env in closed.envs] == [True]
+    assert len(clients) == 1 and [env.closed for env in closed] == [True]
