@@ -17,7 +17,9 @@ from typing import Any, Callable
 
 from cerl_deploy.errors import CerlError
 
+
 def read_json(path: str | Path) -> Any:
+    """A run folder's JSON file (config, report, expert usage)."""
     path = Path(path)
     try:
         return json.loads(path.read_text(encoding="utf-8"))
