@@ -264,18 +264,22 @@ def image_digest(image: np.ndarray) -> bytes:
 
 def run_episodes(env: CerlEnv, spec: TreeSpec, decider: Answerer | Stepper, episodes: int,
                  seed_base: int = EVAL_SEED_BASE, executor: Executor | None = None, *,
-                 check_oracle: bool = False, hooks: Iterable[TickHook] = ()) -> RunReport:
+                 check_oracle: bool = False, hooks: Iterable[TickHook] = (),
+                 into: RunReport | None = None) -> RunReport:
     """Play ``episodes`` greedy episodes; the tree's actions go to the env by label.
 
     ``decider`` is a stepper (``step(obs) -> Decision``) or an :class:`Answerer`. With
     ``check_oracle`` every visited decision is compared with ``env.answer(query)`` after the tick.
-    ``hooks`` are called with a :class:`TickRecord` after every env step.
+    ``hooks`` are called with a :class:`TickRecord` after every env step. ``into`` is a report to
+    fill instead of a new one: when the decider fails part-way (an expert that stops answering),
+    the caller still holds the finished episodes (its per-tick figures, latency and the node table,
+    also count the ticks of the episode cut short).
     """
     stepper: Stepper = decider if hasattr(decider, "step") else AnswererStepper(spec, decider, executor)  # type: ignore[arg-type]
     action_index = {label: env.action_index(label) for label in spec.actions}
     vocabulary = spec.vocabulary
     hooks = tuple(hooks)
-    report = RunReport(spec=spec)
+    report = into if into is not None else RunReport(spec=spec)
     calls, node_latency = report.node_calls, report.node_latency
     checked, agreed = report.node_checked, report.node_agreed
     pc = time.perf_counter

@@ -151,14 +151,19 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
             logger = RerunLogger(spec, save=rerun_path, spawn=rerun_spawn)
             stack.callback(logger.close)
             hooks.append(logger)
+        report, stopped = RunReport(spec=spec), None
         try:
-            report = run_episodes(env, spec, decider, episodes, seed_base,
-                                  check_oracle=graded and not unanswerable, hooks=hooks)
+            run_episodes(env, spec, decider, episodes, seed_base, check_oracle=graded and not unanswerable,
+                         hooks=hooks, into=report)
         except ExpertUnavailable as exc:
-            raise ExpertUnavailable(f"{exc} (VLM usage so far: {client.usage.summary()})") from None
+            stopped = f"{exc} (VLM usage so far: {client.usage.summary()})" if client is not None else str(exc)
+            if not report.episodes:
+                raise ExpertUnavailable(stopped) from None
+            # the episodes finished before the expert stopped were paid for: report them, then fail
 
-    click.echo(f"{env_name} | tree {spec.source} | {who} | {episodes} episodes "
-               f"(seeds {seed_base}..{seed_base + episodes - 1}) | image {image_size}x{image_size}")
+    played = len(report.episodes)
+    click.echo(f"{env_name} | tree {spec.source} | {who} | {played}{f' of {episodes}' if stopped else ''} episodes "
+               f"(seeds {seed_base}..{seed_base + played - 1}) | image {image_size}x{image_size}")
     if graded and unanswerable:
         click.echo(f"note: {env_name}'s oracle cannot answer {unanswerable[0]!r}: no decision accuracy")
     if runtime is not None and not runtime.tree_matches_model:
@@ -186,8 +191,13 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
             data.update(model=bundle_path or model_path, mode=mode, threshold=threshold,
                         session=runtime.model.settings.describe(), model_metadata=runtime.model.metadata.to_dict())
         data.update(report.to_dict())
+        if stopped:
+            data.update(episodes_requested=episodes, stopped=stopped)
         write_json(json_path, data)
         click.echo(f"wrote {json_path}")
+    if stopped:
+        raise ExpertUnavailable(f"{stopped}; the report above covers the {played} "
+                                f"episode{'s' * (played != 1)} finished before it")
 
 
 def _check_tree(spec: TreeSpec) -> None:

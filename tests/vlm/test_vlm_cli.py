@@ -158,6 +158,24 @@ def test_cerl_run_with_the_vlm_expert(server, tmp_path):
     assert down.exit_code == 2 and down.output.count("\n") == 1 and "not answering" in down.output
 
 
+def test_cerl_run_reports_the_episodes_finished_before_the_vlm_stopped(server, tmp_path):
+    tree = ROOT / "examples" / "trees" / "frozenlake.json"
+    args = ["--tree", str(tree), "--env", "frozenlake-4x4", "--image-size", "32", *vlm(server, "--vlm-max-attempts", "2")]
+    assert CliRunner().invoke(run_main, [*args, "--episodes", "1"]).exit_code == 0
+    first_episode = len(server.answered)  # the requests of episode 0
+    server.answered.clear()
+    server.faults.extend([None] * (first_episode + 1))  # episode 0 and one request of episode 1, then down
+    server.default_fault = "503"
+    result = CliRunner().invoke(run_main, [*args, "--episodes", "3", "--json", str(tmp_path / "run.json")])
+    assert result.exit_code == 2
+    lines = result.output.strip().splitlines()
+    assert "| 1 of 3 episodes (seeds 1000000..1000000) |" in lines[0] and "success rate" in result.output
+    assert lines[-1].startswith("Error: the VLM server") and "the report above covers the 1 episode finished before it" in lines[-1]
+    data = json.loads((tmp_path / "run.json").read_text())
+    assert data["episodes"] == 1 and data["episodes_requested"] == 3 and "not answering" in data["stopped"]
+    assert data["expert_usage"]["answers"] == first_episode + 1  # everything paid for is in the report
+
+
 def test_vlm_flags_are_checked(server, tmp_path):
     r = train(tmp_path / "a", "--expert", "vlm", "--vlm-model", "m")
     assert r.exit_code == 2 and "--expert vlm needs --vlm-base-url" in r.output
