@@ -242,7 +242,8 @@ def _check_vocabulary(ck, path: Path) -> None:
         check_vocabulary(list(ck.vocabulary), str(path))
     except BundleError as exc:
         raise CheckpointError(str(exc)) from None
-    missing = [q for q in ck.tree.vocabulary if q not in set(ck.vocabulary)]
+    known = set(ck.vocabulary)
+    missing = [q for q in ck.tree.vocabulary if q not in known]
     if missing:
         raise CheckpointError(f"{path}: the vocabulary lacks {len(missing)} of the {len(ck.tree.vocabulary)} queries "
                               "of the checkpoint's tree: " + "; ".join(repr(q) for q in missing))
