@@ -5,7 +5,7 @@ RL_b's reward is zero, so its advantage is made of critic values alone, and the 
 errors steer the policy before any reward does. Zeroing the critic's output layer removes those
 errors and leaves everything else (the actor starts identical: the same random draws are made).
 
-    python examples/zero_critic_init.py --method rl_b --seed 1 --minibatches 4 --out runs/zero_critic/rl_b_seed1
+    python examples/zero_critic_init.py --method rl_b --seed 1 --minibatches 4 --iterations 80 --out runs/zero_critic/rl_b_seed1
 
 Not a ``cerl-train`` option: the paper initialises every layer orthogonally, and the project
 keeps that. The run folder is an ordinary one (metrics.jsonl, learning_curve.png, model.pt).
@@ -35,12 +35,13 @@ def zero_critic_output(init):
 @click.option("--method", type=click.Choice(["rl_b", "rl_f"]), default="rl_b", show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--minibatches", type=click.IntRange(min=1), default=None, help="As cerl-train's --minibatches.")
+@click.option("--iterations", type=click.IntRange(min=1), default=None, help="PPO iterations (default: the profile's).")
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True)
 @click.option("--out", type=click.Path(file_okay=False), required=True)
-def main(task, method, seed, minibatches, threads, out) -> None:
+def main(task, method, seed, minibatches, iterations, threads, out) -> None:
     ConditionClassifier._init_orthogonal = zero_critic_output(ConditionClassifier._init_orthogonal)
     report = train(TrainArgs(task=task, method=method, seed=seed, out=out, num_minibatches=minibatches,
-                             threads=threads))
+                             iterations=iterations, threads=threads))
     click.echo(f"{method} on {task}, seed {seed}, critic output zeroed at init: "
                f"{100 * report['success_rate']:.1f}% success, {100 * report['decision_accuracy']:.2f}% decision accuracy")
 

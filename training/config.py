@@ -37,7 +37,7 @@ SHORT_TASKS = ("numberline", "blackjack")  # Table 5: 200 PPO iterations instead
 
 @dataclass(frozen=True)
 class Profile:
-    """Everything a profile fixes; per-task values are resolved by :meth:`for_task`."""
+    """Everything a profile fixes; per-task values come from :meth:`budget`, :meth:`dagger` and :meth:`rl_iterations`."""
 
     name: str
     image_size: int
@@ -63,6 +63,8 @@ class Profile:
     budget_large: int
     dagger_quota_small: int
     dagger_quota_large: int
+    rl_iterations_per_task: tuple[tuple[str, int], ...] = ()
+    """(task, PPO iterations) pairs that override ``rl_iterations_short`` / ``_long``."""
     gamma: float = 0.99
     gae_lambda: float = 0.95
     normalize_rewards: bool = False
@@ -75,6 +77,9 @@ class Profile:
         return DaggerConfig(quota=self.dagger_quota_small if task in SMALL_TASKS else self.dagger_quota_large)
 
     def rl_iterations(self, task: str) -> int:
+        override = dict(self.rl_iterations_per_task).get(task)
+        if override is not None:
+            return override
         return self.rl_iterations_short if task in SHORT_TASKS else self.rl_iterations_long
 
 
@@ -104,6 +109,10 @@ PROFILES = {
         # 3,000 labels instead of the paper's 10,000 on the larger tasks: BC on EZPoints' 10,000
         # (16,923 kept rows with repeats) ran 100 epochs in 15 min here, longer than the RL phase.
         budget_small=1000, budget_large=3000, dagger_quota_small=100, dagger_quota_large=300,
+        # FrozenLake 4x4's CERL: 80 iterations ended seed 0 (2 threads) and seed 2 (1 thread) at 94%,
+        # still rising; 160 (10 min idle, 2 threads) end seeds 0, 1, 2 at 98, 100, 98% success and
+        # 96.5-98.5% decision accuracy.
+        rl_iterations_per_task=(("frozenlake-4x4", 160),),
     ),
 }
 
