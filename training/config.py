@@ -37,7 +37,7 @@ SHORT_TASKS = ("numberline", "blackjack")  # Table 5: 200 PPO iterations instead
 
 @dataclass(frozen=True)
 class Profile:
-    """Everything a profile fixes; per-task values come from :meth:`budget`, :meth:`dagger` and :meth:`rl_iterations`."""
+    """Everything a profile fixes; :meth:`budget`, :meth:`dagger` and :meth:`rl_iterations` give per-task values."""
 
     name: str
     image_size: int
