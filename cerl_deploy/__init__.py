@@ -30,6 +30,9 @@ _LAZY = {
     "ImageError": "cerl_deploy.condition_model",
     "RerunLogger": "cerl_deploy.rerun_log",
     "ChromeTrace": "cerl_deploy.trace",
+    "ProbeError": "cerl_deploy.probe",
+    "ProbeReport": "cerl_deploy.probe",
+    "ProbeWarning": "cerl_deploy.probe",
 }
 
 __all__ = ["CerlError", "Executor", "Node", "TickResult", "TreeSpec", "Visit", "__version__", *_LAZY]

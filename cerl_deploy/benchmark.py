@@ -223,9 +223,15 @@ def run_benchmark(runtime: Runtime, obs: np.ndarray, *, int8: ConditionModel | N
         all_rt = Runtime(runtime.tree, all_model)
         variants.append(Variant(f"fused tick, threads={_threads_label(all_threads)}", lambda i: all_rt.step(frames[i])))
     int8_rt = None
+    int8_agreement = None
     if int8 is not None:
         int8_rt = Runtime(runtime.tree, int8)
+        run8, name8 = int8.session.run, int8.input_name
+        variants.append(Variant(f"bare session.run, {int8.metadata.precision} model",
+                                lambda i: run8(None, {name8: singles[i]})))
         variants.append(Variant(f"fused tick, {int8.metadata.precision} model", lambda i: int8_rt.step(frames[i])))
+        p32, p8 = model.run(batch_obs), int8.run(batch_obs)
+        int8_agreement = float(((p32 >= 0.5) == (p8 >= 0.5)).mean())
     for b in batch_sizes:
         batches = [np.ascontiguousarray(batch_obs[np.arange(i, i + b) % n]) for i in range(0, n, max(1, n // 16))]
         nb = len(batches)
@@ -263,6 +269,8 @@ def run_benchmark(runtime: Runtime, obs: np.ndarray, *, int8: ConditionModel | N
         ratios["all_threads_over_configured"] = med[f"fused tick, threads={_threads_label(all_threads)}"] / med["fused tick"]
     if int8_rt is not None:
         ratios["int8_over_fp32"] = med[f"fused tick, {int8.metadata.precision} model"] / med["fused tick"]
+        ratios["fp32_bare_over_int8_bare"] = (med["bare session.run (batch 1)"]
+                                              / med[f"bare session.run, {int8.metadata.precision} model"])
     base = stats[f"act_batch (batch {batch_sizes[0]})"]["per_image_us"] if batch_sizes else None
     for b in batch_sizes:
         ratios[f"per_image_batch{b}_over_batch{batch_sizes[0]}"] = stats[f"act_batch (batch {b})"]["per_image_us"] / base
@@ -277,6 +285,8 @@ def run_benchmark(runtime: Runtime, obs: np.ndarray, *, int8: ConditionModel | N
         "variants": stats, "ratios": ratios, "targets": TARGETS,
         "visited_conditions_per_tick": float(np.mean([len(fused.step(f).visits) for f in frames[:200]])),
     }
+    if int8_agreement is not None:
+        out["int8_decision_agreement"] = int8_agreement
     if torch_info:
         out["torch"] = torch_info
     if cold_start is not None:
@@ -310,6 +320,9 @@ def format_benchmark(result: dict[str, Any]) -> str:
         lines.append(f"  {label:<34}{r['all_threads_over_configured']:6.3f}x   (fused ticks)")
     if "int8_over_fp32" in r:
         lines.append(f"  int8 tick / fp32 tick             {r['int8_over_fp32']:6.3f}x")
+        lines.append(f"  int8 speed-up, one image a call   {r['fp32_bare_over_int8_bare']:6.3f}x   (bare session.run; "
+                     f"int8 decisions agree with fp32 on {100 * result['int8_decision_agreement']:.2f}% of "
+                     f"{result['observations']} observations x {result['queries']} queries)")
     for k, v in r.items():
         if k.startswith("per_image_batch"):
             b = k[len("per_image_batch"):].split("_")[0]
@@ -319,6 +332,11 @@ def format_benchmark(result: dict[str, Any]) -> str:
         lines.append(f"  torch eager tick / runtime tick   {r['torch_over_runtime']:6.3f}x   (target >= {TARGETS['torch_over_runtime']}x;"
                      f" {t.get('torch_threads')} torch thread(s); bare calls {r['torch_bare_over_bare']:.3f}x;"
                      f" max |p_torch - p_onnx| {t.get('max_abs_prob_diff_vs_onnx', float('nan')):.2e})")
+    if "probe" in result:
+        p = result["probe"]
+        lines.append(f"  probe set at load: {p['precision']} agrees with fp32 on {100 * p['agreement']:.2f}% "
+                     f"({p['agreeing']}/{p['pairs']}) in {p['milliseconds']:.1f} ms: "
+                     f"{'ok' if p['passed'] else 'BELOW ' + format(100 * p['min_agreement'], '.2f') + '%'}")
     cs = result.get("cold_start")
     if cs:
         if "error" in cs:

@@ -1,13 +1,16 @@
 """The ``.cerl`` bundle: one zip file holding everything the runtime needs to run a tree.
 
-Members (exactly these, flat, nothing else)::
+Members (these, flat, nothing else; ``probe.npz`` is optional)::
 
     manifest.json   {"format": "cerl-bundle", "format_version": 1,
-                     "members": {"tree.json": sha256, "vocab.json": sha256, "model.onnx": sha256},
+                     "members": {"tree.json": sha256, "vocab.json": sha256, "model.onnx": sha256,
+                                 "probe.npz": sha256},   # the last one only when present
                      "info": {...}}                      # plain provenance data (precision, task, ...)
     tree.json       the behavior tree (canonical JSON text)
     vocab.json      the model's query vocabulary: a JSON list of strings, position = column of probs
     model.onnx      the self-contained ONNX classifier (see :mod:`cerl_deploy.condition_model`)
+    probe.npz       a few dozen images and the fp32 model's p(true) on them, checked at load time
+                    on the deployment machine (see :mod:`cerl_deploy.probe`)
 
 :func:`read_bundle` trusts nothing in the file: it refuses absolute paths, ``..`` (or ``.``,
 backslash, empty) path components, symlink and directory entries, encrypted entries, duplicate,
@@ -41,11 +44,14 @@ MANIFEST = "manifest.json"
 TREE = "tree.json"
 VOCAB = "vocab.json"
 MODEL = "model.onnx"
+PROBE = "probe.npz"
 MEMBERS = (TREE, VOCAB, MODEL)
-"""The payload members, each listed with its sha256 in the manifest."""
+"""The payload members every bundle has, each listed with its sha256 in the manifest."""
+OPTIONAL_MEMBERS = (PROBE,)
+"""Payload members a bundle may have (listed in the manifest when present): see :mod:`cerl_deploy.probe`."""
 
 MiB = 1 << 20
-MAX_MEMBER_BYTES = {MANIFEST: 1 * MiB, TREE: 16 * MiB, VOCAB: 16 * MiB, MODEL: 1024 * MiB}
+MAX_MEMBER_BYTES = {MANIFEST: 1 * MiB, TREE: 16 * MiB, VOCAB: 16 * MiB, MODEL: 1024 * MiB, PROBE: 64 * MiB}
 """Uncompressed size caps per member (the Table 3 network is about 26 MiB in fp32)."""
 MAX_ENTRIES = 64
 """More entries than this is not a bundle (and not worth listing one by one)."""
@@ -68,6 +74,7 @@ class Bundle:
     model_onnx: bytes = field(repr=False)
     manifest: dict[str, Any]
     source: str
+    probe_npz: bytes | None = field(default=None, repr=False)
 
     @property
     def info(self) -> dict[str, Any]:
@@ -80,8 +87,11 @@ def sha256_hex(data: bytes) -> str:
 
 # --- writing -----------------------------------------------------------------------------------
 def write_bundle(path: str | Path, *, tree_json: str, vocabulary: list[str], model_onnx: bytes,
-                 info: dict | None = None) -> None:
-    """Write a bundle atomically (a temp file in the same folder, then ``os.replace``)."""
+                 info: dict | None = None, probe_npz: bytes | None = None) -> None:
+    """Write a bundle atomically (a temp file in the same folder, then ``os.replace``).
+
+    ``probe_npz``: the optional probe set (:meth:`cerl_deploy.probe.ProbeSet.to_bytes`).
+    """
     path = Path(path)
     source = str(path)
     if not isinstance(tree_json, str):
@@ -103,6 +113,8 @@ def write_bundle(path: str | Path, *, tree_json: str, vocabulary: list[str], mod
         VOCAB: json.dumps(list(vocabulary), ensure_ascii=False, indent=1).encode("utf-8"),
         MODEL: bytes(model_onnx),
     }
+    if probe_npz is not None:
+        payload[PROBE] = bytes(probe_npz)
     manifest = {"format": FORMAT, "format_version": FORMAT_VERSION,
                 "members": {name: sha256_hex(data) for name, data in payload.items()}, "info": info}
     try:
@@ -136,7 +148,7 @@ def read_bundle(path: str | Path) -> Bundle:
 
 
 def _read_verified(path: str | Path) -> tuple[Bundle, dict[str, bytes]]:
-    """The verified bundle and the raw bytes of its four members, exactly as hashed."""
+    """The verified bundle and the raw bytes of its members, exactly as hashed."""
     source = str(path)
     p = Path(path)
     if not p.exists():
@@ -155,8 +167,13 @@ def _read_verified(path: str | Path) -> tuple[Bundle, dict[str, bytes]]:
         entries = _checked_entries(zf, source)
         manifest_raw = _read_member(zf, entries[MANIFEST], source)
         manifest = _read_manifest(manifest_raw, source)
-        data = {name: _read_member(zf, entries[name], source) for name in MEMBERS}
-    for name in MEMBERS:
+        for name in OPTIONAL_MEMBERS:
+            if (name in entries) != (name in manifest["members"]):
+                raise BundleError(f"{source}: {name}: " + ("present but not listed in the manifest" if name in entries
+                                                           else "listed in the manifest but missing"))
+        present = [name for name in (*MEMBERS, *OPTIONAL_MEMBERS) if name in entries]
+        data = {name: _read_member(zf, entries[name], source) for name in present}
+    for name in present:
         actual = sha256_hex(data[name])
         expected = manifest["members"][name]
         if not hmac.compare_digest(actual, expected):
@@ -169,12 +186,12 @@ def _read_verified(path: str | Path) -> tuple[Bundle, dict[str, bytes]]:
     if not data[MODEL]:
         raise BundleError(f"{source}: {MODEL}: empty member")
     bundle = Bundle(tree_json=tree_json, vocabulary=list(vocabulary), model_onnx=data[MODEL],
-                    manifest=manifest, source=source)
+                    manifest=manifest, source=source, probe_npz=data.get(PROBE))
     return bundle, {MANIFEST: manifest_raw, **data}
 
 
 def extract_bundle(path: str | Path, target_dir: str | Path) -> dict[str, Path]:
-    """Verify the bundle, then write its four members into ``target_dir`` (created if needed).
+    """Verify the bundle, then write its members into ``target_dir`` (created if needed).
 
     Every destination must lie directly inside the resolved target folder; an existing file of
     the same name is replaced (a symlink there is replaced itself, never followed). Returns
@@ -187,7 +204,7 @@ def extract_bundle(path: str | Path, target_dir: str | Path) -> dict[str, Path]:
     target.mkdir(parents=True, exist_ok=True)
     root = target.resolve()
     written: dict[str, Path] = {}
-    # The names are the fixed MANIFEST and MEMBERS constants (read_bundle refuses any other
+    # The names are the fixed MANIFEST, MEMBERS and OPTIONAL_MEMBERS constants (read_bundle refuses any other
     # member), so ``root / name`` is always directly inside the target folder.
     for name, data in contents.items():
         dest = root / name
@@ -207,7 +224,7 @@ def extract_bundle(path: str | Path, target_dir: str | Path) -> dict[str, Path]:
 def _checked_entries(zf: zipfile.ZipFile, source: str) -> dict[str, zipfile.ZipInfo]:
     infos = zf.infolist()
     if len(infos) > MAX_ENTRIES:
-        raise BundleError(f"{source}: {len(infos)} zip entries; a cerl bundle has {1 + len(MEMBERS)}")
+        raise BundleError(f"{source}: {len(infos)} zip entries; a cerl bundle has at most {1 + len(MEMBERS) + len(OPTIONAL_MEMBERS)}")
     entries: dict[str, zipfile.ZipInfo] = {}
     # Path safety first, for every entry: a hostile name is reported as such, not as "unknown".
     for info in infos:
@@ -222,16 +239,17 @@ def _checked_entries(zf: zipfile.ZipFile, source: str) -> dict[str, zipfile.ZipI
         if info.filename in entries:
             raise BundleError(f"{source}: {info.filename}: appears twice in the zip")
         entries[info.filename] = info
-    allowed = (MANIFEST, *MEMBERS)
+    allowed = (MANIFEST, *MEMBERS, *OPTIONAL_MEMBERS)
     for name, info in entries.items():
         if name not in allowed:
-            raise BundleError(f"{source}: {name}: unknown member (a bundle holds exactly {', '.join(allowed)})")
+            raise BundleError(f"{source}: {name}: unknown member (a bundle holds {', '.join((MANIFEST, *MEMBERS))}"
+                              f" and optionally {', '.join(OPTIONAL_MEMBERS)})")
         if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
             raise BundleError(f"{source}: {name}: unsupported zip compression method {info.compress_type}")
         if info.file_size > MAX_MEMBER_BYTES[name]:
             raise BundleError(f"{source}: {name}: {info.file_size} bytes uncompressed exceeds the cap of "
                               f"{MAX_MEMBER_BYTES[name]} bytes; refusing")
-    for name in allowed:
+    for name in (MANIFEST, *MEMBERS):
         if name not in entries:
             raise BundleError(f"{source}: {name}: missing member")
     return entries
@@ -286,9 +304,10 @@ def _read_manifest(raw: bytes, source: str) -> dict[str, Any]:
     if not isinstance(members, dict):
         raise BundleError(f"{where}: \"members\" must map member names to sha256 digests")
     for name in members:
-        if name not in MEMBERS:
-            raise BundleError(f"{where}: lists unknown member {name!r} (expected {', '.join(MEMBERS)})")
-    for name in MEMBERS:
+        if name not in (*MEMBERS, *OPTIONAL_MEMBERS):
+            raise BundleError(f"{where}: lists unknown member {name!r} (expected {', '.join(MEMBERS)}, "
+                              f"optionally {', '.join(OPTIONAL_MEMBERS)})")
+    for name in (*MEMBERS, *(m for m in OPTIONAL_MEMBERS if m in members)):
         digest = members.get(name)
         if name not in members:
             raise BundleError(f"{where}: does not list member {name}")
@@ -326,4 +345,4 @@ def _first_line(exc: BaseException) -> str:
 
 
 __all__ = ["Bundle", "BundleError", "FORMAT", "FORMAT_VERSION", "MANIFEST", "MAX_MEMBER_BYTES", "MEMBERS",
-           "MODEL", "TREE", "VOCAB", "extract_bundle", "read_bundle", "sha256_hex", "write_bundle"]
+           "MODEL", "OPTIONAL_MEMBERS", "PROBE", "TREE", "VOCAB", "extract_bundle", "read_bundle", "sha256_hex", "write_bundle"]

@@ -5,6 +5,7 @@
     from cerl_deploy import Runtime
 
     rt = Runtime.load("pickup.cerl")                       # a bundle written by cerl-export
+    rt.probe_report                                        # its probe set, checked on this CPU
     rt = Runtime.from_files(tree="pickup.json", model="m.onnx")
     action = rt.act(image)                                 # uint8 [H, W, 3] -> action label
     decision = rt.step(image)                              # action, trace, latency
@@ -13,6 +14,13 @@
 Loading matches every condition query of the tree to the model's vocabulary *by text* (never by
 position): a query the model does not know is an error that lists all of them. Decisions are
 greedy: a condition is true when p(true) >= its threshold (0.5 unless configured per query).
+
+A bundle with a probe set (``probe.npz``, written by ``cerl-export``) is checked where it is
+loaded: the bundled model runs once on the probe images and its decisions must agree with the
+fp32 model's recorded ones (``info.probe.min_agreement``, 99% by default). An int8 model that
+is faithful on the exporting CPU but not on this one is refused (``probe="refuse"``, default),
+loaded with a :class:`~cerl_deploy.probe.ProbeWarning` (``probe="warn"``), or loaded unchecked
+(``probe="off"``); see :mod:`cerl_deploy.probe`.
 
 Two modes give identical decisions:
 
@@ -42,9 +50,11 @@ from typing import Any, Mapping
 import numpy as np
 
 from cerl_deploy.condition_model import ConditionModel, ImageError, ModelError, SessionSettings
+from cerl_deploy.cpu import describe_cpu
 from cerl_deploy.decision import Decision, TickLatency
 from cerl_deploy.errors import CerlError, UnknownQueryError
 from cerl_deploy.executor import Executor, TickResult
+from cerl_deploy.probe import ProbeReport, ProbeSet, check_policy, check_probe, enforce, min_agreement_of
 from cerl_deploy.tree import TreeSpec
 
 MODES = ("fused", "lazy")
@@ -77,20 +87,29 @@ class Runtime:
         self._run = model.run
         self._check = model.check_images
         self._nan_row = np.full(len(tree.vocabulary), np.nan, dtype=np.float32)
+        self.probe_report: ProbeReport | None = None
+        """The probe-set check made by :meth:`load` (``None``: no probe set, or ``probe="off"``)."""
 
     # --- construction --------------------------------------------------------------------------
     @classmethod
-    def load(cls, bundle: str | Path, *, settings: SessionSettings | None = None, **kwargs: Any) -> "Runtime":
-        """Open a ``.cerl`` bundle (tree + vocabulary + ONNX, hash-checked by :mod:`cerl_deploy.bundle`)."""
+    def load(cls, bundle: str | Path, *, settings: SessionSettings | None = None, probe: str = "refuse",
+             probe_min_agreement: float | None = None, **kwargs: Any) -> "Runtime":
+        """Open a ``.cerl`` bundle (tree + vocabulary + ONNX, hash-checked by :mod:`cerl_deploy.bundle`)
+        and check its probe set on this machine (``probe``: ``"refuse"``, ``"warn"`` or ``"off"``;
+        ``probe_min_agreement`` overrides the bundle's threshold)."""
         from cerl_deploy.bundle import read_bundle  # zipfile and hashing only when a bundle is used
 
+        check_policy(probe)
         b = read_bundle(bundle)
         tree = TreeSpec.from_json(b.tree_json, source=f"{b.source}:tree")
         model = ConditionModel.load(b.model_onnx, settings=settings, source=f"{b.source}:model.onnx")
         source = b.source
         if tuple(b.vocabulary) != model.vocabulary:
             raise ModelError(f"{source}: the bundle's vocabulary differs from its model's cerl.vocabulary")
-        return cls(tree, model, **kwargs)
+        runtime = cls(tree, model, **kwargs)
+        if b.probe_npz is not None and probe != "off":
+            runtime.probe_report = _check_bundle_probe(b, model, probe, probe_min_agreement)
+        return runtime
 
     @classmethod
     def from_files(cls, *, tree: str | Path | TreeSpec, model: str | Path | bytes | ConditionModel,
@@ -106,7 +125,9 @@ class Runtime:
         kwargs = dict(mode=self.mode, threshold=threshold, thresholds=thresholds, profile_nodes=self.profile_nodes,
                       cache=self.cache)
         kwargs.update(changes)
-        return Runtime(self.tree, self.model, **kwargs)
+        runtime = Runtime(self.tree, self.model, **kwargs)
+        runtime.probe_report = self.probe_report
+        return runtime
 
     # --- properties ----------------------------------------------------------------------------
     @property
@@ -279,6 +300,20 @@ def match_vocabulary(tree: TreeSpec, model: ConditionModel) -> np.ndarray:
         raise UnknownQueryError(f"{model.source}: the model's vocabulary lacks {len(missing)} of the "
                                 f"{len(tree.vocabulary)} queries of {tree.source}: {listed}")
     return np.array([index[q] for q in tree.vocabulary], dtype=np.intp)
+
+
+def _check_bundle_probe(b: Any, model: ConditionModel, policy: str, min_agreement: float | None) -> ProbeReport:
+    """Run the bundle's probe set through its model here; refuse or warn per ``policy``."""
+    from cerl_deploy.bundle import PROBE
+
+    where = f"{b.source}: {PROBE}"
+    probe = ProbeSet.from_bytes(b.probe_npz, where, image_size=model.image_size, vocab_size=len(model.vocabulary))
+    threshold = min_agreement_of(b.info, b.source) if min_agreement is None else float(min_agreement)
+    report = check_probe(model, probe, min_agreement=threshold)
+    quantization = b.info.get("quantization")
+    checked_on = quantization.get("checked_on") if isinstance(quantization, dict) else None
+    enforce(report, policy, b.source, describe_cpu(checked_on) if isinstance(checked_on, dict) else None)
+    return report
 
 
 def _thresholds(tree: TreeSpec, default: float, per_query: Mapping[str, float] | None) -> np.ndarray:

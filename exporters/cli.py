@@ -11,8 +11,12 @@ Steps, each of which must pass before the next runs and before anything is repor
 4. ``--quantize int8``: static QDQ int8 calibrated on a disjoint set of observations, checked,
    compared with fp32 (decision agreement, gated by ``--min-agreement``) and with the expert
    labels (accuracy), and timed against fp32 one image per call, side by side;
-5. ``--bundle out.cerl``: tree + vocabulary + model (the int8 one when quantized), read back and
-   verified before it is moved into place.
+5. ``--bundle out.cerl``: tree + vocabulary + model (the int8 one when quantized) + a probe set
+   (``--probe-samples`` calibration images with the fp32 model's p(true), which ``Runtime.load``
+   checks again on the deployment machine), read back and verified before it is moved into place.
+
+The int8 model records in ``cerl.quantization`` (and the bundle in ``info.quantization``) its
+configuration, the CPU it was calibrated on, and the CPU and figures of the agreement check.
 
 Every model and bundle passes the deployment runtime's own loading (``cerl_deploy``: metadata,
 signature, vocabulary against the tree) before it is moved into place, so "verified" means
@@ -35,7 +39,9 @@ import click
 
 from cerl_deploy.bundle import read_bundle, write_bundle
 from cerl_deploy.cli import reports_errors, write_json
+from cerl_deploy.cpu import describe_cpu
 from cerl_deploy.errors import CerlError
+from cerl_deploy.probe import ProbeSet
 
 
 def int8_path_for(output: Path) -> Path:
@@ -87,6 +93,8 @@ def _needs_train_extra():
               help="Largest allowed |p_onnx - p_torch|.")
 @click.option("--min-agreement", type=click.FloatRange(0, 1), default=0.99, show_default=True,
               help="Smallest int8-vs-fp32 decision agreement accepted (0 disables the gate).")
+@click.option("--probe-samples", type=click.IntRange(min=0), default=32, show_default=True,
+              help="Images in the bundle's probe set, checked by Runtime.load where the bundle runs (0: none).")
 @click.option("--bench-repeats", type=click.IntRange(min=0), default=300, show_default=True,
               help="Single-image calls per model for the int8/fp32 speed ratio (0: skip).")
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
@@ -97,8 +105,8 @@ def _needs_train_extra():
 @reports_errors
 def main(checkpoint: str | None, output: str | None, quantize: str | None, bundle_path: str | None,
          parity_samples: int, calibration_samples: int, env_name: str | None, no_label_store: bool,
-         atol: float, min_agreement: float, bench_repeats: int, threads: int, json_path: str | None,
-         verify_path: str | None) -> None:
+         atol: float, min_agreement: float, probe_samples: int, bench_repeats: int, threads: int,
+         json_path: str | None, verify_path: str | None) -> None:
     """Export a cerl checkpoint to a verified, self-contained ONNX model."""
     if verify_path is not None:
         if checkpoint is not None:
@@ -110,13 +118,14 @@ def main(checkpoint: str | None, output: str | None, quantize: str | None, bundl
     export(checkpoint, output=output, quantize=quantize, bundle_path=bundle_path,
            parity_samples=parity_samples, calibration_samples=calibration_samples, env_name=env_name,
            use_label_store=not no_label_store, atol=atol, min_agreement=min_agreement,
-           bench_repeats=bench_repeats, threads=threads, json_path=json_path, echo=click.echo)
+           probe_samples=probe_samples, bench_repeats=bench_repeats, threads=threads, json_path=json_path,
+           echo=click.echo)
 
 
 def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize: str | None = None,
            bundle_path: str | Path | None = None, parity_samples: int = 256, calibration_samples: int = 256,
            env_name: str | None = None, use_label_store: bool = True, atol: float = 1e-5,
-           min_agreement: float = 0.99, bench_repeats: int = 300, threads: int = 1,
+           min_agreement: float = 0.99, probe_samples: int = 32, bench_repeats: int = 300, threads: int = 1,
            json_path: str | Path | None = None, echo=print) -> dict:
     """The whole of ``cerl-export`` as a function; returns the report as plain data (and writes
     it to ``json_path`` when given)."""
@@ -124,8 +133,8 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
     with _needs_train_extra():
         from exporters.observations import gather_observations
         from exporters.onnx_export import ExportError, export_onnx, read_metadata
-        from exporters.parity import check_parity
-        from exporters.quantize import QuantConfig, evaluate_int8, op_histogram, quantize_int8
+        from exporters.parity import check_parity, onnx_probs, session
+        from exporters.quantize import QuantConfig, evaluate_int8, op_histogram, quantize_int8, record_check
         from training.checkpoint import Checkpoint
 
     ckpt_path = Path(checkpoint)
@@ -191,6 +200,7 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
                 raise ExportError(f"{int8_out}: int8 decisions agree with fp32 on only {100 * q.agreement_vs_fp32:.2f}%"
                                   f" ({q.agreeing}/{q.pairs}), below --min-agreement {100 * min_agreement:.2f}%; "
                                   "int8 model not written")
+            quantization = record_check(tmp8, q)
             _runtime_accepts_model(tmp8, ck.tree, shown=int8_out)
             os.replace(tmp8, int8_out)
         finally:
@@ -200,11 +210,12 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
              f"observations from {calibration.source}; {ops.get('QuantizeLinear', 0)} QuantizeLinear nodes)")
         for line in q.lines():
             echo(line)
+        echo(f"calibrated and checked on {describe_cpu()}; recorded in the model's cerl.quantization")
         if evaluation.source.startswith("label store"):
             echo("note: these are label-store images, i.e. the model's training data: the accuracies are "
                  "training accuracies (the int8-vs-fp32 comparison is what they are for)")
         report["int8"] = {"path": str(int8_out), "bytes": int8_out.stat().st_size,
-                          "calibration": calibration.source, **q.to_dict()}
+                          "calibration": calibration.source, "quantization": quantization, **q.to_dict()}
         bundle_model, bundle_precision = int8_out, "int8"
 
     # --- bundle --------------------------------------------------------------------------------
@@ -214,18 +225,30 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
         info = {"precision": bundle_precision, "task": ck.task, "method": ck.method, "image_size": size,
                 "tree_sha256": ck.tree.sha256, "package_version": model_meta.get("cerl.package_version", ""),
                 "export_time": model_meta.get("cerl.export_time", ""), "checkpoint": ckpt_path.name}
+        if quantize:
+            info["quantization"] = quantization
+        probe_npz = None
+        if probe_samples:
+            # Calibration images for int8 (the issue's "what the model was tuned on"), else held-out ones.
+            pool = calibration.images if quantize else evaluation.images
+            images = pool[:probe_samples]
+            probe_npz = ProbeSet(images, onnx_probs(session(out), images)).to_bytes()
+            info["probe"] = {"samples": len(images), "min_agreement": min_agreement, "reference": "fp32"}
         tmpb = _temp_sibling(bundle, ".tmp")
         try:
             write_bundle(tmpb, tree_json=ck.tree.canonical_json(), vocabulary=list(ck.vocabulary),
-                         model_onnx=bundle_model.read_bytes(), info=info)
+                         model_onnx=bundle_model.read_bytes(), info=info, probe_npz=probe_npz)
             b = read_bundle(tmpb)  # verify what was written: hashes, members, sizes
-            _runtime_accepts_bundle(tmpb, shown=bundle)
+            runtime = _runtime_accepts_bundle(tmpb, shown=bundle)
             os.replace(tmpb, bundle)
         finally:
             tmpb.unlink(missing_ok=True)
-        echo(f"wrote {bundle} ({_size(bundle)}: manifest.json, tree.json, vocab.json, model.onnx [{bundle_precision}]); "
-             "read back and verified")
+        members = "manifest.json, tree.json, vocab.json, model.onnx" + (", probe.npz" if probe_npz else "")
+        echo(f"wrote {bundle} ({_size(bundle)}: {members} [{bundle_precision}]); read back and verified")
         report["bundle"] = {"path": str(bundle), "bytes": bundle.stat().st_size, "manifest": b.manifest}
+        if runtime.probe_report is not None:
+            echo(runtime.probe_report.line())
+            report["bundle"]["probe"] = runtime.probe_report.to_dict()
     if json_path:
         write_json(json_path, report)
         echo(f"wrote {json_path}")
@@ -277,12 +300,13 @@ def _runtime_accepts_model(path: Path, tree, *, shown: Path) -> None:
         raise ExportError(f"{exc} (the runtime refuses it; not written)") from None
 
 
-def _runtime_accepts_bundle(path: Path, *, shown: Path) -> None:
+def _runtime_accepts_bundle(path: Path, *, shown: Path):
+    """``Runtime.load`` on the written bundle (its probe set included); returns the runtime."""
     from cerl_deploy.runtime import Runtime
     from exporters.onnx_export import ExportError
 
     try:
-        Runtime.load(path)
+        return Runtime.load(path)
     except CerlError as exc:
         raise ExportError(f"{shown}: the runtime refuses the bundle, not written: {exc}") from None
 
@@ -312,10 +336,12 @@ def _verify_bundle(path: str) -> None:
     run, vocabulary against vocab.json and the tree), torch-free; then the manifest."""
     from cerl_deploy.runtime import Runtime
 
-    Runtime.load(path)
+    runtime = Runtime.load(path)
     b = read_bundle(path)
     click.echo(f"{path}: valid cerl bundle (format version {b.manifest['format_version']}), "
                f"{len(b.vocabulary)} queries, model {len(b.model_onnx) / 2**20:.1f} MiB")
+    click.echo(runtime.probe_report.line() if runtime.probe_report else
+               "probe set: none in this bundle (the model's faithfulness on this CPU is not checked)")
     click.echo(json.dumps(b.manifest, indent=2, sort_keys=True))
 
 

@@ -29,9 +29,16 @@ def decisions(probs: np.ndarray, threshold: float = THRESHOLD) -> np.ndarray:
     return probs >= threshold
 
 
-def session(model: str | Path | bytes, *, threads: int = 1) -> ort.InferenceSession:
-    """A CPU session set up like the runtime's tick-at-a-time default (no spinning threads)."""
+def session(model: str | Path | bytes, *, threads: int = 1, optimize: bool = True) -> ort.InferenceSession:
+    """A CPU session set up like the runtime's tick-at-a-time default (no spinning threads).
+
+    ``optimize=False`` turns every graph optimisation off: a QDQ model then runs as written
+    (QuantizeLinear -> DequantizeLinear -> float Conv/Gemm), the reference semantics of its
+    quantization, instead of fused integer kernels whose arithmetic depends on the CPU.
+    """
     options = ort.SessionOptions()
+    if not optimize:
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL

@@ -8,7 +8,7 @@ Exports fp32 once, quantizes it several ways (per-channel or per-tensor weights,
 which node types), and reports for each: decision agreement with fp32 and accuracy against the
 oracle labels on held-out rollouts, and single-image latency with 1 thread. All models are
 timed in one interleaved loop (fp32, v1, v2, ..., fp32, v1, ...), so machine load hits every
-variant alike.
+variant alike. The header names this CPU: 8-bit weights saturate on x86 without VNNI.
 """
 
 from __future__ import annotations
@@ -19,15 +19,17 @@ from pathlib import Path
 import click
 
 from cerl_deploy.cli import reports_errors, write_json
+from cerl_deploy.cpu import cpu_info, describe_cpu
 
 VARIANTS = {
-    "conv+gemm (default)": dict(),
+    "conv+gemm, 7-bit (default)": dict(),
+    "conv+gemm, 8-bit weights": dict(reduce_range=False),
     "conv+gemm per-tensor": dict(per_channel=False),
-    "conv+gemm reduce_range": dict(reduce_range=True),
     "conv+gemm+head matmuls": dict(op_types=("Conv", "Relu", "Gemm", "MatMul")),
     "all ops (incl. softmax)": dict(op_types=None),
     "conv only": dict(op_types=("Conv", "Relu")),
 }
+"""Every variant but the 8-bit one keeps the default 7-bit weights (``reduce_range``)."""
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -53,7 +55,8 @@ def main(checkpoint: str, env_name: str | None, samples: int, calibration_sample
         checkpoint, task=env_name or ck.task, image_size=size, vocabulary=ck.vocabulary, tree=ck.tree,
         parity_count=samples, calibration_count=calibration_samples, use_store=False)
     click.echo(f"{checkpoint}: {size}x{size}, {len(ck.vocabulary)} queries; {len(evaluation)} held-out "
-               f"observations, {len(calibration)} for calibration; {threads} thread(s), {repeats} calls each")
+               f"observations, {len(calibration)} for calibration; {threads} thread(s), {repeats} calls each; "
+               f"CPU {describe_cpu()}")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         fp32 = Path(tmp) / "fp32.onnx"
@@ -70,21 +73,28 @@ def main(checkpoint: str, env_name: str | None, samples: int, calibration_sample
             p8 = onnx_probs(session(out), evaluation.images)
             frac, agreeing, pairs = agreement(p32, p8)
             acc8, _ = accuracy(p8, evaluation.labels, evaluation.mask)
+            reference = onnx_probs(session(out, optimize=False), evaluation.images)
             rows.append({"variant": name, "config": config.describe(), "agreement_vs_fp32": frac,
+                         "kernel_agreement": agreement(reference, p8)[0],
                          "accuracy_int8": acc8, "max_abs_diff": float(abs(p8 - p32).max()),
                          "bytes": out.stat().st_size})
             paths.append(out)
         times = single_image_latency(paths, evaluation.images, threads=threads, repeats=repeats)
         fp32_size = fp32.stat().st_size
-    click.echo(f"{'variant':28s} {'ms':>7s} {'speedup':>8s} {'agree':>8s} {'acc':>7s} {'max|dp|':>8s} {'MiB':>6s}")
-    click.echo(f"{'fp32':28s} {times[0]:7.3f} {1:8.2f} {100:7.2f}% {100 * (acc32 or 0):6.2f}% {0:8.4f} "
+    click.echo(f"{'variant':28s} {'ms':>7s} {'speedup':>8s} {'agree':>8s} {'kernels':>8s} {'acc':>7s} {'max|dp|':>8s} "
+               f"{'MiB':>6s}")
+    click.echo(f"{'fp32':28s} {times[0]:7.3f} {1:8.2f} {100:7.2f}% {'':>8s} {100 * (acc32 or 0):6.2f}% {0:8.4f} "
                f"{fp32_size / 2**20:6.1f}")
     for row, ms in zip(rows, times[1:]):
         row.update(ms=ms, speedup=times[0] / ms)
         click.echo(f"{row['variant']:28s} {ms:7.3f} {row['speedup']:8.2f} {100 * row['agreement_vs_fp32']:7.2f}% "
-                   f"{100 * (row['accuracy_int8'] or 0):6.2f}% {row['max_abs_diff']:8.4f} {row['bytes'] / 2**20:6.1f}")
+                   f"{100 * row['kernel_agreement']:7.2f}% {100 * (row['accuracy_int8'] or 0):6.2f}% "
+                   f"{row['max_abs_diff']:8.4f} {row['bytes'] / 2**20:6.1f}")
+    click.echo("agree: int8 decisions vs fp32; kernels: int8 decisions vs the model's own QDQ reference "
+               "(below 100%: this CPU's integer kernels deviate, e.g. saturate)")
     if json_path:
-        write_json(json_path, {"checkpoint": checkpoint, "image_size": size, "threads": threads, "repeats": repeats,
+        write_json(json_path, {"checkpoint": checkpoint, "cpu": cpu_info(), "image_size": size, "threads": threads,
+                               "repeats": repeats,
                                "samples": len(evaluation), "labels": n, "fp32_ms": times[0],
                                "fp32_accuracy": acc32, "parity": parity.to_dict(), "variants": rows, "notes": notes})
         click.echo(f"wrote {json_path}")

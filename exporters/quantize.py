@@ -9,13 +9,24 @@ output would round p(true) to steps of 1/255 right where the 0.5 threshold sits.
 quantization is not offered: it turns Conv into ConvInteger, which measured about 3x slower
 than fp32 here.)
 
-The quantized file keeps the cerl metadata with ``cerl.precision = "int8"``.
+Weights use 7 bits by default (``reduce_range``): on x86 CPUs without VNNI, onnxruntime's u8s8
+kernels multiply with VPMADDUBSW, which adds pairs of u8 x s8 products into 16-bit lanes that
+saturate (255 * 127 * 2 > 32767); with 7-bit weights (255 * 63 * 2 < 32767) they cannot. Measured
+on an AMD EPYC (AVX2, no VNNI) on the demo model: 73.7% decision agreement with fp32 with 8-bit
+weights, 100% with 7-bit ones. On VNNI, AMX and ARM dot-product CPUs the kernels do not saturate
+and 7-bit weights cost a little precision, so one default is faithful on all of them; a model made
+with ``reduce_range=False`` is faithful only where the CPU has an int8 dot product.
+
+The quantized file keeps the cerl metadata with ``cerl.precision = "int8"`` and adds
+``cerl.quantization``: JSON with the configuration, the CPU it was calibrated on and (once
+:func:`record_check` ran) the CPU and figures of the agreement check.
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
+import json
 import logging
 import os
 import tempfile
@@ -28,23 +39,34 @@ import numpy as np
 
 from exporters.onnx_export import (INPUT_NAME, META_PREFIX, ExportError, first_line, check_onnx, load_onnx,
                                    save_onnx, set_metadata, utc_now)
+from cerl_deploy.cpu import describe_cpu
+from cerl_deploy.probe import this_cpu
 from exporters.parity import accuracy, agreement, onnx_probs, session, single_image_latency
 
 DEFAULT_OP_TYPES = ("Conv", "Relu", "Gemm")
+QUANT_KEY = META_PREFIX + "quantization"
 
 
 @dataclass(frozen=True)
 class QuantConfig:
     per_channel: bool = True
-    reduce_range: bool = False
+    """One weight scale per output channel (else one per tensor)."""
+    reduce_range: bool = True
+    """7-bit weights: no 16-bit saturation in the u8s8 kernels of x86 CPUs without VNNI."""
     op_types: tuple[str, ...] | None = DEFAULT_OP_TYPES
     """Node types to quantize; ``None`` quantizes every type the quantizer supports."""
     calibration_batch: int = 16
+    """Images per calibration batch."""
 
     def describe(self) -> str:
         ops = ", ".join(self.op_types) if self.op_types else "all supported ops"
-        return (f"static QDQ, s8 weights {'per-channel' if self.per_channel else 'per-tensor'}"
-                f"{', reduce_range' if self.reduce_range else ''}, s8 activations, MinMax; {ops}")
+        bits = "7-bit (reduce_range)" if self.reduce_range else "8-bit"
+        return (f"static QDQ, s8 {bits} weights {'per-channel' if self.per_channel else 'per-tensor'}, "
+                f"s8 activations, MinMax; {ops}")
+
+    def to_dict(self) -> dict:
+        return {"description": self.describe(), "per_channel": self.per_channel, "reduce_range": self.reduce_range,
+                "op_types": list(self.op_types) if self.op_types else None}
 
 
 def quantize_int8(fp32_path: str | Path, out_path: str | Path, calibration_images: np.ndarray, *,
@@ -89,10 +111,30 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, calibration_image
         except Exception as exc:
             raise ExportError(f"{out_path}: int8 quantization failed: {first_line(exc)}") from None
         model = load_onnx(raw, source=str(out_path))
-        set_metadata(model, {**metadata, META_PREFIX + "precision": "int8", META_PREFIX + "export_time": utc_now()})
+        quantization = {"config": config.to_dict(), "calibration_samples": len(images), "calibrated_on": this_cpu()}
+        set_metadata(model, {**metadata, META_PREFIX + "precision": "int8", META_PREFIX + "export_time": utc_now(),
+                             QUANT_KEY: json.dumps(quantization, sort_keys=True)})
         save_onnx(model, final)
         check_onnx(final, image_size=image_size, vocab_size=vocab_size)
         os.replace(final, out_path)
+
+
+def record_check(path: str | Path, report: "QuantReport") -> dict:
+    """Add the agreement check (figures and this CPU) to ``cerl.quantization``; returns the record."""
+    model = load_onnx(path)
+    record = read_quantization(model)
+    record["checked_on"] = this_cpu()
+    record["check"] = {"samples": report.samples, "pairs": report.pairs, "agreement_vs_fp32": report.agreement_vs_fp32,
+                       "kernel_agreement": report.kernel_agreement}
+    set_metadata(model, {QUANT_KEY: json.dumps(record, sort_keys=True)})
+    save_onnx(model, path)
+    return record
+
+
+def read_quantization(model) -> dict:
+    """The ``cerl.quantization`` record of an int8 model (a path or an ``onnx.ModelProto``)."""
+    meta = {p.key: p.value for p in (model if hasattr(model, "metadata_props") else load_onnx(model)).metadata_props}
+    return json.loads(meta.get(QUANT_KEY, "{}"))
 
 
 @dataclass
@@ -106,6 +148,10 @@ class QuantReport:
     agreement_vs_fp32: float
     agreeing: int
     max_abs_diff: float
+    kernel_agreement: float
+    """The int8 kernels' decisions against the model's own QDQ reference (no graph optimisation,
+    fp32 arithmetic): below 100% means this CPU's integer kernels deviate (saturate)."""
+    kernel_max_abs_diff: float
     labels: int
     accuracy_int8: float | None
     accuracy_fp32: float | None
@@ -124,7 +170,9 @@ class QuantReport:
     def lines(self) -> list[str]:
         out = [f"int8 vs fp32 on {self.samples} held-out observations: decision agreement "
                f"{100 * self.agreement_vs_fp32:.2f}% ({self.agreeing}/{self.pairs}), "
-               f"max |p_int8 - p_fp32| {self.max_abs_diff:.4f}"]
+               f"max |p_int8 - p_fp32| {self.max_abs_diff:.4f}",
+               f"int8 kernels vs the QDQ reference on {describe_cpu()}: decision agreement "
+               f"{100 * self.kernel_agreement:.2f}%, max |dp| {self.kernel_max_abs_diff:.4f}"]
         if self.accuracy_int8 is not None:
             out.append(f"accuracy vs expert labels ({self.labels} labels): int8 {100 * self.accuracy_int8:.2f}%, "
                        f"fp32 {100 * self.accuracy_fp32:.2f}%")
@@ -145,12 +193,14 @@ def evaluate_int8(fp32: str | Path | bytes, int8: str | Path | bytes, images: np
                   bench_repeats: int = 300, threads: int = 1) -> QuantReport:
     p32 = onnx_probs(session(fp32), images)
     p8 = onnx_probs(session(int8), images)
+    reference = onnx_probs(session(int8, optimize=False), images)
     frac, agreeing, pairs = agreement(p32, p8)
     acc8, n = accuracy(p8, labels, mask)
     acc32, _ = accuracy(p32, labels, mask)
     report = QuantReport(config=config.describe(), calibration_samples=calibration_samples, samples=len(images),
                          pairs=pairs, agreement_vs_fp32=frac, agreeing=agreeing,
-                         max_abs_diff=float(np.abs(p8 - p32).max()), labels=n, accuracy_int8=acc8,
+                         max_abs_diff=float(np.abs(p8 - p32).max()), kernel_agreement=agreement(reference, p8)[0],
+                         kernel_max_abs_diff=float(np.abs(p8 - reference).max()), labels=n, accuracy_int8=acc8,
                          accuracy_fp32=acc32, threads=threads, repeats=bench_repeats)
     if bench_repeats > 0:
         report.fp32_ms, report.int8_ms = single_image_latency([fp32, int8], images, threads=threads,
@@ -179,4 +229,5 @@ def _quiet() -> Iterator[None]:
         root.setLevel(level)
 
 
-__all__ = ["DEFAULT_OP_TYPES", "QuantConfig", "QuantReport", "evaluate_int8", "op_histogram", "quantize_int8"]
+__all__ = ["DEFAULT_OP_TYPES", "QUANT_KEY", "QuantConfig", "QuantReport", "evaluate_int8", "op_histogram",
+           "quantize_int8", "read_quantization", "record_check"]

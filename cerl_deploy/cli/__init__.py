@@ -40,6 +40,34 @@ def reports_errors(fn: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
+PROBE_POLICIES = ("refuse", "warn", "off")  # cerl_deploy.probe.POLICIES, without importing onnxruntime here
+
+
+def probe_option(fn: F) -> F:
+    """``--probe refuse|warn|off``: what a bundle whose probe set fails on this CPU does."""
+    return click.option("--probe", "probe_policy", type=click.Choice(PROBE_POLICIES), default="refuse",
+                        show_default=True,
+                        help="A bundle's model whose decisions on its bundled probe set fall short of the fp32 ones "
+                             "on this CPU: refuse it, warn and go on, or skip the check.")(fn)
+
+
+def load_bundle(path: str | Path, probe_policy: str = "refuse", **kwargs: Any):
+    """``Runtime.load`` for a CLI: the probe check's verdict as one line (a warning too)."""
+    import warnings
+
+    from cerl_deploy.probe import ProbeWarning
+    from cerl_deploy.runtime import Runtime
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ProbeWarning)
+        runtime = Runtime.load(path, probe=probe_policy, **kwargs)
+    for w in caught:
+        click.echo(f"warning: {w.message}", err=True)
+    if runtime.probe_report is not None:
+        click.echo(runtime.probe_report.line(), err=True)
+    return runtime
+
+
 def write_json(path: str | Path, data: Any) -> None:
     """Write atomically: a crash never leaves a half-written file over a good one."""
     path = Path(path)

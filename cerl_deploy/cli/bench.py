@@ -15,7 +15,8 @@ from pathlib import Path
 import click
 import numpy as np
 
-from cerl_deploy.cli import reports_errors, write_json
+from cerl_deploy.cli import load_bundle, probe_option, reports_errors, write_json
+from cerl_deploy.cpu import cpu_info, describe_cpu
 from cerl_deploy.errors import CerlError
 
 
@@ -54,9 +55,10 @@ def _batch_sizes(ctx, param, value: str) -> tuple[int, ...]:
 @click.option("--cold-start/--no-cold-start", default=True, show_default=True,
               help="Measure Runtime.load -> first action and memory in a fresh interpreter.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the figures as JSON.")
+@probe_option
 @reports_errors
 def main(bundle_path, tree_path, model_path, int8_path, checkpoint, obs_path, env_name, frames, save_obs,
-         threads, all_threads, batch_sizes, rounds, round_time, cold_start, json_path) -> None:
+         threads, all_threads, batch_sizes, rounds, round_time, cold_start, json_path, probe_policy) -> None:
     """Benchmark a model and tree on recorded or generated observations."""
     from cerl_deploy.benchmark import (format_benchmark, generate_observations, load_observations,
                                        measure_cold_start, run_benchmark)
@@ -70,11 +72,11 @@ def main(bundle_path, tree_path, model_path, int8_path, checkpoint, obs_path, en
         raise CerlError("--bundle holds the tree and the model: drop --tree/--model")
     settings = SessionSettings(threads=threads)
     if bundle_path is not None:
-        runtime = Runtime.load(bundle_path, settings=settings)
+        runtime = load_bundle(bundle_path, probe_policy, settings=settings)
         load_args = {"bundle": str(bundle_path)}
 
         def open_model(s):
-            return Runtime.load(bundle_path, settings=s).model
+            return Runtime.load(bundle_path, settings=s, probe="off").model
     else:
         runtime = Runtime.from_files(tree=tree_path, model=model_path, settings=settings)
         load_args = {"tree": str(tree_path), "model": str(model_path)}
@@ -107,11 +109,15 @@ def main(bundle_path, tree_path, model_path, int8_path, checkpoint, obs_path, en
                f"{runtime.model.source} ({meta.precision}, {meta.image_size}x{meta.image_size}"
                + (f", {meta.parameter_count:,} parameters" if meta.parameter_count else "") + ")")
     click.echo(f"observations: {obs_desc} | session: threads={threads}, spinning off, optimization all")
+    click.echo(f"cpu: {describe_cpu()}")
     cold = measure_cold_start(load_args, threads) if cold_start else None
     result = run_benchmark(runtime, obs, int8=int8, checkpoint=checkpoint, batch_sizes=batch_sizes,
                            rounds=rounds, round_time=round_time, cold_start=cold, all_threads=all_threads,
                            open_model=open_model)
     result["observations_source"] = obs_desc
+    result["cpu"] = cpu_info()
+    if runtime.probe_report is not None:
+        result["probe"] = runtime.probe_report.to_dict()
     click.echo(format_benchmark(result))
     if json_path:
         write_json(json_path, result)

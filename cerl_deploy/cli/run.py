@@ -15,7 +15,7 @@ from contextlib import ExitStack
 import click
 
 from cerl_deploy.checker import check_tree
-from cerl_deploy.cli import reports_errors, write_json
+from cerl_deploy.cli import load_bundle, probe_option, reports_errors, write_json
 from cerl_deploy.envs import TASKS, get_task, make_env
 from cerl_deploy.episodes import (
     EVAL_SEED_BASE,
@@ -37,6 +37,7 @@ DEFAULT_IMAGE_SIZE = 128
 @click.option("--tree", "tree_path", type=click.Path(dir_okay=False), help="Behavior tree JSON.")
 @click.option("--model", "model_path", type=click.Path(dir_okay=False), help="Exported ONNX condition model.")
 @click.option("--bundle", "bundle_path", type=click.Path(dir_okay=False), help="A .cerl bundle (tree + model).")
+@probe_option
 @click.option("--env", "env_name", type=click.Choice(list(TASKS)),
               help="Built-in environment (default with a model: the model's cerl.task).")
 @click.option("--expert", type=click.Choice(EXPERTS), default=None,
@@ -68,7 +69,8 @@ DEFAULT_IMAGE_SIZE = 128
               help="Skip cerl-check's proof before the first episode (it takes the conditions as "
                    "independent; a tree whose conditions exclude each other may fail it and still run).")
 @reports_errors
-def main(tree_path: str | None, model_path: str | None, bundle_path: str | None, env_name: str | None,
+def main(tree_path: str | None, model_path: str | None, bundle_path: str | None, probe_policy: str,
+         env_name: str | None,
          expert: str | None, expert_noise: float, expert_noise_query: tuple[str, ...], expert_seed: int,
          episodes: int, seed_base: int, image_size: int | None, mode: str,
          threads: int | None, threshold: float, node_profile: bool, json_path: str | None,
@@ -95,7 +97,7 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
         raise CerlError("give --tree (with --env for the oracle, or with --model), or --bundle")
 
     if use_model:
-        runtime, spec, env_name, image_size = _load_model(tree_path, model_path, bundle_path, env_name,
+        runtime, spec, env_name, image_size = _load_model(tree_path, model_path, bundle_path, probe_policy, env_name,
                                                           image_size, mode, threads, threshold, node_profile)
         decider, who = runtime, f"model {bundle_path or model_path} ({mode})"
     else:
@@ -209,14 +211,15 @@ def _check_tree(spec: TreeSpec) -> None:
                              + f"; cerl-check {spec.source} prints the counterexample, --no-check runs it anyway")
 
 
-def _load_model(tree_path, model_path, bundle_path, env_name, image_size, mode, threads, threshold, node_profile):
+def _load_model(tree_path, model_path, bundle_path, probe_policy, env_name, image_size, mode, threads, threshold,
+                node_profile):
     from cerl_deploy.condition_model import SessionSettings
     from cerl_deploy.runtime import Runtime
 
     settings = SessionSettings() if threads is None else SessionSettings(threads=threads)
     kwargs = dict(settings=settings, mode=mode, threshold=threshold, profile_nodes=node_profile)
     if bundle_path is not None:
-        runtime = Runtime.load(bundle_path, **kwargs)
+        runtime = load_bundle(bundle_path, probe_policy, **kwargs)
     else:
         runtime = Runtime.from_files(tree=tree_path, model=model_path, **kwargs)
     meta = runtime.model.metadata
