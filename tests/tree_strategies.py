@@ -43,8 +43,11 @@ def _inner(children: st.SearchStrategy[dict[str, Any]]) -> st.SearchStrategy[dic
     return st.one_of(composite, parallel, decorator)
 
 
-trees = st.recursive(_leaf(), _inner, max_leaves=12).map(TreeSpec.from_dict)
-"""Valid :class:`TreeSpec` s of every node type (not necessarily one action per tick)."""
+tree_dicts = st.recursive(_leaf(), _inner, max_leaves=12)
+"""Valid trees as JSON dicts, of every node type and both decorator spellings (not necessarily one
+action per tick)."""
+trees = tree_dicts.map(TreeSpec.from_dict)
+"""The same as :class:`TreeSpec` s."""
 
 
 class _Unanswered(Exception):
