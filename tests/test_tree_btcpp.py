@@ -117,7 +117,7 @@ def traversal_action(spec, traversal):
     return spec.nodes[traversal.action_nodes[0]].function
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=60, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
 @given(trees)
 def test_random_trees_tick_alike_on_every_decision_path(spec):
     """Every node type, valid or not as a cerl tree: same visits, actions and root status."""

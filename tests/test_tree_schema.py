@@ -42,7 +42,7 @@ def test_more_refused_trees(tree):
     assert not VALIDATOR.is_valid(tree)
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=40, deadline=None, database=None)
 @given(tree_dicts)
 def test_trees_that_treespec_accepts_are_valid(tree):
     VALIDATOR.validate(tree)

@@ -27,7 +27,7 @@ def test_example_trees_round_trip_exactly(path):
     assert back.vocabulary == spec.vocabulary
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=150, deadline=None, database=None)
 @given(trees)
 def test_random_trees_round_trip_exactly(spec):
     assert from_xml(to_xml(spec)).canonical_json() == spec.canonical_json()
