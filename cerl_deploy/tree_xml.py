@@ -43,6 +43,8 @@ ACTION_ID = "CerlAction"
 QUERY_PORT = "query"
 LABEL_PORT = "label"
 POLICY_ATTRIBUTE = "_cerl_policy"
+# SubTrees are inlined, so a few of them nested can name exponentially many nodes: cap the result.
+MAX_NODES = 100_000
 
 _EXPORT = {
     "selector": "ReactiveFallback",
@@ -156,6 +158,7 @@ class _Reader:
     def __init__(self, source: str):
         self.source = source
         self.trees: dict[str, tuple[ET.Element, str]] = {}
+        self.nodes = 0
 
     def fail(self, path: str, message: str) -> TreeError:
         return TreeError(self.source, path, message)
@@ -178,7 +181,7 @@ class _Reader:
             path = f"/root/BehaviorTree[@ID={_quote(tree_id)}]"
             if tree_id in self.trees:
                 raise self.fail(path, "a second BehaviorTree with this ID")
-            extra = sorted(set(child.attrib) - {"ID", "_description"})
+            extra = sorted(set(child.attrib) - {"ID"})
             if extra:
                 raise self.fail(path, f"attribute {extra[0]!r} is not supported on a BehaviorTree")
             self._no_text(child, path)
@@ -201,6 +204,9 @@ class _Reader:
         if depth > MAX_DEPTH:
             raise self.fail(path, f"tree nested deeper than {MAX_DEPTH} levels")
         self._no_text(element, path)
+        self.nodes += 1
+        if self.nodes > MAX_NODES:
+            raise self.fail(path, f"the tree has more than {MAX_NODES} nodes once SubTrees are inlined")
         if element.tag == "SubTree":
             return self.subtree(element, path, depth, expanding)
         attributes = dict(element.attrib)

@@ -20,6 +20,7 @@ import xml.etree.ElementTree as ET
 import pytest
 from hypothesis import HealthCheck, given, settings
 
+from cerl_deploy.checker import check_tree
 from cerl_deploy.tree import TreeSpec
 from cerl_deploy.tree_xml import ACTION_ID, CONDITION_ID, to_xml
 from conftest import TREE_FILES
@@ -30,21 +31,29 @@ btcpp = pytest.importorskip("behaviortreepy")
 STATUS = {btcpp.NodeStatus.SUCCESS: "SUCCESS", btcpp.NodeStatus.FAILURE: "FAILURE"}
 
 
-def port_free(xml: str) -> str:
-    """The exported XML with each leaf turned into its own port-free node type ``Leaf_<id>``."""
+# from-xml also reads BehaviorTree.CPP's plain Sequence and Fallback (they remember a RUNNING child,
+# which cerl leaves never return); the tests tick that spelling too, to show it is the same tree.
+PLAIN = {"ReactiveSequence": "Sequence", "ReactiveFallback": "Fallback"}
+
+
+def port_free(xml: str, plain: bool = False) -> str:
+    """The exported XML with each leaf turned into its own port-free node type ``Leaf_<id>``
+    (and, with ``plain``, the reactive composites spelled as plain ones)."""
     root = ET.fromstring(xml)
     (tree,) = root.iter("BehaviorTree")
     for node_id, element in enumerate(e for e in tree.iter() if e is not tree):  # preorder = node ids
         if element.tag in (CONDITION_ID, ACTION_ID):
             element.tag = f"Leaf_{node_id}"
             element.attrib = {"name": element.attrib["name"]}
+        elif plain:
+            element.tag = PLAIN.get(element.tag, element.tag)
     return ET.tostring(root, encoding="unicode")
 
 
 class BTCppTree:
     """One BehaviorTree.CPP tree for ``spec``, ticked with given answers; records what it visited."""
 
-    def __init__(self, spec: TreeSpec):
+    def __init__(self, spec: TreeSpec, plain: bool = False):
         self.spec = spec
         self.answers: dict[int, bool] = {}
         self.visits: list[tuple[int, bool]] = []
@@ -55,7 +64,7 @@ class BTCppTree:
                 factory.register_simple_condition(f"Leaf_{node.id}", self._condition(node))
             elif node.type == "action":
                 factory.register_simple_action(f"Leaf_{node.id}", self._action(node))
-        self.tree = factory.create_tree_from_text(port_free(to_xml(spec)))
+        self.tree = factory.create_tree_from_text(port_free(to_xml(spec), plain))
 
     def _condition(self, node):
         def tick(bt_node):
@@ -79,13 +88,15 @@ class BTCppTree:
 
 
 def assert_same_ticks(spec: TreeSpec) -> int:
-    """Tick one BehaviorTree.CPP tree through every decision path; returns the number of paths."""
-    bt = BTCppTree(spec)
+    """Tick BehaviorTree.CPP trees (both spellings) through every decision path; returns the number
+    of paths. One tree serves all paths, so state left over from a tick would show."""
+    reactive, plain = BTCppTree(spec), BTCppTree(spec, plain=True)
     paths = 0
     for answers, traversal in decision_paths(spec):
         expected = ([(v.node_id, v.decision) for v in traversal.visits], list(traversal.action_nodes),
                     traversal.status.value)
-        assert bt.tick(answers) == expected, answers
+        assert reactive.tick(answers) == expected, answers
+        assert plain.tick(answers) == expected, ("plain", answers)
         paths += 1
     return paths
 
@@ -105,16 +116,15 @@ def test_example_trees_tick_alike_on_every_decision_path(path):
     bt = BTCppTree(spec)
     paths = 0
     for answers, traversal in decision_paths(spec):
+        # The same conditions in the same order with the same answers, then the same action.
         assert len(traversal.action_nodes) == 1  # the example trees are valid: one action a tick
+        expected_action = spec.nodes[traversal.action_nodes[0]].function
         visits, actions, _ = bt.tick(answers)
-        assert [spec.nodes[a].function for a in actions] == [traversal_action(spec, traversal)], answers
         assert visits == [(v.node_id, v.decision) for v in traversal.visits], answers
+        assert [spec.nodes[a].function for a in actions] == [expected_action], answers
         paths += 1
-    assert paths >= 3
-
-
-def traversal_action(spec, traversal):
-    return spec.nodes[traversal.action_nodes[0]].function
+    assert paths == check_tree(spec).paths  # every decision path the checker counts was ticked
+    assert assert_same_ticks(spec) == paths
 
 
 @settings(max_examples=60, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])

@@ -111,6 +111,15 @@ def test_values_xml_cannot_carry_are_refused_on_export(tree, where, message):
         to_xml(TreeSpec.from_dict(tree, "t.json"))
 
 
+def test_subtrees_that_expand_exponentially_are_refused():
+    trees = ['<BehaviorTree ID="T0"><CerlAction name="a" label="A"/></BehaviorTree>']
+    trees += [f'<BehaviorTree ID="T{i}"><ReactiveSequence><SubTree ID="T{i - 1}"/><SubTree ID="T{i - 1}"/>'
+              f"</ReactiveSequence></BehaviorTree>" for i in range(1, 40)]
+    xml = f'<root BTCPP_format="4" main_tree_to_execute="T39">{"".join(trees)}</root>'
+    with pytest.raises(TreeError, match="more than 100000 nodes once SubTrees are inlined"):
+        from_xml(xml)
+
+
 def test_load_xml_names_a_missing_file(tmp_path):
     with pytest.raises(TreeError, match="nope.xml: no such file"):
         load_xml(tmp_path / "nope.xml")
