@@ -67,7 +67,13 @@ _REFUSED = {
     "Parallel": "it stops ticking children once its success/failure threshold is met; use ParallelAll max_failures=\"1\"",
     "ReactiveParallel": "it has no counterpart; use ParallelAll max_failures=\"1\"",
 }
-_EXPLICIT_TAGS = ("Action", "Condition", "Control", "Decorator")
+# The explicit form <Condition ID="..."/>: which node types each category tag may name.
+_EXPLICIT_TAGS = {
+    "Action": ("action",),
+    "Condition": ("condition",),
+    "Control": ("selector", "sequence", "parallel"),
+    "Decorator": ("inverter", "success_is_failure", "failure_is_success"),
+}
 _LEAF_PORTS = {"condition": QUERY_PORT, "action": LABEL_PORT}
 # XML 1.0 cannot carry these characters at all, not even as character references.
 _NOT_XML = re.compile("[^\x09\x0a\x0d\x20-\ud7ff\ue000-\ufffd\U00010000-\U0010ffff]")
@@ -221,6 +227,8 @@ class _Reader:
         if kind is None:
             supported = ", ".join(sorted(_IMPORT))
             raise self.fail(path, f"{node_id} has no counterpart in the cerl tree format (supported: {supported}, SubTree)")
+        if element.tag in _EXPLICIT_TAGS and kind not in _EXPLICIT_TAGS[element.tag]:
+            raise self.fail(path, f"{node_id} is not a{'n' if element.tag[0] in 'AE' else ''} {element.tag} node")
         # BehaviorTree.CPP names a node after its ID when the XML gives no name.
         name = attributes.pop("name", node_id)
         if not name.strip():

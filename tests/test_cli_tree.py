@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
+import sys
 
 import pytest
 from click.testing import CliRunner
@@ -133,3 +134,21 @@ def test_schema_prints_the_packaged_schema():
     assert result.exit_code == 0
     assert json.loads(result.output) == tree_schema()
     assert tree_schema()["$schema"] == "https://json-schema.org/draft/2020-12/schema"
+
+
+def test_cerl_tree_never_imports_torch(tmp_path):
+    from test_no_torch import BLOCK_TORCH
+
+    script = BLOCK_TORCH + f"""
+from cerl_deploy.cli.tree import main
+for args in (["render", {str(NUMBERLINE)!r}, "--answers", "[true, false]"],
+             ["to-xml", {str(NUMBERLINE)!r}, "-o", {str(tmp_path / "t.xml")!r}], ["schema"]):
+    try:
+        main(args)
+    except SystemExit as exc:
+        assert exc.code in (0, None), exc.code
+assert not BlockTorch.attempts, BlockTorch.attempts[0]
+assert "torch" not in sys.modules
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr

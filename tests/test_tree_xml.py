@@ -91,6 +91,8 @@ def test_groot2_spellings_are_read():
     (xml_of('<ParallelAll max_failures="2"><CerlAction label="A"/></ParallelAll>'),
      "/root/BehaviorTree[@ID='T']/ParallelAll", 'only "1"'),
     (xml_of('<Inverter/>'), "/root/BehaviorTree[@ID='T']/Inverter", "exactly one child"),
+    (xml_of('<Action ID="Inverter"><CerlAction label="A"/></Action>'), "/root/BehaviorTree[@ID='T']/Action",
+     "Inverter is not an Action node"),
     (xml_of('<SubTree ID="T"/>'), "/root/BehaviorTree[@ID='T']/SubTree", "includes itself"),
     (xml_of('<SubTree ID="X" target="{t}"/>'), "/root/BehaviorTree[@ID='T']/SubTree/@target", "SubTree ports"),
 ])
