@@ -171,8 +171,10 @@ def check_policy(policy: str) -> str:
 
 def min_agreement_of(info: dict, source: str) -> float:
     """The threshold a bundle asks for (``info.probe.min_agreement``), validated."""
-    value = (info.get("probe") or {}).get("min_agreement", DEFAULT_MIN_AGREEMENT) if isinstance(
-        info.get("probe", {}), dict) else None
+    probe = info.get("probe", {})
+    if not isinstance(probe, dict):
+        raise ProbeError(f"{source}: manifest.json: info.probe must be an object, got {type(probe).__name__}")
+    value = probe.get("min_agreement", DEFAULT_MIN_AGREEMENT)
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= 1:
         raise ProbeError(f"{source}: manifest.json: info.probe.min_agreement must be a number in [0, 1], got {value!r}")
     return float(value)
