@@ -11,6 +11,7 @@ import pytest
 
 from cerl_deploy.envs.cards import Card
 from cerl_deploy.envs.ezpoints import EZPointsEnv
+from cerl_deploy.errors import CerlError
 from cerl_deploy.tree import TreeSpec
 
 TREE = Path(__file__).resolve().parents[2] / "examples" / "trees" / "ezpoints.json"
@@ -49,18 +50,50 @@ def test_cards_always_admit_a_solution():
         seen_pairs.add((x, y))
         ten_faces.update(c.rank for c in env.cards if c.value == 10)
     assert (3, 4) in seen_pairs and (4, 3) in seen_pairs  # both orders occur
-    assert ten_faces == {"10", "J", "Q", "K"}
+    assert ten_faces == {"10", "J", "Q", "K"}  # J/Q/K only as the first card (GymCards' 'T' otherwise)
 
 
-def test_invalid_number_is_penalised_and_changes_nothing():
+def test_invalid_number_is_penalised_and_appends_a_blank_like_gymcards():
     env = EZPointsEnv()
+    env.reset(seed=0)
+    with_cards(env, 3, 4)
+    reward, terminated, truncated, _ = press(env, "5")
+    assert (reward, terminated, truncated, env.formula) == (-1.0, False, False, [" "])
+    press(env, "3")
+    reward, terminated, _, _ = press(env, "3")  # the only 3 is used already
+    assert (reward, terminated, env.formula) == (-1.0, False, [" ", "3", " "])
+
+
+def test_skip_option_keeps_the_formula_unchanged():
+    env = EZPointsEnv(invalid_pick="skip")
     env.reset(seed=0)
     with_cards(env, 3, 4)
     reward, terminated, truncated, _ = press(env, "5")
     assert (reward, terminated, truncated, env.formula) == (-1.0, False, False, [])
     press(env, "3")
-    reward, terminated, _, _ = press(env, "3")  # the only 3 is used already
+    reward, terminated, _, _ = press(env, "3")
     assert (reward, terminated, env.formula) == (-1.0, False, ["3"])
+
+
+def test_invalid_pick_option_is_checked():
+    with pytest.raises(CerlError, match="invalid_pick"):
+        EZPointsEnv(invalid_pick="ignore")
+
+
+def test_blanks_read_as_whitespace_when_scored():
+    env = EZPointsEnv()
+    env.reset(seed=0)
+    with_cards(env, 3, 4)
+    press(env, "9", "3", "*", "9", "4")  # " 3* 4" with blanks in it: 12
+    assert env.formula == [" ", "3", "*", " ", "4"]
+    assert env.answer(COMPLETE)
+    reward, terminated, truncated, info = press(env, "=")
+    assert (reward, terminated, truncated, info["success"]) == (10.0, True, False, True)
+    env.reset(seed=0)
+    with_cards(env, 3, 4)
+    press(env, "3", "9", "4")  # "3 4": two numbers apart, which does not parse
+    reward, terminated, _, _ = press(env, "=")
+    assert (reward, terminated) == (-1.0, True)
 
 
 def test_three_times_four_scores():
@@ -111,8 +144,18 @@ def test_more_than_five_tokens_truncates():
     assert (reward, terminated, truncated, info["success"]) == (-1.0, False, True, False)
 
 
-def test_max_steps_safety_net():
-    env = EZPointsEnv(max_steps=20)
+def test_invalid_picks_alone_end_the_episode_at_the_seventh_step():
+    env = EZPointsEnv()
+    env.reset(seed=0)
+    with_cards(env, 3, 4)
+    for step in range(1, 8):
+        _, reward, terminated, truncated, _ = env.step(env.action_index("9"))
+        assert (reward, terminated, truncated) == (-1.0, False, step == 7)
+    assert env.formula == [" "] * 6
+
+
+def test_max_steps_safety_net_of_the_skip_option():
+    env = EZPointsEnv(max_steps=20, invalid_pick="skip")
     env.reset(seed=0)
     with_cards(env, 3, 4)
     for step in range(1, 21):
@@ -145,13 +188,29 @@ def test_oracle_answers_from_state():
     assert env.answer(AT_LIMIT) and env.answer(NEEDS_NUMBER)
 
 
+def test_oracle_reads_the_shown_tokens_and_counts_blanks_for_the_limit():
+    env = EZPointsEnv()
+    env.reset(seed=0)
+    with_cards(env, 5, 7)
+    env.formula = ["7", " "]  # a blank after a number: still needs an operator, not a number
+    assert env.answer(NEEDS_OP) and not env.answer(NEEDS_NUMBER)
+    env.formula = ["7", "+", " "]
+    assert env.answer(NEEDS_NUMBER) and not env.answer(NEEDS_OP)
+    env.formula = [" ", "7", "+", " ", "5"]
+    assert env.answer(COMPLETE) and env.answer(AT_LIMIT)  # five tokens, two of them blank
+    env.formula = [" ", " "]
+    assert env.answer(NEEDS_NUMBER) and not env.answer(AT_LIMIT)
+
+
 def test_describe_lists_cards_and_formula():
     env = EZPointsEnv()
     env.reset(seed=0)
     env.cards = [Card(10, "K", "S"), Card(2, "2", "H")]
     env.formula = ["10", "+"]
     text = env.describe()
-    assert "K of Spades (value 10)" in text and "2 of Hearts" in text and "10 +" in text
+    assert "K of Spades (value 10)" in text and "2 of Hearts" in text and "10 + (2 tokens)" in text
+    env.formula = ["10", " ", "+"]
+    assert "Formula: 10 + (3 tokens, 1 of them blank from refused numbers)" in env.describe()
 
 
 def test_tree_asks_fifteen_queries_and_actions_are_gymcards():
