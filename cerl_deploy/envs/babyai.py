@@ -1,9 +1,13 @@
 """BabyAI GoTo and PickUp with one object in one room: the paper's BabyAIText tasks, on upstream minigrid.
 
-The paper ran BALROG's BabyAI-Text (a minigrid fork with text observations). Here the level is
-defined in the project on top of minigrid 3.x's BabyAI core (``RoomGridLevel`` and its
-instruction verifier), the text observation is rebuilt in BabyAI-Text's wording, and the oracle
-answers the trees' queries from the level's privileged state.
+The paper ran BALROG's BabyAI-Text: ``BabyAI-MixedTrainLocal-v0`` with ``num_dists=0``, its goto
+and pickup missions, from a minigrid fork with text observations (BALROG's
+``balrog/environments/babyai_text/babyai_env.py`` and ``balrog/config/config.yaml``; the level is
+``Level_MixedTrainLocal`` in BartekCupial/Minigrid's ``minigrid/envs/babyai/mixed_seq_levels.py``).
+Here that level is rebuilt in the project on top of minigrid 3.x's BabyAI core (``RoomGridLevel``
+and its instruction verifier), with the fork's random draws in the fork's order, so a level seed
+gives the same room as BALROG's; the text observation is rebuilt in BabyAI-Text's wording, and
+the oracle answers the trees' queries from the level's privileged state.
 """
 
 from __future__ import annotations
@@ -12,7 +16,7 @@ from collections import deque
 
 import numpy as np
 from minigrid.core.actions import Actions
-from minigrid.core.constants import COLOR_NAMES, DIR_TO_VEC
+from minigrid.core.constants import DIR_TO_VEC
 from minigrid.core.world_object import WorldObj
 from minigrid.envs.babyai.core.roomgrid_level import RoomGridLevel
 from minigrid.envs.babyai.core.verifier import GoToInstr, ObjDesc, PickupInstr
@@ -21,7 +25,9 @@ from cerl_deploy.envs.base import CerlEnv, oracle_query
 from cerl_deploy.errors import CerlError
 
 MISSIONS = ("goto", "pickup")
-OBJECT_KINDS = ("key", "ball", "box")
+# MixedTrainLocal holds these (color, type) pairs out of its training missions, for BabyAI-Text's
+# test of generalisation (its other held-out phrases, "red door" and "grey door", name doors).
+HELD_OUT = (("yellow", "box"), ("red", "key"), ("green", "ball"))
 ROOM_SIZE = 8  # walls included: a 6x6 floor
 DIRECTION_NAMES = ("East", "South", "West", "North")  # minigrid's agent_dir 0..3
 VIEW = 7  # minigrid's egocentric view: VIEW x VIEW cells, the agent at (VIEW // 2, VIEW - 1)
@@ -49,8 +55,10 @@ EXPLORE_FORWARD = "Is going forward required among the possible actions to reach
 class OneObjectLevel(RoomGridLevel):
     """One 8x8 room holding one key, ball or box; the mission is to go to it or to pick it up.
 
-    Like minigrid's ``GoToObj`` (agent placed first, then the object, never next to the agent),
-    with a ``PickupInstr`` variant. ``target`` is the object of the mission.
+    BALROG's ``MixedTrainLocal`` goto/pickup level at ``num_dists=0``: the agent is placed first,
+    then one object of a random color and type (``add_distractors``: never next to the agent), and
+    a room whose object is a held-out pair (`HELD_OUT`) is drawn again from scratch, as the
+    fork's rejection loop does. ``target`` is the object of the mission.
     """
 
     def __init__(self, mission: str = "goto", max_steps: int = 64, **kwargs):
@@ -59,10 +67,14 @@ class OneObjectLevel(RoomGridLevel):
         super().__init__(num_rows=1, num_cols=1, room_size=ROOM_SIZE, max_steps=max_steps, **kwargs)
 
     def gen_mission(self) -> None:
-        self.place_agent()
-        kind = self._rand_elem(OBJECT_KINDS)
-        color = self._rand_elem(COLOR_NAMES)
-        self.target, _ = self.add_object(0, 0, kind, color)
+        while True:
+            self.place_agent()
+            (self.target,) = self.add_distractors(num_distractors=1, all_unique=False)
+            if (self.target.color, self.target.type) not in HELD_OUT:
+                break
+            # Empty the room again (the fork's _regen_grid); the next draws then match the fork's.
+            self.grid.set(*self.target.cur_pos, None)
+            self.get_room(0, 0).objs.clear()
         desc = ObjDesc(self.target.type, self.target.color)
         self.instrs = GoToInstr(desc) if self.mission_kind == "goto" else PickupInstr(desc)
 
@@ -76,6 +88,11 @@ class BabyAIOneObjectEnv(CerlEnv):
     and direction. The mission is `"go to the <color> <type>"` (`mission="goto"`) or
     `"pick up the <color> <type>"` (`mission="pickup"`), checked by BabyAI's own verifier.
     All randomness comes from a seed drawn from the env's `np_random` at each reset.
+
+    The missions are BALROG's (its training level `BabyAI-MixedTrainLocal-v0`, `num_dists=0`):
+    15 of the 18 color/type pairs, never a yellow box, a red key or a green ball, which
+    BabyAI-Text holds out for testing. For a level seed the room, the agent and the mission are
+    the ones the fork's level draws (checked in `tests/envs/test_babyai_balrog.py`).
 
     ## Action Space
 
@@ -94,7 +111,17 @@ class BabyAIOneObjectEnv(CerlEnv):
 
     `Box(0, 255, (image_size, image_size, 3), uint8)`: the whole room as minigrid draws it
     (`get_frame(highlight=False)`, tiles of `ceil(image_size / 8)` pixels, shrunk with a box filter
-    when that overshoots). `info["text"]` follows the paper's prompt: the mission, the agent's
+    when that overshoots).
+
+    This is not the image BALROG gives a VLM. BALROG sends `get_pov_render(tile_size=16)`: the
+    agent's 7x7 egocentric view (112x112, the agent at the bottom centre facing up, cells hidden
+    behind walls blanked, nothing beyond 3 cells sideways or 6 ahead). The frame here is
+    top-down and world-aligned: all 8x8 cells, always, the agent a red triangle pointing its way,
+    no shading of its field of view. So the object is in every frame (in BALROG's view it is
+    missing when behind or beside the agent), and "left", "right" and "ahead" in the trees'
+    queries must be read from the triangle's direction rather than from the image's axes.
+
+    `info["text"]` follows the paper's prompt: the mission, the agent's
     (row, column) and facing direction, what it carries, the visible objects with their positions,
     BabyAI-Text's scene description of the 7x7 egocentric view (only cells minigrid's visibility
     mask shows, e.g. `a wall 3 steps forward`, `a red ball 2 steps left and 1 step forward`) and the
@@ -113,7 +140,9 @@ class BabyAIOneObjectEnv(CerlEnv):
 
     - Termination: BabyAI's verifier reports success (GoTo: the agent faces the object, i.e. the
       object is in the cell ahead; PickUp: the agent picked the object up) or failure.
-    - Truncation: `max_steps` steps (default 64, also the level's `max_steps` that the reward uses).
+    - Truncation: `max_steps` steps (default 64, also the level's `max_steps` that the reward uses,
+      and the limit BALROG's level sets itself for one room and one instruction). As in minigrid,
+      the step that reaches it is truncated even when it also ends the mission.
 
     ## Oracle
 
@@ -141,6 +170,7 @@ class BabyAIOneObjectEnv(CerlEnv):
     """
 
     action_names = ("turn left", "turn right", "go forward", "pick up", "drop", "toggle")
+    truncate_terminal_step = True  # minigrid's step: truncated once step_count reaches max_steps
 
     def __init__(self, mission: str = "goto", image_size: int = 128, max_steps: int = 64,
                  render_mode: str | None = "rgb_array"):
@@ -158,7 +188,8 @@ class BabyAIOneObjectEnv(CerlEnv):
         self._plans = (None, {})
 
     def _step_game(self, action: int) -> tuple[float, bool]:
-        # The level's own truncation is ignored: the base class truncates at the same max_steps.
+        # The level's own truncation is ignored: the base class truncates at the same max_steps,
+        # with the same rule (truncate_terminal_step).
         _, reward, terminated, _, _ = self.level.step(action)
         return float(reward), bool(terminated)
 

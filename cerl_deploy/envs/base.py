@@ -11,7 +11,9 @@ inheritance, so gymnasium's and minigrid's own classes stay untouched):
 - ``info["success"]``: whether the mission was accomplished (False until it is).
 - ``answer(query)``: the oracle's verdict for a condition query, from the privileged state.
 - Episodes stop themselves after ``max_steps`` steps (``truncated=True``), so a direct
-  instantiation behaves like ``gymnasium.make``.
+  instantiation behaves like ``gymnasium.make``. Whether the last allowed step is also truncated
+  when it terminates follows each env's reference (``truncate_terminal_step``): gymnasium's
+  ``TimeLimit`` and minigrid say yes, GymCards' own envs say no.
 
 Oracle predicates are declared with :func:`oracle_query` on methods; the class collects them into
 ``ORACLE`` (query text -> predicate), so the set of answerable queries is data that ``cerl-check
@@ -49,6 +51,9 @@ class CerlEnv(gym.Env[np.ndarray, np.int64]):
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 4}
     action_names: ClassVar[tuple[str, ...]] = ()
     ORACLE: ClassVar[dict[str, Predicate]] = {}
+    # True: the step that reaches max_steps is truncated even when it terminates too (gymnasium's
+    # TimeLimit, minigrid); False: only when it does not terminate (GymCards' NumberLine).
+    truncate_terminal_step: ClassVar[bool] = False
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
@@ -105,7 +110,7 @@ class CerlEnv(gym.Env[np.ndarray, np.int64]):
             raise CerlError(f"{type(self).__name__}: invalid action {action!r}, expected 0..{self.action_space.n - 1}")
         reward, terminated = self._step_game(int(action))
         self.step_count += 1
-        truncated = not terminated and self.step_count >= self.max_steps
+        truncated = self.step_count >= self.max_steps and (self.truncate_terminal_step or not terminated)
         return self._observe(), float(reward), bool(terminated), bool(truncated), self._info()
 
     def render(self) -> np.ndarray | None:

@@ -32,9 +32,10 @@ QUERIES = {"ahead": TARGET_AHEAD, "clear": FRONT_CLEAR, "left": TARGET_LEFT, "ri
            "explore_forward": EXPLORE_FORWARD}
 
 
-def placed(mission: str, agent: tuple[int, int], direction: int, target: tuple[int, int]) -> BabyAIOneObjectEnv:
+def placed(mission: str, agent: tuple[int, int], direction: int, target: tuple[int, int],
+           max_steps: int = 64) -> BabyAIOneObjectEnv:
     """A reset env with the agent and the target moved by hand (the verifier re-anchored)."""
-    env = BabyAIOneObjectEnv(mission)
+    env = BabyAIOneObjectEnv(mission, max_steps=max_steps)
     env.reset(seed=0)
     level, obj = env.level, env.level.target
     level.grid.set(*obj.cur_pos, None)
@@ -121,6 +122,14 @@ def test_oracle_target_in_the_cell_ahead():
     _, reward, terminated, _, info = env.step(Actions.pickup)
     assert terminated and info["success"] and reward == pytest.approx(1 - 0.9 / 64)
     assert true_answers(env) == {"clear"}  # the carried target has no position
+
+
+def test_the_last_allowed_step_is_truncated_even_when_it_succeeds_as_in_minigrid():
+    env = placed("pickup", agent=(3, 3), direction=EAST, target=(4, 3), max_steps=1)
+    assert env.step(Actions.left)[2:4] == (False, True)
+    env = placed("pickup", agent=(3, 3), direction=EAST, target=(4, 3), max_steps=1)
+    _, reward, terminated, truncated, info = env.step(Actions.pickup)
+    assert (terminated, truncated, info["success"]) == (True, True, True) and reward == pytest.approx(0.1)
 
 
 def test_oracle_wall_ahead_is_not_clear():
