@@ -24,6 +24,8 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 LEFT, DOWN, RIGHT, UP = range(4)  # gymnasium's action numbering
 MOVES = {LEFT: (0, -1), DOWN: (1, 0), RIGHT: (0, 1), UP: (-1, 0)}  # (d_row, d_col)
 SIZES = (4, 8)
+# gymnasium's registered time limits: FrozenLake-v1 (4x4) 100 steps, FrozenLake8x8-v1 200.
+TIME_LIMITS = {4: 100, 8: 200}
 FROZEN_PROBABILITY = 0.8
 
 # FrozenLakeEnv loads and scales its sprites on its first render. A new map needs a new
@@ -124,7 +126,12 @@ class RandomFrozenLakeEnv(CerlEnv):
     ## Episode End
 
     - Termination: the agent reaches the goal or falls into a hole.
-    - Truncation: `max_steps` steps (default 100 for both sizes, as `FrozenLake-v1`).
+    - Truncation: `max_steps` steps (default gymnasium's registered limits: 100 for 4x4 as
+      `FrozenLake-v1`, 200 for 8x8 as `FrozenLake8x8-v1`). As with gymnasium's `TimeLimit`, the
+      step that reaches it is truncated even when it also terminates.
+
+    Checked against gymnasium's own env (`gymnasium.make("FrozenLake8x8-v1", desc=...)`, the
+    same maps and actions) in `tests/envs/test_frozenlake_gymnasium.py`.
 
     ## Oracle
 
@@ -143,11 +150,13 @@ class RandomFrozenLakeEnv(CerlEnv):
     """
 
     action_names = ("LEFT", "DOWN", "RIGHT", "UP")
+    truncate_terminal_step = True  # gymnasium's TimeLimit
 
-    def __init__(self, size: int = 4, image_size: int = 128, max_steps: int = 100,
+    def __init__(self, size: int = 4, image_size: int = 128, max_steps: int | None = None,
                  render_mode: str | None = "rgb_array"):
         if size not in SIZES:
             raise CerlError(f"FrozenLake size must be one of {SIZES}, got {size!r}")
+        max_steps = TIME_LIMITS[size] if max_steps is None else max_steps
         super().__init__(image_size=image_size, max_steps=max_steps, render_mode=render_mode)
         self.size = size
         self.lake: FrozenLakeEnv | None = None
