@@ -114,12 +114,13 @@ class BabyAIOneObjectEnv(CerlEnv):
     when that overshoots).
 
     This is not the image BALROG gives a VLM. BALROG sends `get_pov_render(tile_size=16)`: the
-    agent's 7x7 egocentric view (112x112, the agent at the bottom centre facing up, cells hidden
-    behind walls blanked, nothing beyond 3 cells sideways or 6 ahead). The frame here is
-    top-down and world-aligned: all 8x8 cells, always, the agent a red triangle pointing its way,
-    no shading of its field of view. So the object is in every frame (in BALROG's view it is
-    missing when behind or beside the agent), and "left", "right" and "ahead" in the trees'
-    queries must be read from the triangle's direction rather than from the image's axes.
+    agent's 7x7 egocentric view (112x112, rotated so that the agent sits at the bottom centre
+    facing up; the cells it sees highlighted, those behind walls drawn empty; nothing behind it,
+    more than 3 cells to a side or more than 6 ahead). The frame here is top-down and
+    world-aligned: all 8x8 cells, always, the agent a red triangle pointing its way, no shading of
+    its field of view. So the object is in every frame (in BALROG's view it is missing whenever it
+    is behind the agent), and "left", "right" and "ahead" in the trees' queries must be read from
+    the triangle's direction rather than from the image's axes.
 
     `info["text"]` follows the paper's prompt: the mission, the agent's
     (row, column) and facing direction, what it carries, the visible objects with their positions,
