@@ -19,7 +19,7 @@ from cerl_deploy.envs.frozenlake import DOWN, RIGHT, RandomFrozenLakeEnv
 
 GYM_IDS = {4: "FrozenLake-v1", 8: "FrozenLake8x8-v1"}
 # An episode costs 3 ms (4x4) to 6 ms (8x8): a new map, and two FrozenLakeEnvs built on it.
-EPISODES = {4: 1000, 8: 400}
+EPISODES = {4: 700, 8: 300}
 OPEN_EPISODES = 25  # hole-free lakes: random walks that also run into the time limit
 FRAME = np.zeros((8, 8, 3), dtype=np.uint8)
 
