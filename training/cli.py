@@ -6,6 +6,7 @@ import click
 
 from cerl_deploy.cli import reports_errors
 from cerl_deploy.envs import TASKS
+from cerl_deploy.stats import format_percent_interval
 from cerl_deploy.vlm.options import EXPERTS, noise_from_options, noise_options, pop_vlm_config, vlm_options
 from training import options
 from training.config import INITS, METHODS, TrainArgs
@@ -67,7 +68,8 @@ def main(tree_path, quiet, **settings) -> None:
 def format_report(report: dict) -> str:
     return "\n".join([
         f"{report['method']} on {report['task']} (seed {report['seed']}, profile {report['profile']})",
-        f"  success rate         {100 * report['success_rate']:6.2f} %   ({report['eval_episodes']} evaluation episodes)",
+        f"  success rate         {100 * report['success_rate']:6.2f} %   ({report['eval_episodes']} evaluation episodes"
+        + (f"; 95% CI {format_percent_interval(*report['success_ci95'])}, Wilson)" if "success_ci95" in report else ")"),
         f"  decision accuracy    {100 * report['decision_accuracy']:6.2f} %   "
         f"({100 * report['distinct_decision_accuracy']:.2f} % of the distinct image-query pairs)",
         f"  inference / episode  {1e3 * report['inference_s_per_episode']:6.2f} ms",

@@ -13,7 +13,7 @@ at the same env-step counts (the profile fixes the rollout length), so the curve
 
 Writes ``OUT/<task>/curves.md`` (evaluation success and decision accuracy, mean and standard
 deviation over seeds at every evaluated env-step count, with the optimizer steps taken to get
-there, then a summary per row) and ``OUT/<task>/curves.png`` (success against env steps and
+there, then a summary per row with the final success's 95% Student-t interval over seeds) and ``OUT/<task>/curves.png`` (success against env steps and
 against optimizer steps: RL_b makes about n_t times as many optimizer steps per env step as RL_f,
 one row per decision instead of one per step).
 """
@@ -29,6 +29,7 @@ import numpy as np
 from cerl_deploy.cli import reports_errors
 from cerl_deploy.envs import TASKS
 from cerl_deploy.errors import CerlError
+from cerl_deploy.stats import format_percent_interval, seed_summary
 from training import options
 from training.config import TrainArgs
 from training.run_files import read_metrics
@@ -98,11 +99,14 @@ def curves_table(task: str, rows: dict[str, SeedCurves]) -> str:
             cells += [f"{100 * c.success[:, k].mean():.1f} ± {100 * c.success[:, k].std():.1f}",
                       f"{c.gradient_steps[:, k].mean():,.0f}"]
         lines.append(f"| {reference[k]:,.0f} | " + " | ".join(cells) + " |")
-    lines += ["", "| row | seeds | final success % | final decision accuracy % | mean success over the curve % |",
-              "|---|---|---|---|---|"]
+    lines += ["", "| row | seeds | final success % | final success 95% CI % (Student t over seeds) | "
+              "final decision accuracy % | mean success over the curve % |",
+              "|---|---|---|---|---|---|"]
     for name, c in rows.items():
         final, acc = 100 * c.success[:, -1], 100 * c.accuracy[:, -1]
+        interval = seed_summary(c.success[:, -1], bounds=(0.0, 1.0))
         lines.append(f"| {name} | {len(final)} | {final.mean():.1f} ± {final.std():.1f} | "
+                     f"{format_percent_interval(interval.low, interval.high)} | "
                      f"{acc.mean():.2f} ± {acc.std():.2f} | {100 * c.success.mean():.1f} |")
     return "\n".join(lines)
 

@@ -4,7 +4,7 @@ Episode ``i`` is reset with seed ``EVAL_SEED_BASE + i`` (the same list ``cerl-ru
 of envs plays them in parallel with one batched forward per step; each env takes the next episode
 of the list when its current one ends, so results do not depend on the pool size.
 
-Metrics: success rate; decision accuracy (agreement of the greedy decisions with the env's oracle
+Metrics: success rate (with its 95% Wilson interval in the final report); decision accuracy (agreement of the greedy decisions with the env's oracle
 over the conditions the policy evaluated: the paper's metric when the oracle is the expert; NaN
 when the oracle cannot answer every query of the tree, e.g. a custom tree labelled by a VLM);
 distinct decision accuracy (the same over the distinct (image, query) pairs evaluated, each counted
@@ -23,6 +23,7 @@ import torch
 
 from cerl_deploy.envs import make_env
 from cerl_deploy.episodes import EVAL_SEED_BASE, image_digest
+from cerl_deploy.stats import successes_of, wilson_interval
 from cerl_deploy.tree import TreeSpec
 from training.model import ConditionClassifier
 from training.precision import inference_threads
@@ -41,6 +42,11 @@ class EvalResult:
     mean_return: float
     mean_length: float
     inference_s_per_episode: float
+
+    @property
+    def success_interval(self) -> tuple[float, float]:
+        """The 95% Wilson interval of ``success_rate`` over the ``episodes``."""
+        return wilson_interval(successes_of(self.success_rate, self.episodes), self.episodes)
 
     def metrics(self, prefix: str = "eval/") -> dict[str, float]:
         return {f"{prefix}{k}": float(v) for k, v in vars(self).items()}

@@ -18,6 +18,7 @@ import click
 from cerl_deploy.cli import reports_errors, write_json
 from cerl_deploy.envs import TASKS
 from cerl_deploy.errors import CerlError
+from cerl_deploy.stats import format_percent_interval, successes_of, wilson_interval
 from cerl_deploy.tree import TreeSpec
 from training import options
 from training.config import TrainArgs
@@ -66,15 +67,24 @@ def run_row(task: str, row: str, folder: Path, seed: int, profile: str, threads:
     return report
 
 
+def success_cell(report: dict) -> str:
+    """``97.0 [91.5, 98.8]``: the success rate (%) and its 95% Wilson interval over the evaluation episodes."""
+    rate, episodes = report["success_rate"], report.get("eval_episodes")  # older reports lack the count
+    if not episodes:
+        return f"{100 * rate:.1f}"
+    return f"{100 * rate:.1f} {format_percent_interval(*wilson_interval(successes_of(rate, episodes), episodes))}"
+
+
 def markdown_table(results: dict[str, dict[str, dict]]) -> str:
     """One line per run; ``distinct`` is the decision accuracy over distinct (image, query) pairs."""
-    lines = ["| task | Table 1 row | success % | decision accuracy % | distinct % | wall time (s) | env steps/s | labels |",
+    lines = ["| task | Table 1 row | success % [95% CI, Wilson] | decision accuracy % | distinct % | wall time (s) "
+             "| env steps/s | labels |",
              "|---|---|---|---|---|---|---|---|"]
     for task, rows in results.items():
         for row, r in rows.items():
             sps = "-" if r.get("mean_sps") is None else f"{r['mean_sps']:.0f}"
             distinct = r.get("distinct_decision_accuracy")  # runs from before the metric have none
-            lines.append(f"| {task} | {row} | {100 * r['success_rate']:.1f} | {100 * r['decision_accuracy']:.2f} | "
+            lines.append(f"| {task} | {row} | {success_cell(r)} | {100 * r['decision_accuracy']:.2f} | "
                          f"{'-' if distinct is None else f'{100 * distinct:.2f}'} | "
                          f"{r.get('wall_time_s', float('nan')):.0f} | {sps} | {r['labels_spent']} |")
     return "\n".join(lines)

@@ -9,7 +9,8 @@ Run folder (``--out``)::
     dsup.npz             the expert pairs kept by that phase (D_sup for ER), plain numpy arrays
     state.pt             the latest RL state (model + optimizer + iteration) for --resume
     model.pt             the final checkpoint (training.checkpoint format)
-    report.json          the final metrics; learning_curve.png the evaluation curve
+    report.json          the final metrics (``success_ci95``: the success rate's 95% Wilson interval);
+                         learning_curve.png the evaluation curve
     expert_usage.json    with ``--expert vlm``: requests, tokens and cost, summed over resumed runs
                          (saved at every answer, before its label is committed)
 
@@ -236,6 +237,7 @@ class _ExpertUsage:
 def _final_report(cfg: ResolvedArgs, model, result: EvalResult, session: LabelingSession) -> dict:
     return {"task": cfg.task, "method": cfg.requested_method, "init": cfg.init, "er_coef": cfg.er_coef,
             "seed": cfg.seed, "profile": cfg.profile, "success_rate": result.success_rate,
+            "success_ci95": list(result.success_interval),
             "decision_accuracy": result.decision_accuracy,
             "distinct_decision_accuracy": result.distinct_decision_accuracy,
             "inference_s_per_episode": result.inference_s_per_episode,

@@ -27,6 +27,7 @@ from cerl_deploy.episodes import (
 )
 from cerl_deploy.errors import CerlError, ExpertUnavailable, TreeCheckError
 from cerl_deploy.profiling import PERCENTILES, format_latency_table
+from cerl_deploy.stats import format_percent_interval, wilson_interval
 from cerl_deploy.tree import TreeSpec
 from cerl_deploy.vlm.options import EXPERTS, noise_from_options, noise_options, pop_vlm_config, vlm_options
 
@@ -193,6 +194,7 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
             data.update(model=bundle_path or model_path, mode=mode, threshold=threshold,
                         session=runtime.model.settings.describe(), model_metadata=runtime.model.metadata.to_dict())
         data.update(report.to_dict())
+        data["success_ci95"] = list(success_interval(report))
         if stopped:
             data.update(episodes_requested=episodes, stopped=stopped)
         write_json(json_path, data)
@@ -233,9 +235,16 @@ def _load_model(tree_path, model_path, bundle_path, probe_policy, env_name, imag
     return runtime, runtime.tree, env_name, meta.image_size
 
 
+def success_interval(report: RunReport) -> tuple[float, float]:
+    """The 95% Wilson interval of the success rate over the report's episodes."""
+    return wilson_interval(sum(e.success for e in report.episodes), len(report.episodes))
+
+
 def format_report(report: RunReport, oracle_mode: bool = True) -> str:
+    low, high = success_interval(report)
     lines = [
-        f"success rate       {100 * report.success_rate:7.2f} %",
+        f"success rate       {100 * report.success_rate:7.2f} %   95% CI {format_percent_interval(low, high)} "
+        f"(Wilson, {len(report.episodes)} episodes)",
     ]
     accuracy = report.decision_accuracy
     if accuracy is not None:

@@ -103,6 +103,9 @@ def test_expert_mode_unchanged(tmp_path):
     assert "decision accuracy" not in result.output
     data = json.loads(out.read_text())
     assert data["expert"] == "oracle" and data["success_rate"] == 1.0 and data["decision_accuracy"] is None
+    # 3/3 successes: Wilson 95% [3 / (3 + z^2), 1] = [0.4385, 1]
+    assert "95% CI [43.9, 100.0] (Wilson, 3 episodes)" in result.output
+    assert data["success_ci95"] == pytest.approx([0.43850, 1.0], abs=1e-5)
 
 
 def test_chrome_trace(numberline_model, tmp_path):

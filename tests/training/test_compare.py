@@ -59,7 +59,9 @@ def test_table_gives_mean_and_spread_over_seeds():
     b = SeedCurves.stack([Curve.from_metrics(rl_rows([0.5, 0.5], 48))] * 2)
     table = curves_table("frozenlake-4x4", {"RL_f": a, "RL_b": b})
     assert "| 200 | 60.0 ± 20.0 | 32 | 50.0 ± 0.0 | 96 |" in table
-    assert "| RL_f | 2 | 60.0 ± 20.0 | 30.00 ± 10.00 | 45.0 |" in table
+    # final successes 0.4 and 0.8: 0.6 +- 12.706 * 0.2828 / sqrt(2), clipped to [0, 1]; 0.5 twice: no spread
+    assert "| RL_f | 2 | 60.0 ± 20.0 | [0.0, 100.0] | 30.00 ± 10.00 | 45.0 |" in table
+    assert "| RL_b | 2 | 50.0 ± 0.0 | [50.0, 50.0] |" in table
 
 
 def test_compare_runs_each_row_and_seed_once(tmp_path):

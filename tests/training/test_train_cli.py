@@ -4,6 +4,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
+from cerl_deploy.stats import format_percent_interval, wilson_interval
 from training.checkpoint import Checkpoint
 from training.cli import main
 
@@ -29,6 +30,10 @@ def test_small_cerl_run_through_the_cli(tmp_path):
     ckpt = Checkpoint.load(tmp_path / "run" / "model.pt")
     assert ckpt.method == "cerl" and ckpt.task == "numberline" and 0 <= ckpt.metrics["success_rate"] <= 1
     assert torch.load(tmp_path / "run" / "model.pt", weights_only=True)["format"] == "cerl-checkpoint"
+    report = json.loads((tmp_path / "run" / "report.json").read_text())
+    interval = wilson_interval(round(3 * report["success_rate"]), 3)
+    assert report["success_ci95"] == pytest.approx(list(interval))
+    assert f"95% CI {format_percent_interval(*interval)}, Wilson" in result.output
 
 
 def test_every_metric_name_written_is_one_the_module_documents(tmp_path):
