@@ -43,7 +43,7 @@ def slug(row: str) -> str:
 
 
 def run_row(task: str, row: str, folder: Path, seed: int, profile: str, threads: int | None = None,
-            **overrides) -> dict:
+            progress: bool = True, **overrides) -> dict:
     """One Table 1 row as a ``cerl-train`` run in ``folder``; ``overrides`` are further TrainArgs fields.
 
     A finished run found in ``folder`` is returned as it is, after checking that it was trained
@@ -60,7 +60,7 @@ def run_row(task: str, row: str, folder: Path, seed: int, profile: str, threads:
             raise CerlError(f"{folder}: a finished run with other settings ({', '.join(changed)}); use another --out")
         return read_json(report_path)
     start = time.time()
-    report = train(replace(args, resume=(folder / "config.json").exists()), progress=True)
+    report = train(replace(args, resume=(folder / "config.json").exists()), progress=progress)
     sps = [m["sps"] for m in read_metrics(folder / "metrics.jsonl") if "sps" in m]
     report.update(wall_time_s=round(time.time() - start, 1), mean_sps=round(sum(sps) / len(sps), 1) if sps else None)
     write_json(report_path, report)

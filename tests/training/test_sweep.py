@@ -1,0 +1,165 @@
+"""cerl-sweep: a small NumberLine sweep through local Ray, its resume after an interrupted trial, the tables."""
+
+import json
+import sqlite3
+import sys
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from cerl_deploy.stats import wilson_interval
+from training.sweep import NOT_REPRODUCED, Trial, markdown, plan, resolve_rows, summarize
+
+ROOT = Path(__file__).resolve().parents[2]
+CERL = "init_BC + RL_f + ER 0.1 (CERL)"
+# seconds per trial: 20 labels, one supervised epoch, one PPO iteration of 16 steps, 4 evaluation episodes
+TINY = dict(image_size=16, num_envs=2, rollout_steps=16, eval_episodes=4, eval_interval=1, iterations=1,
+            budget=20, sup_epochs=1, precision="fp32")
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    """One small local Ray for the module (its start-up costs seconds on a shared 2-core machine)."""
+    ray = pytest.importorskip("ray")
+    pytest.importorskip("ray.tune")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {"PYTHONPATH": str(ROOT)}})
+    yield ray
+    ray.shutdown()
+
+
+def label_rows(folder: Path) -> int:
+    with sqlite3.connect(folder / "labels.sqlite") as db:
+        return db.execute("SELECT COUNT(*) FROM labels").fetchone()[0]
+
+
+@pytest.fixture(scope="module")
+def first_sweep(local_ray, tmp_path_factory):
+    from training.sweep import sweep
+
+    out = tmp_path_factory.mktemp("sweep")
+    summary, failures = sweep(out, ["numberline"], ["BC", CERL], [0, 1], verbose=0, **TINY)
+    return out, summary, failures
+
+
+def test_small_sweep_runs_every_trial_and_tabulates(first_sweep):
+    out, summary, failures = first_sweep
+    assert failures == []
+    trials = plan(out, ["numberline"], ["BC", CERL], [0, 1])
+    assert all(t.finished for t in trials) and len(summary["runs"]) == 4
+    for t in trials:
+        report = json.loads((t.folder / "report.json").read_text())
+        assert report["seed"] == t.seed and report["eval_episodes"] == 4
+        assert label_rows(t.folder) == report["labels_spent"] == 20
+        run = next(r for r in summary["runs"] if (r["row"], r["seed"]) == (t.row, t.seed))
+        assert run["success_ci95"] == list(wilson_interval(round(4 * report["success_rate"]), 4))
+    assert [len(g["seeds"]) for g in summary["rows"]] == [2, 2]
+    table = (out / "sweep.md").read_text()
+    assert table.count("| numberline | BC | ") == 3 and table.count(f"| numberline | {CERL} | ") == 3
+    assert (out / "sweep.png").stat().st_size > 0
+    assert json.loads((out / "sweep.json").read_text())["rows"][0]["paper"] == 1.0
+    assert len(list((out / "tune").glob("*/numberline-*-seed*"))) == 4  # Tune's own trial folders
+
+
+def test_resumed_sweep_reruns_only_the_interrupted_trial_and_buys_no_label_twice(first_sweep):
+    from training.sweep import sweep
+
+    out, _, _ = first_sweep
+    trials = plan(out, ["numberline"], ["BC", CERL], [0, 1])
+    before = {t: ((t.folder / "report.json").stat().st_mtime_ns, label_rows(t.folder)) for t in trials}
+    # a sweep killed while this trial's imitation phase ran: its labels are in the store, nothing after them
+    killed = trials[3]
+    for name in ("report.json", "model.pt", "state.pt", "dsup.npz", "init.pt"):
+        (killed.folder / name).unlink()
+    summary, failures = sweep(out, ["numberline"], ["BC", CERL], [0, 1], verbose=0, **TINY)
+    assert failures == [] and len(summary["runs"]) == 4
+    for t in trials:
+        mtime, labels = before[t]
+        assert label_rows(t.folder) == labels == 20  # no label bought twice
+        if t != killed:
+            assert (t.folder / "report.json").stat().st_mtime_ns == mtime  # finished trials are not rerun
+    assert killed.finished and (killed.folder / "model.pt").exists()
+    assert json.loads((killed.folder / "report.json").read_text())["labels_spent"] == 20
+    latest = max((out / "tune").iterdir(), key=lambda p: p.name)
+    assert [p.name for p in latest.glob("numberline-*")] == [f"numberline-{killed.folder.parent.name}-seed1"]
+    # and a sweep with nothing left to run submits no trial (no new Tune experiment)
+    tune_runs = sorted((out / "tune").iterdir())
+    assert sweep(out, ["numberline"], ["BC"], [0], verbose=0, **TINY)[1] == []
+    assert sorted((out / "tune").iterdir()) == tune_runs
+
+
+def test_a_finished_run_with_other_settings_stops_the_sweep(first_sweep):
+    from cerl_deploy.errors import CerlError
+    from training.sweep import sweep
+
+    out, _, _ = first_sweep
+    with pytest.raises(CerlError, match="other settings"):
+        sweep(out, ["numberline"], ["BC"], [0], verbose=0, **{**TINY, "budget": 30})
+
+
+def test_without_ray_cerl_sweep_says_so_in_one_line(monkeypatch):
+    from training.sweep_cli import main
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    monkeypatch.setitem(sys.modules, "ray.tune", None)
+    result = CliRunner().invoke(main, ["--task", "numberline"])
+    assert result.exit_code == 2
+    assert result.output.strip().splitlines() == ["Error: cerl-sweep needs Ray Tune, which is not installed: "
+                                                  "pip install 'cerl-deploy[sweep]'"]
+
+
+def test_rows_by_name_folder_alias_or_all():
+    assert resolve_rows(("all",)) == resolve_rows(()) and len(resolve_rows(())) == 9
+    assert resolve_rows(("CERL", "init_bc___rl_f___er_0_1__cerl", "RL_b")) == [CERL, "RL_b"]
+    from cerl_deploy.errors import CerlError
+
+    with pytest.raises(CerlError, match="--row 'PPO'"):
+        resolve_rows(("PPO",))
+
+
+def fake_run(folder: Path, rate: float, episodes: int = 100, seed: int = 0) -> None:
+    folder.mkdir(parents=True)
+    folder.joinpath("report.json").write_text(json.dumps(
+        {"success_rate": rate, "eval_episodes": episodes, "decision_accuracy": 0.9, "labels_spent": 1000,
+         "wall_time_s": 10.0, "seed": seed}))
+
+
+def test_table_puts_the_paper_beside_ours_and_marks_separated_intervals(tmp_path):
+    rates = {("frozenlake-4x4", "RL_f"): (0.97, 0.99), ("frozenlake-4x4", "BC"): (0.98, 0.96),
+             ("blackjack", "RL_b"): (0.45, 0.44)}
+    trials = []
+    for (task, row), seed_rates in rates.items():
+        for seed, rate in enumerate(seed_rates):
+            t = Trial(task, row, seed, tmp_path / task / row / f"seed{seed}")
+            fake_run(t.folder, rate, seed=seed)
+            trials.append(t)
+    summary = summarize(trials)
+    groups = {(g["task"], g["row"]): g for g in summary["rows"]}
+    rl_f = groups["frozenlake-4x4", "RL_f"]
+    # paper 97.75% of 400 episodes = 391: Wilson [95.8, 98.8]; ours overlaps it
+    assert rl_f["paper_ci95"] == pytest.approx(list(wilson_interval(391, 400)))
+    assert rl_f["std"] == pytest.approx(0.014142, abs=1e-6) and not rl_f["separated"]
+    bc = groups["frozenlake-4x4", "BC"]  # paper 65.5%: far below our 96-98%
+    assert bc["separated"] and bc["reproduced"]
+    rl_b = groups["blackjack", "RL_b"]  # paper 28.0% against our 44.5%: separated, and marked not reproduced
+    assert rl_b["separated"] and not rl_b["reproduced"]
+    table = markdown(summary)
+    assert "| frozenlake-4x4 | BC | 2 | 97.0 ± 1.4 | [84.3, 100.0] | [93.6, 98.6] | 65.50 [60.7, 70.0] | differs |" in table
+    assert "| 28.00 [23.8, 32.6] † | differs, not reproduced † |" in table
+    assert NOT_REPRODUCED["RL_b"] in table
+
+
+def test_cli_passes_the_training_options_and_prints_the_table(first_sweep):
+    from training.sweep_cli import main
+
+    out, _, _ = first_sweep
+    tiny = ["--image-size", 16, "--num-envs", 2, "--rollout-steps", 16, "--eval-episodes", 4, "--eval-interval", 1,
+            "--iterations", 1, "--budget", 20, "--sup-epochs", 1, "--precision", "fp32"]
+    args = ["--task", "numberline", "--row", "BC", "--row", "CERL", "--seed", 0, "--seed", 1, "--out", out, "--quiet"]
+    result = CliRunner().invoke(main, [str(a) for a in args + tiny])  # every run is finished: nothing to submit
+    assert result.exit_code == 0, result.output
+    assert "### Over seeds, beside the paper's Table 1" in result.output and f"| numberline | {CERL} | 2 |" in result.output
+    other = [30 if a == 20 else a for a in tiny]  # another budget than the finished runs'
+    result = CliRunner().invoke(main, [str(a) for a in args + other])
+    assert result.exit_code == 2 and "a finished run with other settings (budget)" in result.output

@@ -1,0 +1,352 @@
+"""Table 1 rows x tasks x seeds as Ray Tune trials, tabulated with intervals beside the paper's numbers.
+
+    cerl-sweep --task numberline --row all --seed 0 --seed 1 --seed 2 --seed 3 --out runs/sweep
+    cerl-sweep --task all --row CERL --seed 0 --seed 1 --cpus-per-trial 2 --out runs/sweep-cerl
+
+Each trial is one ``training.table`` row, i.e. a ``cerl-train`` run, in its own run folder
+``OUT/<task>/<row>/seed<k>`` (the layout of ``training.compare``). Rows are named as in
+``training.table.ROWS`` (or by their folder name, e.g. ``init_bc_rl_f_er_0_1_cerl``; ``CERL`` is
+short for that row; ``all`` is every row); the training options are those of ``training.table`` and
+``training.compare``, plus ``--budget``, ``--rollout-steps``, ``--eval-episodes`` and ``--sup-epochs``.
+
+Resume: the run folders are the sweep's state. A run whose ``report.json`` exists is finished and
+is not submitted again (its settings are checked against the sweep's); every other run is a trial,
+and a run folder that a killed sweep left half-done continues with ``cerl-train --resume``
+semantics: the labels in its ``labels.sqlite`` are reused, never bought again. So rerunning the
+same command after a kill (or a failed trial) finishes the sweep. Ray Tune's own files for each
+invocation go to ``OUT/tune/<UTC time>/`` (trial logs, ``result.json``).
+
+Outputs, in ``OUT``: ``sweep.md`` (one line per run, success with its 95% Wilson interval over the
+evaluation episodes; then per task and row the mean, std and 95% Student-t interval over seeds, the
+pooled Wilson interval and the paper's Table 1 value, marked where the intervals separate),
+``sweep.json`` (the same numbers), ``sweep.png`` (per-seed success, our intervals, the paper's value).
+
+Where it runs:
+
+- Local (default): Ray starts inside ``cerl-sweep`` on this machine (``--num-cpus`` cores, default
+  all) and stops with it; nothing to set up. Each trial reserves ``--cpus-per-trial`` cores (its
+  torch threads) and ``--gpus-per-trial`` GPUs, so ``num-cpus / cpus-per-trial`` trials run at once.
+- ``--address HOST:6379`` joins a running Ray cluster. Every node needs the same Python environment
+  (``pip install 'cerl-deploy[train,sweep]'``, the same version of this package) and ``OUT`` must be a
+  folder every node sees at the same path (a shared file system such as NFS), because trials write
+  their run folders there. To start a cluster::
+
+      # on the head node
+      ray start --head --port=6379 --num-cpus=16      # prints the address to give the workers
+      # on every worker node
+      ray start --address=HEAD_IP:6379
+      # anywhere that reaches the head, with OUT on the shared file system
+      cerl-sweep --address HEAD_IP:6379 --task all --row all --seed 0 --seed 1 --seed 2 --seed 3 \\
+          --cpus-per-trial 4 --out /shared/runs/table1
+      # when done, on every node
+      ray stop
+
+  ``--address auto`` joins the cluster that ``ray start`` started on this machine.
+
+Comparing with the paper: Table 1 gives one number per cell, the mean of four seeds on 100
+evaluation episodes each, with no spread. Its interval here is the Wilson interval of those 400
+episodes (evaluation noise only, so narrower than the truth). Ours is the wider of the Student-t
+interval over seeds and the Wilson interval of all our seeds' episodes pooled (the t-interval alone
+is [x, x] when every seed scores the same). Cells whose intervals do not overlap are marked
+``differs``. The paper's RL_b results are marked as not reproduced: a faithful RL_b learns faster
+per env step than RL_f here (see "RL_f against RL_b" in docs/results.md).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from cerl_deploy.cli import write_json, write_text
+from cerl_deploy.errors import CerlError
+from cerl_deploy.stats import (
+    format_percent_interval,
+    overlap,
+    pooled_wilson,
+    seed_summary,
+    successes_of,
+    wilson_interval,
+)
+from training.table import ROWS, slug
+
+RAY_MISSING = "cerl-sweep needs Ray Tune, which is not installed: pip install 'cerl-deploy[sweep]'"
+
+# The paper's Table 1, success rate (%), mean of four seeds on 100 evaluation episodes each.
+PAPER_EPISODES = 400
+_PAPER_TASKS = ("numberline", "blackjack", "ezpoints", "frozenlake-4x4", "frozenlake-8x8", "babyai-goto", "babyai-pickup")
+PAPER_TABLE1 = {row: dict(zip(_PAPER_TASKS, values)) for row, values in {
+    "BC": (100.00, 40.25, 84.50, 65.50, 13.75, 78.75, 35.50),
+    "DAgger": (100.00, 36.25, 44.50, 69.75, 19.75, 66.25, 15.75),
+    "RL_b": (100.00, 28.00, 0.00, 0.00, 0.00, 5.25, 0.75),
+    "RL_f": (100.00, 44.00, 0.00, 97.75, 0.00, 86.75, 2.50),
+    "init_BC + RL_f + ER 1.0": (100.00, 42.50, 89.00, 95.50, 58.50, 95.25, 65.00),
+    "init_BC + RL_f + ER 0.1 (CERL)": (100.00, 44.25, 85.00, 97.25, 66.50, 95.50, 70.75),
+    "RL_f + ER 0.1 (no init)": (100.00, 40.25, 0.00, 99.00, 21.75, 98.75, 9.50),
+    "init_BC + RL_f (no ER)": (100.00, 41.75, 78.00, 95.00, 59.25, 95.50, 71.00),
+    "init_DA + RL_f + ER 0.1": (100.00, 45.25, 79.00, 96.50, 69.25, 93.00, 35.25),
+}.items()}
+NOT_REPRODUCED = {"RL_b": "the paper's RL_b is not reproduced: a faithful RL_b learns faster per env step than RL_f "
+                          "(docs/results.md, RL_f against RL_b)"}
+ROW_ALIASES = {"CERL": "init_BC + RL_f + ER 0.1 (CERL)"}
+
+
+def resolve_rows(names: tuple[str, ...]) -> list[str]:
+    """Row names as given (a Table 1 name, its folder name, an alias, or ``all``) -> Table 1 names."""
+    if not names or "all" in names:
+        return list(ROWS)
+    by_slug = {slug(row): row for row in ROWS}
+    rows = []
+    for name in names:
+        row = name if name in ROWS else ROW_ALIASES.get(name) or by_slug.get(name)
+        if row is None:
+            raise CerlError(f"--row {name!r}: not a Table 1 row; one of {', '.join(map(repr, ROWS))} "
+                            f"(or its folder name, CERL, all)")
+        if row not in rows:
+            rows.append(row)
+    return rows
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One (task, row, seed) run and where it lives."""
+
+    task: str
+    row: str
+    seed: int
+    folder: Path
+
+    @property
+    def finished(self) -> bool:
+        return (self.folder / "report.json").exists()
+
+    @property
+    def name(self) -> str:
+        return f"{self.task} / {self.row} / seed {self.seed}"
+
+
+def plan(out: Path, tasks, rows, seeds) -> list[Trial]:
+    return [Trial(task, row, seed, out / task / slug(row) / f"seed{seed}") for task in tasks for row in rows for seed in seeds]
+
+
+def run_trial(config: dict) -> None:
+    """The Ray Tune trainable: one ``training.table`` row (a ``cerl-train`` run, resumed if started)."""
+    from ray import tune
+
+    from training.table import run_row
+
+    report = run_row(config["task"], config["row"], Path(config["folder"]), config["seed"], config["profile"],
+                     config["threads"], progress=False, **config["overrides"])
+    tune.report({k: report[k] for k in ("success_rate", "decision_accuracy", "labels_spent")})
+
+
+def sweep(out: str | Path, tasks, rows, seeds, profile: str = "cpu", *, cpus_per_trial: float = 1,
+          gpus_per_trial: float = 0, address: str | None = None, num_cpus: int | None = None,
+          verbose: int = 1, **overrides) -> tuple[dict, list[str]]:
+    """Run every unfinished trial on Ray Tune, then tabulate every finished one.
+
+    Returns the summary (what ``sweep.json`` holds) and one line per trial that failed. Uses the
+    Ray that is already initialised in this process, else starts one (``address``: joins a cluster).
+    """
+    out = Path(out).resolve()  # Tune runs each trial in its own working directory
+    trials = plan(out, tasks, rows, seeds)
+    threads = max(1, int(cpus_per_trial))
+    for t in trials:  # a finished run with other settings stops the sweep before anything runs
+        if t.finished:
+            _check_finished(t, profile, threads, overrides)
+    todo = [t for t in trials if not t.finished]
+    failures = _run_on_ray(out, todo, profile, threads, cpus_per_trial, gpus_per_trial, address, num_cpus,
+                           verbose, overrides) if todo else []
+    summary = summarize(trials)
+    write_json(out / "sweep.json", summary)
+    write_text(out / "sweep.md", markdown(summary) + "\n")
+    if summary["runs"]:
+        plot(summary, out / "sweep.png")
+    return summary, failures
+
+
+def _check_finished(trial: Trial, profile: str, threads: int, overrides: dict) -> None:
+    from training.table import run_row
+
+    run_row(trial.task, trial.row, trial.folder, trial.seed, profile, threads, progress=False, **overrides)
+
+
+def _run_on_ray(out: Path, todo: list[Trial], profile, threads, cpus_per_trial, gpus_per_trial, address, num_cpus,
+                verbose, overrides) -> list[str]:
+    import ray
+    from ray import tune
+
+    started = not ray.is_initialized()
+    if started:
+        if address:
+            ray.init(address=address, log_to_driver=verbose > 0)
+        else:  # workers import this very checkout, whatever the worker's working directory
+            root = str(Path(__file__).resolve().parents[1])
+            path = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)
+            ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=verbose > 0,
+                     runtime_env={"env_vars": {"PYTHONPATH": path}})
+    if gpus_per_trial and "device" in _train_fields():  # cerl-train's --device, where this version has it
+        overrides = {**overrides, "device": "cuda"}
+    try:
+        # one grid axis over the trials themselves (not a product of tasks x rows x seeds): only the unfinished ones
+        space = {"trial": tune.grid_search([{"task": t.task, "row": t.row, "seed": t.seed, "folder": str(t.folder)}
+                                            for t in todo])}
+        trainable = tune.with_resources(
+            tune.with_parameters(cerl_trial, profile=profile, threads=threads, overrides=overrides),
+            {"cpu": cpus_per_trial, "gpu": gpus_per_trial})
+        stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        tuner = tune.Tuner(
+            trainable,
+            param_space=space,
+            # reused actors keep torch imported between trials (seconds each on a small machine)
+            tune_config=tune.TuneConfig(trial_name_creator=_trial_name, trial_dirname_creator=_trial_name,
+                                        reuse_actors=True),
+            run_config=tune.RunConfig(name=stamp, storage_path=str(out / "tune"), verbose=verbose,
+                                      failure_config=tune.FailureConfig(max_failures=0, fail_fast=False)),
+        )
+        results = tuner.fit()
+        failures = []
+        for result in results:
+            if result.error is not None:
+                t = result.config["trial"]
+                failures.append(f"{t['task']} / {t['row']} / seed {t['seed']}: {_last_line(result.error)}")
+        return failures
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def cerl_trial(config: dict, profile: str, threads: int, overrides: dict) -> None:
+    """What Tune calls: the grid gives the (task, row, seed, folder), ``with_parameters`` the settings."""
+    run_trial({**config["trial"], "profile": profile, "threads": threads, "overrides": overrides})
+
+
+def _trial_name(trial) -> str:
+    t = trial.config["trial"]
+    return f"{t['task']}-{slug(t['row'])}-seed{t['seed']}"
+
+
+def _train_fields() -> set[str]:
+    from training.config import TrainArgs
+
+    return set(TrainArgs.__dataclass_fields__)
+
+
+def _last_line(error: BaseException) -> str:
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    return lines[-1] if lines else type(error).__name__
+
+
+# --- tables ----------------------------------------------------------------------------------
+def summarize(trials: list[Trial]) -> dict:
+    """Every finished run, and per (task, row) the across-seed statistics and the paper's value."""
+    from training.run_files import read_json
+
+    runs, groups = [], {}
+    for t in trials:
+        if not t.finished:
+            continue
+        r = read_json(t.folder / "report.json")
+        episodes = int(r["eval_episodes"])
+        low, high = wilson_interval(successes_of(r["success_rate"], episodes), episodes)
+        run = {"task": t.task, "row": t.row, "seed": t.seed, "folder": str(t.folder), "success_rate": r["success_rate"],
+               "success_ci95": [low, high], "eval_episodes": episodes, "decision_accuracy": r["decision_accuracy"],
+               "labels_spent": r["labels_spent"], "wall_time_s": r.get("wall_time_s")}
+        runs.append(run)
+        groups.setdefault((t.task, t.row), []).append(run)
+    return {"runs": runs, "rows": [_group(task, row, rs) for (task, row), rs in groups.items()],
+            "paper_episodes": PAPER_EPISODES, "not_reproduced": NOT_REPRODUCED}
+
+
+def _group(task: str, row: str, runs: list[dict]) -> dict:
+    rates = [r["success_rate"] for r in runs]
+    s = seed_summary(rates, bounds=(0.0, 1.0))
+    pooled = pooled_wilson(rates, [r["eval_episodes"] for r in runs])
+    ours = pooled if math.isnan(s.low) else (min(s.low, pooled[0]), max(s.high, pooled[1]))
+    group = {"task": task, "row": row, "seeds": [r["seed"] for r in runs], "mean": s.mean,
+             "std": None if math.isnan(s.std) else s.std, "t_ci95": None if math.isnan(s.low) else [s.low, s.high],
+             "pooled_wilson_ci95": list(pooled), "ci95": list(ours),
+             "decision_accuracy_mean": sum(r["decision_accuracy"] for r in runs) / len(runs),
+             "labels_spent_mean": sum(r["labels_spent"] for r in runs) / len(runs)}
+    paper = PAPER_TABLE1.get(row, {}).get(task)
+    if paper is not None:
+        paper_ci = wilson_interval(round(paper / 100 * PAPER_EPISODES), PAPER_EPISODES)
+        group.update(paper=paper / 100, paper_ci95=list(paper_ci), separated=not overlap(ours, paper_ci),
+                     reproduced=row not in NOT_REPRODUCED)
+    return group
+
+
+def _percent(x: float | None, digits: int = 1) -> str:
+    return "-" if x is None else f"{100 * x:.{digits}f}"
+
+
+def markdown(summary: dict) -> str:
+    lines = ["### Runs", "",
+             "| task | Table 1 row | seed | success % [95% CI, Wilson] | decision accuracy % | labels | wall time (s) |",
+             "|---|---|---|---|---|---|---|"]
+    for r in summary["runs"]:
+        wall = "-" if r["wall_time_s"] is None else f"{r['wall_time_s']:.0f}"
+        lines.append(f"| {r['task']} | {r['row']} | {r['seed']} | {_percent(r['success_rate'])} "
+                     f"{format_percent_interval(*r['success_ci95'])} | {_percent(r['decision_accuracy'], 2)} | "
+                     f"{r['labels_spent']} | {wall} |")
+    lines += ["", "### Over seeds, beside the paper's Table 1", "",
+              "| task | Table 1 row | seeds | success % mean ± std | 95% CI (t, seeds) | 95% CI (Wilson, pooled) "
+              f"| paper % [95% CI, Wilson, {summary['paper_episodes']} ep.] | vs paper |",
+              "|---|---|---|---|---|---|---|---|"]
+    notes = []
+    for g in summary["rows"]:
+        spread = "" if g["std"] is None else f" ± {100 * g['std']:.1f}"
+        t_ci = "-" if g["t_ci95"] is None else format_percent_interval(*g["t_ci95"])
+        if "paper" in g:
+            paper = f"{100 * g['paper']:.2f} {format_percent_interval(*g['paper_ci95'])}"
+            verdict = "differs" if g["separated"] else "overlaps"
+            if not g["reproduced"]:
+                paper, verdict = paper + " †", verdict + ", not reproduced †"
+                notes.append(summary["not_reproduced"][g["row"]])
+        else:
+            paper, verdict = "-", "-"
+        lines.append(f"| {g['task']} | {g['row']} | {len(g['seeds'])} | {100 * g['mean']:.1f}{spread} | {t_ci} | "
+                     f"{format_percent_interval(*g['pooled_wilson_ci95'])} | {paper} | {verdict} |")
+    lines += ["", "`differs`: the paper's interval and ours (the wider of the two CIs) do not overlap."]
+    if notes:
+        lines.append(f"† {notes[0]}.")
+    return "\n".join(lines)
+
+
+def plot(summary: dict, path: Path) -> None:
+    """Per task: each seed's success (dots), our 95% interval (bar), the paper's value (red x)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(dict.fromkeys(g["task"] for g in summary["rows"]))
+    rows = [r for r in ROWS if any(g["row"] == r for g in summary["rows"])]
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks) + 2.5, 0.5 * len(rows) + 1.6), dpi=110,
+                             sharey=True, squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for y, row in enumerate(rows):
+            g = next((g for g in summary["rows"] if g["task"] == task and g["row"] == row), None)
+            if g is None:
+                continue
+            lo, hi = g["ci95"]
+            ax.plot([100 * lo, 100 * hi], [y, y], color="C0", lw=4, alpha=0.4, solid_capstyle="butt")
+            seeds = [100 * r["success_rate"] for r in summary["runs"] if r["task"] == task and r["row"] == row]
+            ax.scatter(seeds, [y] * len(seeds), color="C0", s=14, zorder=3)
+            ax.scatter([100 * g["mean"]], [y], color="C0", marker="|", s=200, zorder=3)
+            if "paper" in g:
+                ax.scatter([100 * g["paper"]], [y], color="C3", marker="x", s=50, zorder=4,
+                           alpha=1.0 if g["reproduced"] else 0.4)
+        ax.set_title(task)
+        ax.set_xlim(-3, 103)
+        ax.set_xlabel("success (%)")
+        ax.grid(axis="x", alpha=0.3)
+    axes[0][0].set_yticks(range(len(rows)), rows)
+    axes[0][0].invert_yaxis()
+    fig.suptitle("dots: seeds; bar: 95% CI (wider of t over seeds, pooled Wilson); x: paper (faded: not reproduced)",
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

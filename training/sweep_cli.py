@@ -1,0 +1,81 @@
+"""``cerl-sweep``: Table 1 rows x tasks x seeds on Ray Tune (``training.sweep`` does the work)."""
+
+from __future__ import annotations
+
+import click
+
+from cerl_deploy.cli import UserError, reports_errors
+from cerl_deploy.envs import TASKS
+from training import options
+from training.precision import PRECISIONS
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--task", "tasks", multiple=True, required=True, type=click.Choice([*TASKS, "all"]),
+              help="Built-in task (repeat it), or all.")
+@click.option("--row", "rows", multiple=True,
+              help="Table 1 row as training.table names it, its folder name, CERL, or all (default; repeat it).")
+@click.option("--seed", "seeds", multiple=True, type=int, default=(0,), show_default=True, help="Repeat it.")
+@click.option("--out", type=click.Path(file_okay=False), default="runs/sweep", show_default=True,
+              help="Results folder: every run's folder, sweep.md, sweep.json, sweep.png, Tune's files.")
+@click.option("--address", default=None,
+              help="Join this Ray cluster (HOST:PORT or auto) instead of starting Ray here; see the docs.")
+@click.option("--num-cpus", type=click.IntRange(min=1), default=None,
+              help="Local Ray only: cores to use (default: all of this machine's).")
+@click.option("--cpus-per-trial", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
+              help="Cores each trial reserves (and its torch threads).")
+@click.option("--gpus-per-trial", type=click.FloatRange(min=0), default=0.0, show_default=True,
+              help="GPUs each trial reserves.")
+@options.profile
+@options.iterations
+@options.image_size
+@options.num_envs
+@options.minibatch_size
+@options.minibatches
+@options.eval_interval
+@options.value_loss
+@options.normalize_rewards
+@click.option("--budget", type=click.IntRange(min=0), default=None, help="Expert labels per run (default: the profile's).")
+@click.option("--rollout-steps", type=click.IntRange(min=1), default=None, help="Env steps per PPO iteration.")
+@click.option("--eval-episodes", type=click.IntRange(min=1), default=None,
+              help="Evaluation episodes (seeds 1,000,000 + i; the first 100 are the paper's; default: the profile's 100).")
+@click.option("--sup-epochs", type=click.IntRange(min=1), default=None, help="Maximum supervised epochs.")
+@click.option("--precision", type=click.Choice(PRECISIONS), default=None, help="Default: auto.")
+@click.option("--quiet", is_flag=True, help="No Tune progress tables.")
+@reports_errors
+def main(tasks, rows, seeds, out, address, num_cpus, cpus_per_trial, gpus_per_trial, profile, quiet, **settings) -> None:
+    """Run Table 1 rows x tasks x seeds as Ray Tune trials; write OUT/sweep.md, sweep.json, sweep.png.
+
+    A killed or failed sweep continues where it stopped when the same command is run again:
+    finished runs are kept, started ones resume without buying their labels again.
+    Exit codes: 0 done, 1 some trials failed (listed; the table covers the others), 2 bad input or no Ray.
+    """
+    from training.config import TrainArgs
+    from training.sweep import RAY_MISSING, markdown, resolve_rows, sweep
+
+    try:
+        import ray.tune  # noqa: F401  (the [sweep] extra)
+    except ImportError:
+        raise UserError(RAY_MISSING) from None
+
+    tasks = list(TASKS) if "all" in tasks else list(dict.fromkeys(tasks))
+    overrides = {k: v for k, v in settings.items() if v is not None}  # the options are named after TrainArgs fields
+    try:
+        for task in tasks:  # cerl-train's own checks of the settings, before Ray starts
+            TrainArgs(task=task, profile=profile, **overrides).resolved()
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
+    row_names = resolve_rows(rows)
+    summary, failures = sweep(out, tasks, row_names, list(dict.fromkeys(seeds)), profile, cpus_per_trial=cpus_per_trial,
+                              gpus_per_trial=gpus_per_trial, address=address, num_cpus=num_cpus,
+                              verbose=0 if quiet else 1, **overrides)
+    click.echo(markdown(summary))
+    click.echo(f"wrote {out}/sweep.md, sweep.json" + (", sweep.png" if summary["runs"] else ""))
+    if failures:
+        for line in failures:
+            click.echo(f"failed: {line}", err=True)
+        raise SystemExit(1)
+
+
+if __name__ == "__main__":
+    main()
