@@ -91,6 +91,9 @@ PAPER_TABLE1 = {row: dict(zip(_PAPER_TASKS, values)) for row, values in {
 NOT_REPRODUCED = {"RL_b": "the paper's RL_b is not reproduced: a faithful RL_b learns faster per env step than RL_f "
                           "(docs/results.md, RL_f against RL_b)"}
 ROW_ALIASES = {"CERL": "init_BC + RL_f + ER 0.1 (CERL)"}
+# BlackJack's exact win rates under the env's rules (examples/blackjack_win_rate.py): the oracle-driven
+# tree, and the policy that maximizes the win rate. The plot draws them as references.
+BLACKJACK_EXACT = {"oracle tree": 0.38948, "best policy": 0.43163}
 
 
 def resolve_rows(names: tuple[str, ...]) -> list[str]:
@@ -316,7 +319,8 @@ def markdown(summary: dict) -> str:
 
 
 def plot(summary: dict, path: Path) -> None:
-    """Per task: each seed's success (dots), our 95% interval (bar), the paper's value (red x)."""
+    """Per task: each seed's success (dots), our 95% interval (bar), the paper's value (red x); on
+    BlackJack also the exact win rates of the oracle tree and of the best policy (dashed lines)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -339,6 +343,10 @@ def plot(summary: dict, path: Path) -> None:
             if "paper" in g:
                 ax.scatter([100 * g["paper"]], [y], color="C3", marker="x", s=50, zorder=4,
                            alpha=1.0 if g["reproduced"] else 0.4)
+        if task == "blackjack":
+            for (name, rate), style in zip(BLACKJACK_EXACT.items(), (":", "--")):
+                ax.axvline(100 * rate, color="0.4", ls=style, lw=1, label=f"{name} (exact) {100 * rate:.1f}%")
+            ax.legend(loc="lower right", fontsize=7)
         ax.set_title(task)
         ax.set_xlim(-3, 103)
         ax.set_xlabel("success (%)")

@@ -163,3 +163,15 @@ def test_cli_passes_the_training_options_and_prints_the_table(first_sweep):
     other = [30 if a == 20 else a for a in tiny]  # another budget than the finished runs'
     result = CliRunner().invoke(main, [str(a) for a in args + other])
     assert result.exit_code == 2 and "a finished run with other settings (budget)" in result.output
+
+
+def test_the_plots_blackjack_references_are_the_exact_rates():
+    import importlib.util
+
+    from training.sweep import BLACKJACK_EXACT
+
+    spec = importlib.util.spec_from_file_location("blackjack_win_rate", ROOT / "examples" / "blackjack_win_rate.py")
+    bj = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bj)
+    assert BLACKJACK_EXACT["oracle tree"] == pytest.approx(float(bj.win_rate(bj.tree_policy()).win), abs=5e-6)
+    assert BLACKJACK_EXACT["best policy"] == pytest.approx(float(bj.best_outcome(lambda o: o.win).win), abs=5e-6)
