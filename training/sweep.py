@@ -57,6 +57,7 @@ from __future__ import annotations
 import datetime as _dt
 import math
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -238,8 +239,11 @@ def _train_fields() -> set[str]:
 
 
 def _last_line(error: BaseException) -> str:
+    """The message a trial's error ends with (Ray wraps it in the remote traceback), without its class."""
     lines = [line.strip() for line in str(error).splitlines() if line.strip()]
-    return lines[-1] if lines else type(error).__name__
+    if not lines:
+        return type(error).__name__
+    return re.sub(r"^(?:\w+\.)*\w*(?:Error|Exception|Unavailable): ", "", lines[-1])
 
 
 # --- tables ----------------------------------------------------------------------------------

@@ -175,3 +175,12 @@ def test_the_plots_blackjack_references_are_the_exact_rates():
     spec.loader.exec_module(bj)
     assert BLACKJACK_EXACT["oracle tree"] == pytest.approx(float(bj.win_rate(bj.tree_policy()).win), abs=5e-6)
     assert BLACKJACK_EXACT["best policy"] == pytest.approx(float(bj.best_outcome(lambda o: o.win).win), abs=5e-6)
+
+
+def test_a_failed_trial_is_reported_by_its_message():
+    from training.sweep import _last_line
+
+    wrapped = RuntimeError("Traceback (most recent call last):\n  File ...\n"
+                           "cerl_deploy.errors.CerlError: expert regularization needs expert labels (budget 0?)\n")
+    assert _last_line(wrapped) == "expert regularization needs expert labels (budget 0?)"
+    assert _last_line(RuntimeError("")) == "RuntimeError"
