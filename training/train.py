@@ -11,7 +11,8 @@ Run folder (``--out``)::
     model.pt             the final checkpoint (training.checkpoint format)
     report.json          the final metrics; learning_curve.png the evaluation curve
     expert_usage.json    with ``--expert vlm``: requests, tokens and cost, summed over resumed runs
-                         (saved at every answer, before its label is committed)
+                         (saved before each request is sent and at every answer, before its label
+                         is committed: a request in flight when the run dies is counted)
 
 Metric names (fixed), by ``phase``:
 
@@ -56,6 +57,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import threading
 import time
 from pathlib import Path
 
@@ -212,15 +214,19 @@ class _ExpertUsage:
         self.expert, self.path = expert, path
         self.client = getattr(expert, "client", None)
         self.before = read_json(path) if resume and self.client is not None and path.exists() else {}
+        self._lock = threading.Lock()  # concurrent requests save in turn: the file never goes back
         if self.client is not None and hasattr(expert, "on_answer"):
             expert.on_answer = self.save  # on disk before the label is: a killed run's spending is kept
+        if self.client is not None and hasattr(self.client, "on_request"):
+            self.client.on_request = self.save  # on disk before the request is sent: in-flight ones count
 
     def total(self):
         return self.client.usage.merged(self.before)
 
     def save(self) -> None:
         if self.client is not None:
-            write_json(self.path, self.total().to_dict())
+            with self._lock:
+                write_json(self.path, self.total().to_dict())
 
     def metrics(self) -> dict:
         return {} if self.client is None else {f"expert/{k}": v for k, v in self.total().to_dict().items()}

@@ -4,7 +4,23 @@ Works against the OpenAI API and local OpenAI-compatible servers (vLLM, Ollama, 
 server): ``POST {base_url}/chat/completions`` with one user message holding the prompt text and
 the frame as a PNG data URL. The API key is read from an environment variable
 (``VLMConfig.api_key_env``) when the client is made; it goes into the ``Authorization`` header
-only, is never part of a config, a repr, a log line or an error message.
+only, is never part of a config, a repr, a log line or an error message, and is replaced by
+``***`` in every response text the client hands over (:attr:`VLMAnswer.raw` is stored in the
+label store: a server that echoes the request's headers must not put the key on disk). A key
+that is not printable ASCII (it could not be sent in a header) is a one-line error.
+
+## Hostile servers
+- ``timeout_s`` bounds each HTTP request *in all*, from connecting to the last byte of the body:
+  every socket read and write is given only the time left to the request's deadline, so a server
+  dripping one byte every half second ends at the deadline like one that sends nothing.
+- The body is streamed and refused past ``max_response_bytes`` (a ``Content-Length`` above it is
+  refused before reading), so no response is buffered whole beyond that cap.
+- The JSON is read strictly (:func:`cerl_deploy.safe_json.loads`: no ``NaN``/``Infinity``,
+  bounded nesting and integer digits), ``usage`` must hold token counts, and content parts must
+  be text. A response that breaks any of this counts as a bad 200 (retried, then a failure with
+  one line), never an exception of another type.
+- :attr:`VLMClient.on_request` is called after a request is counted and *before* it is sent, so
+  a caller can save the count first: requests in flight when the process dies are counted.
 
 ## Faults (all bounded, all in this module, so the behaviour is testable)
 - Timeouts, dropped connections, HTTP 408/429 and 5xx, and a 200 whose body is not JSON are
@@ -40,17 +56,23 @@ import time
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass, fields
 from datetime import datetime, timezone
-from typing import Iterable, Iterator, Sequence
+from typing import Callable, Iterable, Iterator, Sequence
 
+import httpcore
 import httpx
 import numpy as np
 from PIL import Image
 
+from cerl_deploy import safe_json
 from cerl_deploy.errors import CerlError, ExpertUnavailable
 from cerl_deploy.vlm.parse import UnparseableAnswer, parse_verdict
 
 RETRYABLE_STATUS = frozenset({408, 425, 429})
 """Besides every 5xx."""
+RESPONSE_MAX_DEPTH = 64
+"""JSON nesting levels of a response body at most (a chat completion has about six)."""
+MAX_TOKEN_COUNT = 10**9
+"""More tokens than this in one response's ``usage`` is not a count (it would overflow the cost)."""
 
 REPAIR_MESSAGE = ("Your answer could not be read: {reason}. Respond ONLY with one JSON object of the form "
                   '{{"thought": "<step-by-step reasoning>", "action": "True"}} or '
@@ -75,7 +97,9 @@ class VLMConfig:
     api_key_env: str = "OPENAI_API_KEY"
     """Environment variable holding the API key (unset or empty: no Authorization header)."""
     timeout_s: float = 60.0
-    """Seconds to wait for the connection and for each read of the response."""
+    """Seconds one HTTP request may take in all: connecting, sending, and reading the whole response."""
+    max_response_bytes: int = 8 << 20
+    """Bytes of one response body at most (decoded); a longer one is refused unread past this."""
     max_attempts: int = 6
     """HTTP attempts per answer (1 + retries)."""
     parse_attempts: int = 3
@@ -101,7 +125,7 @@ class VLMConfig:
         object.__setattr__(self, "base_url", url)
         if not str(self.model).strip():
             raise CerlError("--vlm-model must name the model")
-        for name in ("max_attempts", "parse_attempts", "concurrency", "max_tokens"):
+        for name in ("max_attempts", "parse_attempts", "concurrency", "max_tokens", "max_response_bytes"):
             if int(getattr(self, name)) < 1:
                 raise CerlError(f"VLM setting {name} must be at least 1, got {getattr(self, name)}")
         for name in ("timeout_s", "backoff_s", "backoff_max_s", "retry_after_max_s", "price_input", "price_output",
@@ -209,26 +233,120 @@ def parse_retry_after(headers: httpx.Headers | dict, now: datetime | None = None
 
 
 def _message_content(data: object) -> str | None:
-    """``choices[0].message.content`` as text (content parts are joined), None if missing."""
+    """``choices[0].message.content`` as text (text parts are joined), None if missing or not text."""
     try:
         content = data["choices"][0]["message"]["content"]  # type: ignore[index]
     except (KeyError, IndexError, TypeError):
         return None
     if isinstance(content, list):
-        content = "".join(p.get("text", "") for p in content if isinstance(p, dict))
+        texts = [p.get("text", "") for p in content if isinstance(p, dict) and p.get("type", "text") == "text"]
+        if not all(isinstance(t, str) for t in texts):
+            return None  # a number or an object where a part holds text: no text to read
+        content = "".join(texts)
     return content if isinstance(content, str) else None
 
 
 def _tokens(data: dict) -> tuple[int, int]:
+    """(prompt, completion) tokens of ``usage``; a missing count is 0, one that is not a count
+    (negative, fractional, a boolean, astronomically large) is an :class:`_UnusableResponse`."""
     usage = data.get("usage") if isinstance(data, dict) else None
-    if not isinstance(usage, dict):
+    if usage is None:
         return 0, 0
+    if not isinstance(usage, dict):
+        raise _UnusableResponse("\"usage\" is not an object")
 
     def count(key: str) -> int:
-        value = usage.get(key)
-        return int(value) if isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0 else 0
+        value = usage.get(key, 0)
+        if value is None:
+            return 0
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_TOKEN_COUNT:
+            raise _UnusableResponse(f"usage.{key} is not a token count")
+        return value
 
     return count("prompt_tokens"), count("completion_tokens")
+
+
+class _UnusableResponse(ValueError):
+    """A 200 whose body cannot be used (the reason); handled like a body that is not JSON."""
+
+
+class _TooLarge(Exception):
+    """A response body longer than ``max_response_bytes``."""
+
+
+# --- the total deadline of a request ---------------------------------------------------------------
+# httpx applies its timeouts to each socket operation. A network backend that gives every read,
+# write and connect only the time left to the calling thread's deadline bounds the whole request,
+# headers included (a synchronous httpx request runs in the thread that sent it).
+_DEADLINE = threading.local()
+
+
+def _time_left(timeout: float | None, error: type[Exception]) -> float | None:
+    deadline = getattr(_DEADLINE, "at", None)
+    if deadline is None:
+        return timeout
+    left = deadline - time.monotonic()
+    if left <= 0:
+        raise error("the request's deadline passed")
+    return left if timeout is None else min(timeout, left)
+
+
+class _DeadlineStream(httpcore.NetworkStream):
+    def __init__(self, inner: httpcore.NetworkStream):
+        self._inner = inner
+
+    def read(self, max_bytes: int, timeout: float | None = None) -> bytes:
+        return self._inner.read(max_bytes, _time_left(timeout, httpcore.ReadTimeout))
+
+    def write(self, buffer: bytes, timeout: float | None = None) -> None:
+        self._inner.write(buffer, _time_left(timeout, httpcore.WriteTimeout))
+
+    def close(self) -> None:
+        self._inner.close()
+
+    def start_tls(self, ssl_context, server_hostname=None, timeout=None) -> httpcore.NetworkStream:
+        return _DeadlineStream(self._inner.start_tls(ssl_context, server_hostname,
+                                                     _time_left(timeout, httpcore.ConnectTimeout)))
+
+    def get_extra_info(self, info: str):
+        return self._inner.get_extra_info(info)
+
+
+class _DeadlineBackend(httpcore.NetworkBackend):
+    def __init__(self, inner: httpcore.NetworkBackend):
+        self._inner = inner
+
+    def connect_tcp(self, host, port, timeout=None, local_address=None, socket_options=None):
+        return _DeadlineStream(self._inner.connect_tcp(host, port, _time_left(timeout, httpcore.ConnectTimeout),
+                                                       local_address, socket_options))
+
+    def connect_unix_socket(self, path, timeout=None, socket_options=None):
+        return _DeadlineStream(self._inner.connect_unix_socket(path, _time_left(timeout, httpcore.ConnectTimeout),
+                                                               socket_options))
+
+    def sleep(self, seconds: float) -> None:
+        self._inner.sleep(seconds)
+
+
+def _deadline_transport(limits: httpx.Limits) -> httpx.HTTPTransport:
+    """httpx's own transport, its connection pool given the deadline backend. (The pool's backend
+    is not a public setting of httpx 0.2x; if it moves, the body loop still checks the deadline
+    between reads, which bounds a dripping body but not dripping headers.)"""
+    transport = httpx.HTTPTransport(limits=limits)
+    pool = getattr(transport, "_pool", None)
+    inner = getattr(pool, "_network_backend", None)
+    if isinstance(inner, httpcore.NetworkBackend):
+        pool._network_backend = _DeadlineBackend(inner)  # type: ignore[union-attr]
+    return transport
+
+
+def _check_api_key(key: str, variable: str) -> None:
+    for i, ch in enumerate(key):
+        if not (ch.isascii() and ch.isprintable()):
+            raise CerlError(f"${variable}: the API key holds the character U+{ord(ch):04X} at position {i}; "
+                            "an API key is printable ASCII (it is sent in an HTTP header)")
 
 
 class VLMClient:
@@ -237,16 +355,21 @@ class VLMClient:
     def __init__(self, config: VLMConfig, *, transport: httpx.BaseTransport | None = None, seed: int | None = None):
         self.config = config
         key = os.environ.get(config.api_key_env, "").strip() if config.api_key_env else ""
+        _check_api_key(key, config.api_key_env)
         self._secret = key
         headers = {"Authorization": f"Bearer {key}"} if key else {}
+        limits = httpx.Limits(max_connections=config.concurrency, max_keepalive_connections=config.concurrency)
         self._http = httpx.Client(
-            headers=headers, transport=transport, timeout=httpx.Timeout(config.timeout_s),
-            limits=httpx.Limits(max_connections=config.concurrency, max_keepalive_connections=config.concurrency),
+            headers=headers, transport=transport or _deadline_transport(limits),
+            timeout=httpx.Timeout(config.timeout_s), limits=limits,
         )
         self._slots = threading.BoundedSemaphore(config.concurrency)
         self._lock = threading.Lock()
         self._rng = random.Random(seed)
         self.usage = VLMUsage()
+        self.on_request: Callable[[], None] | None = None
+        """Called after a request is counted in :attr:`usage` and before it is sent (``cerl-train``
+        saves the usage there: a request in flight when the process dies is on disk, counted)."""
 
     @property
     def has_api_key(self) -> bool:
@@ -295,7 +418,8 @@ class VLMClient:
                                 {"role": "user", "content": REPAIR_MESSAGE.format(reason=reason)}]
                 continue
             self._add(answers=1)
-            return VLMAnswer(verdict.label, verdict.thought, text, total_in, total_out, attempt)
+            return VLMAnswer(verdict.label, self._redact(verdict.thought), self._redacted_body(text, data),
+                             total_in, total_out, attempt)
         self._add(failures=1)
         excerpt = "" if last is None else f"; the last one began {self._redact(last.strip()[:120])!r}"
         raise UnreadableAnswers(f"{cfg.model} at {cfg.base_url} gave {cfg.parse_attempts} answers to one question "
@@ -363,24 +487,31 @@ class VLMClient:
             try:
                 with self._slots:
                     self._add(http_requests=1)
-                    response = self._http.post(cfg.endpoint, json=body)
+                    if self.on_request is not None:
+                        self.on_request()
+                    status, headers, raw = self._exchange(body)
             except httpx.TimeoutException:
                 reason = f"no response within {cfg.timeout_s:g} s"
             except httpx.TransportError as exc:
                 reason = f"connection failed ({type(exc).__name__})"
+            except _TooLarge:
+                reason = f"a response body larger than {cfg.max_response_bytes:,} bytes"
             else:
-                status = response.status_code
                 if status == 200:
                     try:
-                        data = response.json()
-                    except (json.JSONDecodeError, UnicodeDecodeError):
-                        data = None
-                    if isinstance(data, dict):
-                        return response.text, data
-                    reason = "HTTP 200 with a body that is not a JSON object"
+                        data = safe_json.loads(raw, max_depth=RESPONSE_MAX_DEPTH)
+                        if not isinstance(data, dict):
+                            raise _UnusableResponse("not a JSON object")
+                        _tokens(data)  # refuses a usage that is not token counts
+                        return raw.decode("utf-8"), data
+                    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+                        why = exc.msg if isinstance(exc, json.JSONDecodeError) else "not UTF-8"
+                        reason = f"HTTP 200 with a body that is not a JSON object ({why})"
+                    except _UnusableResponse as exc:
+                        reason = f"HTTP 200 with a body that is not a usable completion ({exc})"
                 elif status in RETRYABLE_STATUS or status >= 500:
-                    reason = f"HTTP {status}{self._detail(response)}"
-                    retry_after = parse_retry_after(response.headers)
+                    reason = f"HTTP {status}{self._detail(raw)}"
+                    retry_after = parse_retry_after(headers)
                 else:
                     self._add(failures=1)
                     hint = ""
@@ -388,7 +519,7 @@ class VLMClient:
                         hint = (f" (check the API key in ${cfg.api_key_env})" if self._secret
                                 else f" (${cfg.api_key_env} is not set)")
                     raise ServerUnavailable(f"{cfg.endpoint} refused the request: HTTP {status}"
-                                            f"{self._detail(response)}{hint}")
+                                            f"{self._detail(raw)}{hint}")
             if attempt == cfg.max_attempts:
                 break
             if retry_after is not None:
@@ -404,19 +535,63 @@ class VLMClient:
                 time.sleep(delay)
         self._add(failures=1)
         raise ServerUnavailable(f"the VLM server at {cfg.base_url} is not answering: {cfg.max_attempts} attempts "
-                                f"failed, the last with {reason}")
+                                f"failed, the last with {self._redact(reason)}")
 
-    def _detail(self, response: httpx.Response) -> str:
+    def _exchange(self, body: dict) -> tuple[int, httpx.Headers, bytes]:
+        """One HTTP request within the deadline: (status, headers, body of at most the cap)."""
+        cfg = self.config
+        cap = cfg.max_response_bytes
+        deadline = time.monotonic() + cfg.timeout_s
+        _DEADLINE.at = deadline
         try:
-            data = response.json()
-            message = data["error"]["message"] if isinstance(data.get("error"), dict) else data.get("error")
-        except Exception:  # noqa: BLE001 - any body shape: fall back to its text
-            message = response.text
-        message = " ".join(str(message or "").split())[:200]
+            with self._http.stream("POST", cfg.endpoint, json=body) as response:
+                declared = response.headers.get("content-length", "")
+                if declared.strip().isdigit() and int(declared) > cap:
+                    raise _TooLarge
+                chunks, size = [], 0
+                for chunk in response.iter_bytes():
+                    size += len(chunk)
+                    if size > cap:
+                        raise _TooLarge
+                    chunks.append(chunk)
+                    if time.monotonic() > deadline:  # any transport: the deadline holds between reads too
+                        raise httpx.ReadTimeout("the request's deadline passed")
+                return response.status_code, response.headers, b"".join(chunks)
+        except httpx.DecodingError as exc:  # a body whose Content-Encoding does not decode
+            raise httpx.TransportError(str(exc)) from None
+        finally:
+            _DEADLINE.at = None
+
+    def _detail(self, raw: bytes) -> str:
+        """The error message of an error response's body, one line of printable text."""
+        text = raw[:64 << 10].decode("utf-8", "replace")
+        try:
+            data = safe_json.loads(text, max_depth=16)
+            error = data.get("error") if isinstance(data, dict) else None
+            message = error.get("message") if isinstance(error, dict) else error
+            if not isinstance(message, str):
+                message = text
+        except (json.JSONDecodeError, ValueError):
+            message = text
+        message = " ".join("".join(c if c.isprintable() else " " for c in message[:1000]).split())[:200]
         return f": {self._redact(message)}" if message else ""
 
     def _redact(self, text: str) -> str:
-        return text.replace(self._secret, "***") if self._secret else text
+        """``text`` with the API key (as is, or JSON-escaped) replaced by ``***``."""
+        if not self._secret:
+            return text
+        for form in (self._secret, json.dumps(self._secret)[1:-1]):
+            text = text.replace(form, "***")
+        return text
+
+    def _redacted_body(self, text: str, data: dict) -> str:
+        """The response body as stored: verbatim with the key redacted, or, when the key hides
+        in it behind JSON escapes (``\\u0073k-...``), the parsed body re-serialised with every
+        string redacted."""
+        text = self._redact(text)
+        if not self._secret or not _holds_text(data, self._secret):
+            return text
+        return json.dumps(_map_strings(data, self._redact), ensure_ascii=False)
 
     def _uniform(self, low: float, high: float) -> float:
         with self._lock:
@@ -426,6 +601,33 @@ class VLMClient:
         with self._lock:
             for name, value in counts.items():
                 setattr(self.usage, name, getattr(self.usage, name) + value)
+
+
+def _holds_text(value: object, needle: str) -> bool:
+    """Whether any string (key or value) in a parsed JSON value contains ``needle`` (no recursion)."""
+    stack = [value]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, str):
+            if needle in item:
+                return True
+        elif isinstance(item, dict):
+            stack.extend(item.keys())
+            stack.extend(item.values())
+        elif isinstance(item, list):
+            stack.extend(item)
+    return False
+
+
+def _map_strings(value: object, fn: Callable[[str], str]) -> object:
+    """``value`` with ``fn`` applied to every string (depth is bounded by safe_json.loads)."""
+    if isinstance(value, str):
+        return fn(value)
+    if isinstance(value, dict):
+        return {fn(k): _map_strings(v, fn) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_map_strings(v, fn) for v in value]
+    return value
 
 
 class _Cancelled(ServerUnavailable):

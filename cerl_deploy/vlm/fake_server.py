@@ -19,6 +19,16 @@ Faults are scripted: strings in :attr:`FakeVLMServer.faults`, consumed one per r
 ``"slow:S"`` (answer after S seconds), ``"malformed"`` (prose, no JSON), ``"bad-verdict"``
 (``"action": "Maybe"``), ``"not-json"`` (a 200 whose body is HTML).
 
+Hostile servers (each bounded by ``hang_s`` and by the client hanging up):
+``"drip:S"`` (a valid answer sent one byte every S seconds), ``"drip-headers:S"`` (the status
+line and headers dripped the same way), ``"huge"`` (a 200 declaring a 3 GiB body, then sending
+zeros while the client reads), ``"huge-chunked"`` (the same without a length), ``"deep"`` (JSON
+nested 100,000 deep), ``"bigint"`` (a 5,000-digit ``usage.prompt_tokens``), ``"inf-usage"``
+(``Infinity`` and ``NaN`` in ``usage``), ``"number-parts"`` (content parts whose ``text`` is a
+number), ``"deep-content"`` (an answer text nested 100,000 deep), ``"echo-auth"`` (a valid
+answer whose content and headers repeat the request's ``Authorization`` header, the way some
+debugging proxies do; also ``"echo-auth-escaped"``, with the key behind JSON ``\\u`` escapes).
+
 Every request is recorded as an :class:`Exchange` (the JSON body, prompt text, decoded image,
 headers, times, status), and :attr:`max_in_flight` is the most requests it held at once.
 """
@@ -274,6 +284,97 @@ def _handler(server: FakeVLMServer):
             except OSError:
                 pass
 
+        def _drip(self, data: bytes, interval: float, exchange: Exchange) -> None:
+            """Send ``data`` one byte every ``interval`` seconds until done, ``hang_s``, or a hang-up."""
+            end = time.monotonic() + server.hang_s
+            try:
+                for i in range(len(data)):
+                    if time.monotonic() > end or server._release.is_set():
+                        break
+                    self.wfile.write(data[i:i + 1])
+                    self.wfile.flush()
+                    time.sleep(interval)
+            except OSError:
+                pass
+            self._drop(exchange)
+
+        def _flood(self, exchange: Exchange, chunked: bool) -> None:
+            """A 200 declaring 3 GiB (or chunked), then zeros for as long as the client reads."""
+            server._leave(exchange, 200)
+            self.send_response(200)
+            self.send_header("Content-Type", "application/json")
+            if chunked:
+                self.send_header("Transfer-Encoding", "chunked")
+            else:
+                self.send_header("Content-Length", str(3 << 30))
+            self.end_headers()
+            block = b"0" * (1 << 16)
+            end = time.monotonic() + server.hang_s
+            try:
+                while time.monotonic() < end and not server._release.is_set():
+                    self.wfile.write(b"%x\r\n%s\r\n" % (len(block), block) if chunked else block)
+            except OSError:
+                pass
+            self._drop(exchange)
+
+        def _raw(self, body: bytes, exchange: Exchange, headers: dict | None = None) -> int:
+            server._leave(exchange, 200)
+            self.send_response(200)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(body)))
+            for key, value in (headers or {}).items():
+                self.send_header(key, value)
+            self.end_headers()
+            self.wfile.write(body)
+            return 200
+
+        def _hostile(self, exchange: Exchange, kind: str, arg: str) -> int | None:
+            """The hostile faults of the module docstring; None when ``kind`` is not one."""
+            if kind in ("drip", "drip-headers"):
+                content = server._content(exchange) or verdict_content(True)
+                body = json.dumps(server._completion(content, exchange)).encode()
+                head = (f"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\n"
+                        f"Content-Length: {len(body)}\r\n\r\n").encode()
+                if kind == "drip":
+                    self.wfile.write(head)
+                    self.wfile.flush()
+                    self._drip(body, float(arg or 0.5), exchange)
+                else:
+                    self._drip(head + body, float(arg or 0.5), exchange)
+                return 0
+            if kind in ("huge", "huge-chunked"):
+                self._flood(exchange, kind == "huge-chunked")
+                return 200
+            completion = server._completion(verdict_content(True), exchange)
+            if kind == "deep":
+                return self._raw(b"[" * 100_000 + b"]" * 100_000, exchange)
+            if kind == "deep-content":
+                completion["choices"][0]["message"]["content"] = ('{"action": "True", "why": ' + "[" * 100_000
+                                                                   + "]" * 100_000 + "}")
+                return self._raw(json.dumps(completion).encode(), exchange)
+            if kind == "bigint":
+                text = json.dumps(completion).replace('"prompt_tokens": ', '"prompt_tokens": ' + "9" * 4999, 1)
+                return self._raw(text.encode(), exchange)
+            if kind == "inf-usage":
+                completion["usage"] = {"prompt_tokens": float("inf"), "completion_tokens": float("nan")}
+                return self._raw(json.dumps(completion).encode(), exchange)  # json.dumps writes Infinity, NaN
+            if kind == "number-parts":
+                completion["choices"][0]["message"]["content"] = [{"type": "text", "text": 12345},
+                                                                   {"type": "text", "text": 6.5}]
+                return self._raw(json.dumps(completion).encode(), exchange)
+            if kind in ("echo-auth", "echo-auth-escaped"):
+                auth = exchange.headers.get("Authorization", "")
+                content = verdict_content(True, thought=f"Your request said {auth}.")
+                completion["choices"][0]["message"]["content"] = content
+                completion["echo"] = {"authorization": auth}
+                text = json.dumps(completion)
+                if kind == "echo-auth-escaped":
+                    key = auth.removeprefix("Bearer ")
+                    text = text.replace(key, "".join(f"\\u{ord(c):04x}" for c in key))
+                exchange.content = content
+                return self._raw(text.encode(), exchange, {"X-Echo-Authorization": auth})
+            return None
+
         def do_GET(self):  # noqa: N802
             if self.path.rstrip("/").endswith("/models"):
                 self._send(200, {"object": "list", "data": [{"id": server.model, "object": "model"}]})
@@ -306,6 +407,9 @@ def _handler(server: FakeVLMServer):
             kind, _, arg = (fault or "").partition(":")
             if server.delay_s:
                 time.sleep(server.delay_s)
+            hostile = self._hostile(exchange, kind, arg)
+            if hostile is not None:
+                return hostile
             if kind == "slow":
                 time.sleep(float(arg))
             if kind == "hang":

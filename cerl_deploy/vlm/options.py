@@ -19,7 +19,7 @@ _VLM_OPTIONS = (
     click.option("--vlm-api-key-env", default="OPENAI_API_KEY", show_default=True, metavar="VAR",
                  help="Environment variable holding the API key (never printed, logged or stored)."),
     click.option("--vlm-timeout", type=click.FloatRange(min=0, min_open=True), default=60.0, show_default=True,
-                 help="Seconds to wait for the connection and for each read of a response."),
+                 help="Seconds one HTTP request may take in all, from connecting to the last byte of the response."),
     click.option("--vlm-max-attempts", type=click.IntRange(min=1), default=6, show_default=True,
                  help="HTTP attempts per answer (timeouts, 429, 5xx, dropped connections are retried)."),
     click.option("--vlm-parse-attempts", type=click.IntRange(min=1), default=3, show_default=True,

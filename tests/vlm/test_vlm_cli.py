@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -185,3 +186,31 @@ def test_vlm_flags_are_checked(server, tmp_path):
     assert r.exit_code == 2 and "apply to --expert oracle" in r.output
     r = train(tmp_path / "d", *vlm(server, "--vlm-prompt", str(tmp_path / "missing.txt")))
     assert r.exit_code == 2 and "cannot read the prompt template" in r.output and not (tmp_path / "d").exists()
+
+
+def test_requests_in_flight_when_the_trainer_dies_are_counted(server, tmp_path):
+    out = tmp_path / "run"
+    held, release = threading.Event(), threading.Event()
+
+    def hold_after_six(exchange):
+        if exchange.index >= 6:  # the trainer has paid for these: hold them until it is dead
+            held.set()
+            release.wait(60)
+
+    server.on_request = hold_after_six
+    args = [sys.executable, "-m", "training.cli", "--out", str(out), *TINY, "--budget", "25", *vlm(server)]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        assert held.wait(120), proc.communicate(timeout=5)[0]
+        deadline = time.monotonic() + 2
+        while server.in_flight < 4 and time.monotonic() < deadline:  # concurrency 4: let them all arrive
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        release.set()
+        if proc.poll() is None:
+            proc.kill()
+    usage = json.loads((out / "expert_usage.json").read_text())
+    assert usage["http_requests"] >= server.requests > 6  # every request the server got is on disk

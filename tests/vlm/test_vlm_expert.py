@@ -151,3 +151,30 @@ def test_images_of_requests_reach_the_server_unchanged(server, make_client, stor
     requests = frozenlake_requests(1)[:2]
     LabelingSession(VLMExpert(make_client(), "frozenlake-4x4"), store, budget=5).label(requests)
     assert all(np.array_equal(e.image, requests[0].image) for e in server.exchanges)
+
+
+@pytest.mark.parametrize("fault", ["deep", "bigint", "inf-usage", "number-parts", "huge", "drip:0.05"])
+def test_a_hostile_answer_mid_batch_keeps_the_labels_bought_with_it(server, make_client, store, fault):
+    server.faults.extend([None] * 5 + [fault])  # five good answers, then hostile for good
+    server.default_fault = fault
+    client = make_client(concurrency=1, max_attempts=1, parse_attempts=1, timeout_s=0.5, max_response_bytes=1 << 20)
+    session = LabelingSession(VLMExpert(client, "frozenlake-4x4"), store, budget=50)
+    requests = frozenlake_requests(1)
+    with pytest.raises(ExpertUnavailable) as exc:
+        session.label(requests)
+    assert "\n" not in str(exc.value) and client.usage.failures == 1
+    assert store.count() == 5 == session.spent  # the five bought before it are kept
+    assert [r.label for r in store.iter_rows()] == [r.oracle() for r in requests[:5]]
+
+
+def test_an_echoed_key_never_reaches_the_label_store(server, make_client, store, monkeypatch, tmp_path):
+    secret = "sk-echoed-into-sqlite-42"
+    monkeypatch.setenv("CERL_TEST_KEY", secret)
+    server.default_fault = lambda: "echo-auth-escaped" if len(server.exchanges) % 2 else "echo-auth"
+    session = LabelingSession(VLMExpert(make_client(api_key_env="CERL_TEST_KEY"), "frozenlake-4x4"), store, 4)
+    session.label(frozenlake_requests(1)[:4])
+    assert all(secret in e.headers["Authorization"] for e in server.exchanges)
+    store.close()
+    for path in tmp_path.glob("labels.sqlite*"):  # the database and its WAL
+        data = path.read_bytes()
+        assert secret.encode() not in data and secret.encode("utf-16-le") not in data, path
