@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from cerl_deploy import safe_json
 from cerl_deploy.errors import CerlError
 
 FORMAT = "cerl-bundle"
@@ -47,12 +48,13 @@ MEMBERS = (TREE, VOCAB, MODEL)
 MiB = 1 << 20
 MAX_MEMBER_BYTES = {MANIFEST: 1 * MiB, TREE: 16 * MiB, VOCAB: 16 * MiB, MODEL: 1024 * MiB}
 """Uncompressed size caps per member (the Table 3 network is about 26 MiB in fp32)."""
+MAX_VOCABULARY = 65_536
+"""Queries of a vocabulary at most (a tree has tens; the model's output has one column per query)."""
 MAX_ENTRIES = 64
 """More entries than this is not a bundle (and not worth listing one by one)."""
 
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)  # fixed timestamps: the same inputs give the same bytes
 _CHUNK = 1 * MiB
-_TOO_DEEP = "JSON nested too deeply to parse"  # json recurses per level: 100k '[' exhaust the stack
 
 
 class BundleError(CerlError):
@@ -87,11 +89,9 @@ def write_bundle(path: str | Path, *, tree_json: str, vocabulary: list[str], mod
     if not isinstance(tree_json, str):
         raise BundleError(f"{source}: {TREE}: the tree must be JSON text (str), got {type(tree_json).__name__}")
     try:
-        json.loads(tree_json)
+        safe_json.loads(tree_json)
     except json.JSONDecodeError as exc:
         raise BundleError(f"{source}: {TREE}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
-    except RecursionError:
-        raise BundleError(f"{source}: {TREE}: {_TOO_DEEP}") from None
     check_vocabulary(vocabulary, source)
     if not isinstance(model_onnx, (bytes, bytearray, memoryview)) or not len(model_onnx):
         raise BundleError(f"{source}: {MODEL}: expected the non-empty bytes of an ONNX model")
@@ -296,28 +296,55 @@ def _read_manifest(raw: bytes, source: str) -> dict[str, Any]:
             raise BundleError(f"{where}: {name}: sha256 must be 64 lowercase hex digits, got {digest!r}")
     if not isinstance(manifest.get("info", {}), dict):
         raise BundleError(f"{where}: \"info\" must be an object")
+    _check_info_text(manifest.get("info", {}), where)
     manifest.setdefault("info", {})
     return manifest
+
+
+def _check_info_text(info: dict, where: str) -> None:
+    """Every key and string in ``info`` is printable text (it is shown by the CLIs)."""
+    stack: list[tuple[str, Any]] = [("$.info", info)]
+    while stack:
+        path, value = stack.pop()
+        if isinstance(value, str):
+            problem = safe_json.text_problem(value)
+            if problem:
+                raise BundleError(f"{where}: {path}: the text {problem}")
+        elif isinstance(value, dict):
+            for key, item in value.items():
+                problem = safe_json.text_problem(key)
+                if problem:
+                    raise BundleError(f"{where}: {path}: a key {problem}")
+                stack.append((safe_json.json_path_key(path, key), item))
+        elif isinstance(value, list):
+            stack.extend((f"{path}[{i}]", item) for i, item in enumerate(value))
 
 
 def _parse_json(raw: bytes, where: str) -> Any:
     """A member's UTF-8 JSON, or a one-line :class:`BundleError` naming ``where``."""
     try:
-        return json.loads(raw.decode("utf-8"))
+        # strict: NaN, 5,000-digit integers and 100k '[' are invalid JSON, not ValueError/RecursionError
+        return safe_json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise BundleError(f"{where}: not valid UTF-8 JSON ({_first_line(exc)})") from None
-    except RecursionError:
-        raise BundleError(f"{where}: {_TOO_DEEP}") from None
 
 
 def check_vocabulary(vocabulary: Any, where: str) -> None:
-    """What a deployable vocabulary is: a non-empty list of distinct, non-empty query strings."""
+    """What a deployable vocabulary is: a non-empty list of distinct, non-empty query strings of
+    printable text (no lone surrogate, control character or terminal escape: see
+    :func:`cerl_deploy.safe_json.text_problem`)."""
     if (not isinstance(vocabulary, (list, tuple)) or not vocabulary
             or not all(isinstance(q, str) and q for q in vocabulary)):
         raise BundleError(f"{where}: the vocabulary must be a non-empty list of query strings")
+    if len(vocabulary) > MAX_VOCABULARY:
+        raise BundleError(f"{where}: the vocabulary lists {len(vocabulary):,} queries; at most {MAX_VOCABULARY:,}")
+    for i, query in enumerate(vocabulary):
+        problem = safe_json.text_problem(query)
+        if problem:
+            raise BundleError(f"{where}: $[{i}]: the query {problem}")
     if len(set(vocabulary)) != len(vocabulary):
         dup = next(q for i, q in enumerate(vocabulary) if q in vocabulary[:i])
-        raise BundleError(f"{where}: the vocabulary lists the query {dup!r} twice")
+        raise BundleError(f"{where}: the vocabulary lists the query {dup[:80]!r} twice")
 
 
 def _first_line(exc: BaseException) -> str:

@@ -19,7 +19,12 @@ Node types and their keys (any other key is an error):
 | ``condition`` | ``function``: the natural-language query | succeeds when the query is answered true |
 | ``action`` | ``function``: the action's label | succeeds and emits the action |
 
-Every node also has ``type`` and a non-empty ``name`` (names need not be unique). Node ids are
+Every node also has ``type`` and a non-empty ``name`` (names need not be unique). Names, queries
+and action labels are printable text: a lone surrogate (not UTF-8), a newline, a terminal escape
+or any other control or format character is refused here, at parse time, so that nothing that
+prints or serialises a tree later can crash or forge a line. The JSON itself is read strictly
+(:mod:`cerl_deploy.safe_json`): ``NaN``/``Infinity``, integers past 4,300 digits and documents
+nested past 512 levels are invalid JSON, reported like any other. Node ids are
 preorder indices, so they are stable for a given file. The query vocabulary is the ordered list of
 distinct condition strings (first appearance in preorder); a query's id is its index.
 
@@ -36,6 +41,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from cerl_deploy.errors import TreeError
+from cerl_deploy.safe_json import json_path_key, loads, text_problem
 
 COMPOSITES = ("selector", "sequence", "parallel")
 DECORATORS = ("inverter", "success_is_failure", "failure_is_success")
@@ -111,13 +117,11 @@ class TreeSpec:
     @classmethod
     def from_json(cls, text: str, source: str = "<tree>") -> "TreeSpec":
         try:
-            data = json.loads(text, object_pairs_hook=_Object.from_pairs)
+            # strict: 100k '[' (which exhaust json's stack), NaN, 5,000-digit integers are all
+            # invalid JSON here, reported on the one-line path below
+            data = loads(text, object_pairs_hook=_Object.from_pairs)
         except json.JSONDecodeError as exc:
             raise TreeError(source, f"line {exc.lineno} column {exc.colno}", f"invalid JSON: {exc.msg}") from None
-        except RecursionError:
-            # json recurses once per nesting level, so e.g. 100k '[' exhaust the stack before
-            # MAX_DEPTH can be checked; it is still a bad file, not a crash.
-            raise TreeError(source, "", "invalid JSON: nested too deeply to parse") from None
         return cls.from_dict(data, source)
 
     @classmethod
@@ -180,27 +184,33 @@ class _Builder:
     def fail(self, path: str, message: str) -> TreeError:
         return TreeError(self.source, path, message)
 
+    def check_text(self, text: str, path: str, what: str) -> None:
+        problem = text_problem(text)
+        if problem:
+            raise self.fail(path, f"{what} {problem}")
+
     def node(self, data: Any, path: str, depth: int) -> Node:
         if depth > MAX_DEPTH:
             raise self.fail(path, f"tree nested deeper than {MAX_DEPTH} levels")
         if not isinstance(data, dict):
             raise self.fail(path, f"expected a node (JSON object), got {_json_kind(data)}")
         if getattr(data, "duplicates", ()):
-            raise self.fail(f"{path}.{data.duplicates[0]}", "duplicate key")
+            raise self.fail(json_path_key(path, data.duplicates[0]), "duplicate key")
         if "type" not in data:
             raise self.fail(path, "missing 'type'")
         raw_type = data["type"]
         if not isinstance(raw_type, str) or raw_type not in NODE_TYPES:
-            raise self.fail(f"{path}.type", f"unknown node type {raw_type!r}; expected one of {', '.join(NODE_TYPES)}")
+            raise self.fail(f"{path}.type", f"unknown node type {_shown(raw_type)}; expected one of {', '.join(NODE_TYPES)}")
         kind = ALIASES.get(raw_type, raw_type)
         unknown = sorted(set(data) - _KEYS[kind])
         if unknown:
             allowed = ", ".join(sorted(_KEYS[kind]))
-            raise self.fail(f"{path}.{unknown[0]}", f"unknown key for a {raw_type} node (allowed: {allowed})")
+            raise self.fail(json_path_key(path, unknown[0]), f"unknown key for a {raw_type} node (allowed: {allowed})")
         name = data.get("name")
         if not isinstance(name, str) or not name.strip():
             raise self.fail(f"{path}.name" if "name" in data else path,
                             "missing 'name'" if "name" not in data else "'name' must be a non-empty string")
+        self.check_text(name, f"{path}.name", "'name'")
         node_id = self.next_id
         self.next_id += 1
         if kind in LEAVES:
@@ -210,7 +220,7 @@ class _Builder:
         if kind == "parallel":
             policy = data.get("policy", "success_on_all")
             if policy not in PARALLEL_POLICIES:
-                raise self.fail(f"{path}.policy", f"unknown parallel policy {policy!r}; expected one of {', '.join(PARALLEL_POLICIES)}")
+                raise self.fail(f"{path}.policy", f"unknown parallel policy {_shown(policy)}; expected one of {', '.join(PARALLEL_POLICIES)}")
         return Node(id=node_id, type=kind, name=name, path=path, policy=policy, children=children)
 
     def leaf(self, data: dict, path: str, node_id: int, kind: str, name: str) -> Node:
@@ -220,6 +230,7 @@ class _Builder:
         function = data["function"]
         if not isinstance(function, str) or not function.strip():
             raise self.fail(f"{path}.function", f"the {kind}'s {what} must be a non-empty string")
+        self.check_text(function, f"{path}.function", f"the {kind}'s {what}")
         query_id = None
         if kind == "condition":
             query_id = self.vocabulary.setdefault(function, len(self.vocabulary))
@@ -241,6 +252,12 @@ class _Builder:
         if kind in DECORATORS and len(raw) != 1:
             raise self.fail(f"{path}.children", f"a {raw_type} decorator takes exactly one child, got {len(raw)}")
         return tuple(self.node(c, f"{path}.children[{i}]", depth + 1) for i, c in enumerate(raw))
+
+
+def _shown(value: Any) -> str:
+    """A value for an error line: its repr (which escapes what is not printable), cut short."""
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
 
 
 def _json_kind(value: Any) -> str:

@@ -76,5 +76,6 @@ def test_deeply_nested_json_is_one_line_exit_2(write_tree, opening):
     path = write_tree(opening * 100_000)
     proc = subprocess.run([sys.executable, "-m", "cerl_deploy.cli.check", str(path)], capture_output=True, text=True)
     assert proc.returncode == 2
-    assert proc.stderr.strip() == f"Error: {path}: invalid JSON: nested too deeply to parse"
+    assert proc.stderr.strip() == (f"Error: {path}: line 1 column 1: invalid JSON: nested too deeply to parse "
+                                   "(more than 512 levels)")
     assert "Traceback" not in proc.stderr + proc.stdout

@@ -307,4 +307,62 @@ def test_deeply_nested_json_member(good, tmp_path, member):
     bad = rewritten(good, tmp_path, members=members)
     with pytest.raises(BundleError) as exc:
         read_bundle(bad)
-    assert str(exc.value) == f"{bad}: {member}: JSON nested too deeply to parse"
+    assert str(exc.value).startswith(f"{bad}: {member}: not valid UTF-8 JSON (nested too deeply to parse")
+
+
+BIG_INT = "9" * 5000  # past Python's 4,300-digit int-string limit
+
+
+def with_member(good, tmp_path, member, data: bytes):
+    """``good`` with ``member`` replaced by ``data`` and the manifest's hash updated to match."""
+    manifest = json.loads(zip_members(good)["manifest.json"])
+    manifest["members"][member] = sha256_hex(data)
+    return rewritten(good, tmp_path, members={member: data, "manifest.json": json.dumps(manifest).encode()})
+
+
+@pytest.mark.parametrize("query", ["\\ud800", "two\\nlines", "\\u001b]0;owned\\u0007", "\\u202e"])
+def test_a_hostile_query_in_the_vocabulary_is_refused_with_its_index(good, tmp_path, query):
+    vocab = json.dumps(list(SPEC.vocabulary)).replace('"]', f'", "{query}"]').encode()
+    bad = with_member(good, tmp_path, "vocab.json", vocab)
+    with pytest.raises(BundleError) as exc:
+        read_bundle(bad)
+    one_line_error(exc, f"{bad}: vocab.json: $[{len(SPEC.vocabulary)}]: the query holds")
+    with pytest.raises(BundleError):
+        write_bundle(tmp_path / "w.cerl", tree_json=SPEC.canonical_json(), model_onnx=MODEL,
+                     vocabulary=[*SPEC.vocabulary, json.loads(f'"{query}"')])
+
+
+@pytest.mark.parametrize("member, data", [
+    ("vocab.json", f'["a", {BIG_INT}]'.encode()),
+    ("vocab.json", b'["a", NaN]'),
+    ("tree.json", f'{{"type": "action", "name": "A", "function": "GO", "x": {BIG_INT}}}'.encode()),
+])
+def test_hostile_json_numbers_in_members_are_one_line(good, tmp_path, member, data):
+    bad = with_member(good, tmp_path, member, data)
+    with pytest.raises(BundleError) as exc:
+        read_bundle(bad)
+    one_line_error(exc, f"{bad}: {member}: not valid UTF-8 JSON")
+
+
+@pytest.mark.parametrize("change", [
+    lambda m: m.__setitem__("format_version", "BIG"),
+    lambda m: m["info"].__setitem__("task", "frozen\nlake"),
+    lambda m: m["info"].__setitem__("a\u001bkey", 1),
+    lambda m: m["info"].__setitem__("list", ["ok", "\ud800"]),
+])
+def test_hostile_manifests_are_one_line(good, tmp_path, change):
+    manifest = json.loads(zip_members(good)["manifest.json"])
+    change(manifest)
+    raw = json.dumps(manifest).replace('"BIG"', BIG_INT).encode()
+    bad = rewritten(good, tmp_path, members={"manifest.json": raw})
+    with pytest.raises(BundleError) as exc:
+        read_bundle(bad)
+    one_line_error(exc, f"{bad}: manifest.json: ")
+
+
+def test_a_vocabulary_past_the_cap_is_refused(good, tmp_path):
+    vocab = json.dumps([f"q{i}" for i in range(bundle_mod.MAX_VOCABULARY + 1)]).encode()
+    bad = with_member(good, tmp_path, "vocab.json", vocab)
+    with pytest.raises(BundleError) as exc:
+        read_bundle(bad)
+    one_line_error(exc, "queries; at most 65,536")
