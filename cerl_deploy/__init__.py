@@ -19,6 +19,11 @@ from cerl_deploy.executor import Executor, TickResult, Visit
 
 __version__ = "0.1.0"
 
+MAX_IMAGE_SIZE = 2048
+"""Largest image side anything here allocates for (an env's frame, a model's ``cerl.image_size``):
+a 2048x2048 RGB frame is 12 MiB; the paper's models take 128. Sizes read from files and options
+are checked against it before any allocation."""
+
 _LAZY = {
     "Runtime": "cerl_deploy.runtime",
     "Decision": "cerl_deploy.decision",

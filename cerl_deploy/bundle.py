@@ -155,13 +155,15 @@ def _read_verified(path: str | Path) -> tuple[Bundle, dict[str, bytes]]:
         entries = _checked_entries(zf, source)
         manifest_raw = _read_member(zf, entries[MANIFEST], source)
         manifest = _read_manifest(manifest_raw, source)
+        # Hash every member while streaming it (bounded memory) before any is held whole: a
+        # small zip declaring a 1000 MiB member costs a pass over it, not 1000 MiB, when its hash
+        # is wrong. The verified members are then read, and hashed again as they are (the file
+        # may change between the passes).
+        for name in MEMBERS:
+            _check_digest(name, _stream_digest(zf, entries[name], source), manifest, source)
         data = {name: _read_member(zf, entries[name], source) for name in MEMBERS}
     for name in MEMBERS:
-        actual = sha256_hex(data[name])
-        expected = manifest["members"][name]
-        if not hmac.compare_digest(actual, expected):
-            raise BundleError(f"{source}: {name}: sha256 mismatch (manifest {expected[:16]}..., "
-                              f"content {actual[:16]}...): the bundle was modified or damaged")
+        _check_digest(name, sha256_hex(data[name]), manifest, source)
     _parse_json(data[TREE], f"{source}: {TREE}")
     tree_json = data[TREE].decode("utf-8")  # valid UTF-8: it just parsed
     vocabulary = _parse_json(data[VOCAB], f"{source}: {VOCAB}")
@@ -252,26 +254,47 @@ def _check_name(name: str, source: str) -> None:
         raise BundleError(f"{source}: {shown}: irregular member path; refusing")
 
 
-def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, source: str) -> bytes:
-    """The member's bytes, read in bounded chunks: never more than its cap, whatever the header says."""
+def _chunks(zf: zipfile.ZipFile, info: zipfile.ZipInfo, source: str):
+    """The member's bytes in pieces of at most 1 MiB: never more than its cap, whatever the header says."""
     cap = MAX_MEMBER_BYTES[info.filename]
-    chunks: list[bytes] = []
     total = 0
     try:
         with zf.open(info) as fh:
             while True:
                 chunk = fh.read(min(_CHUNK, cap + 1 - total))
                 if not chunk:
-                    break
-                chunks.append(chunk)
+                    return
                 total += len(chunk)
                 if total > cap:
                     raise BundleError(f"{source}: {info.filename}: more than {cap} bytes uncompressed; refusing")
+                yield chunk
     except BundleError:
         raise
     except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, NotImplementedError, OSError) as exc:
         raise BundleError(f"{source}: {info.filename}: damaged zip data ({_first_line(exc)})") from None
-    return b"".join(chunks)
+
+
+def _stream_digest(zf: zipfile.ZipFile, info: zipfile.ZipInfo, source: str) -> str:
+    """sha256 hex of the member, read in bounded pieces and never held whole."""
+    digest = hashlib.sha256()
+    for chunk in _chunks(zf, info, source):
+        digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _check_digest(name: str, actual: str, manifest: dict[str, Any], source: str) -> None:
+    expected = manifest["members"][name]
+    if not hmac.compare_digest(actual, expected):
+        raise BundleError(f"{source}: {name}: sha256 mismatch (manifest {expected[:16]}..., "
+                          f"content {actual[:16]}...): the bundle was modified or damaged")
+
+
+def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, source: str) -> bytes:
+    """The member's bytes: pieces go into one growing buffer (not a list of pieces, then a join)."""
+    buffer = bytearray()
+    for chunk in _chunks(zf, info, source):
+        buffer += chunk
+    return bytes(buffer)  # a second copy for a moment, of a member whose hash has been checked
 
 
 def _read_manifest(raw: bytes, source: str) -> dict[str, Any]:

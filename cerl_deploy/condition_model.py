@@ -35,6 +35,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import onnxruntime as ort
 
+from cerl_deploy import MAX_IMAGE_SIZE, safe_json
 from cerl_deploy.errors import CerlError
 
 FORMAT_VERSION = "1"
@@ -42,6 +43,8 @@ META_PREFIX = "cerl."
 REQUIRED_METADATA = ("format_version", "vocabulary", "image_size")
 INPUT_NAME = "images"
 OUTPUT_NAME = "probs"
+MAX_VOCABULARY = 65_536
+"""Queries of a vocabulary at most (a tree has tens)."""
 SPILL_BYTES = 1 << 20
 """Models from bytes at least this large are loaded through a temporary file (less resident memory)."""
 
@@ -148,28 +151,35 @@ class ModelMetadata:
         version = get("format_version")
         if version != FORMAT_VERSION:
             raise ModelError(f"{source}: cerl.format_version is {version!r}, this runtime reads {FORMAT_VERSION!r}")
+        for key, value in meta.items():  # provenance is printed: no control characters, surrogates
+            problem = safe_json.text_problem(str(key)) or (
+                None if key == META_PREFIX + "vocabulary" else safe_json.text_problem(str(value)))
+            if str(key).startswith(META_PREFIX) and problem:
+                raise ModelError(f"{source}: metadata {str(key)[:60]!r} {problem}")
         try:
-            vocabulary = json.loads(get("vocabulary"))
+            vocabulary = safe_json.loads(get("vocabulary"))
         except json.JSONDecodeError as exc:
             raise ModelError(f"{source}: cerl.vocabulary is not valid JSON ({exc.msg})") from None
-        except RecursionError:  # json recurses per nesting level
-            raise ModelError(f"{source}: cerl.vocabulary is not valid JSON (nested too deeply to parse)") from None
         if (not isinstance(vocabulary, list) or not vocabulary
                 or not all(isinstance(q, str) and q for q in vocabulary)):
             raise ModelError(f"{source}: cerl.vocabulary must be a non-empty JSON list of query strings")
+        if len(vocabulary) > MAX_VOCABULARY:
+            raise ModelError(f"{source}: cerl.vocabulary lists {len(vocabulary):,} queries; at most {MAX_VOCABULARY:,}")
+        for i, query in enumerate(vocabulary):
+            problem = safe_json.text_problem(query)
+            if problem:
+                raise ModelError(f"{source}: cerl.vocabulary: $[{i}]: the query {problem}")
         if len(set(vocabulary)) != len(vocabulary):
             dup = next(q for i, q in enumerate(vocabulary) if q in vocabulary[:i])
-            raise ModelError(f"{source}: cerl.vocabulary lists the query {dup!r} twice")
-        try:
-            image_size = int(get("image_size"))
-            if image_size < 1:
-                raise ValueError
-        except ValueError:
-            raise ModelError(f"{source}: cerl.image_size must be a positive integer, got {get('image_size')!r}") from None
+            raise ModelError(f"{source}: cerl.vocabulary lists the query {dup[:80]!r} twice")
+        image_size = _bounded_int(get("image_size"), 1, MAX_IMAGE_SIZE)
+        if image_size is None:
+            raise ModelError(f"{source}: cerl.image_size must be an integer from 1 to {MAX_IMAGE_SIZE}, "
+                             f"got {get('image_size')[:40]!r}")
         count = get("parameter_count")
         return cls(format_version=version, vocabulary=tuple(vocabulary), image_size=image_size,
                    task=get("task"), tree_sha256=get("tree_sha256"), method=get("method"),
-                   parameter_count=int(count) if count.isdigit() else None,
+                   parameter_count=_bounded_int(count, 0, 10**15),
                    package_version=get("package_version"), export_time=get("export_time"),
                    precision=get("precision", "fp32") or "fp32", raw=dict(meta))
 
@@ -340,6 +350,16 @@ def _check_signature(session: ort.InferenceSession, metadata: ModelMetadata, sou
         raise ModelError(f"{source}: output {out.name!r} has {out.shape[1]} columns but cerl.vocabulary lists "
                          f"{len(metadata.vocabulary)} queries")
     return inp.name, out.name
+
+
+def _bounded_int(text: str, low: int, high: int) -> int | None:
+    """``text`` as an integer in ``[low, high]``, or None (checked by length before ``int()``:
+    an integer string past the interpreter's digit limit raises in ``int()`` itself)."""
+    text = text.strip()
+    if not text.isascii() or not text.isdigit() or len(text) > len(str(high)):
+        return None
+    value = int(text)
+    return value if low <= value <= high else None
 
 
 def _first_line(exc: BaseException) -> str:

@@ -14,6 +14,7 @@ from contextlib import ExitStack
 
 import click
 
+from cerl_deploy import MAX_IMAGE_SIZE
 from cerl_deploy.checker import check_tree
 from cerl_deploy.cli import reports_errors, write_json
 from cerl_deploy.envs import TASKS, get_task, make_env
@@ -48,7 +49,7 @@ DEFAULT_IMAGE_SIZE = 128
 @click.option("--episodes", type=click.IntRange(min=1), default=100, show_default=True)
 @click.option("--seed-base", type=int, default=EVAL_SEED_BASE, show_default=True,
               help="Episode i is reset with seed SEED_BASE + i (the fixed evaluation episodes).")
-@click.option("--image-size", type=click.IntRange(min=8), default=None,
+@click.option("--image-size", type=click.IntRange(min=8, max=MAX_IMAGE_SIZE), default=None,
               help=f"Env image size (expert mode, default {DEFAULT_IMAGE_SIZE}); a model fixes its own.")
 @click.option("--mode", type=click.Choice(["fused", "lazy"]), default="fused", show_default=True,
               help="fused: one model call per tick; lazy: one per visited condition.")

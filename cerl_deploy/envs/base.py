@@ -27,6 +27,7 @@ import numpy as np
 from gymnasium import spaces
 from PIL import Image
 
+from cerl_deploy import MAX_IMAGE_SIZE
 from cerl_deploy.errors import CerlError, UnknownQueryError
 
 Predicate = Callable[[Any], bool]
@@ -60,8 +61,8 @@ class CerlEnv(gym.Env[np.ndarray, np.int64]):
         cls.ORACLE = oracle
 
     def __init__(self, image_size: int = 128, max_steps: int = 100, render_mode: str | None = "rgb_array"):
-        if image_size < 8:
-            raise CerlError(f"image_size must be at least 8, got {image_size}")
+        if not 8 <= image_size <= MAX_IMAGE_SIZE:
+            raise CerlError(f"image_size must be from 8 to {MAX_IMAGE_SIZE}, got {image_size}")
         if render_mode not in (None, "rgb_array"):
             raise CerlError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
         self.image_size = int(image_size)

@@ -98,7 +98,7 @@ def test_no_metadata(tmp_path):
     ({"cerl.vocabulary": "[not json"}, "cerl.vocabulary is not valid JSON"),
     ({"cerl.vocabulary": json.dumps({"a": 1})}, "must be a non-empty JSON list"),
     ({"cerl.vocabulary": json.dumps(["a", "a", "b"])}, "lists the query 'a' twice"),
-    ({"cerl.image_size": "big"}, "cerl.image_size must be a positive integer"),
+    ({"cerl.image_size": "big"}, "cerl.image_size must be an integer from 1 to 2048"),
     ({"cerl.image_size": "20"}, "has shape ['batch', 16, 16, 3] but cerl.image_size is 20"),
     ({"cerl.vocabulary": json.dumps(["a", "b"])}, "'probs' has 3 columns but cerl.vocabulary lists 2"),
 ])
