@@ -28,6 +28,16 @@ row comes again; py_trees runs once per distinct row. This takes the traversal f
 microseconds to about one. ``cache=False`` runs py_trees on every tick; profiling nodes
 (``profile_nodes=True``) does too, since it times each condition py_trees asks for.
 
+NaN probabilities (a broken or overflowing model): ``p >= threshold`` is False for NaN, so a NaN
+would silently read as "no". ``nan_policy`` decides instead, for the conditions a tick *visits*:
+
+- ``"raise"`` (default): :class:`NaNProbability`, one line naming the queries; nothing is acted on;
+- ``"false"`` / ``"true"``: the condition reads as that answer, and :attr:`Runtime.nan_ticks`
+  counts the ticks where it happened (so a report can say how often).
+
+A NaN in a query the tick does not visit changes no decision and is ignored in every mode (lazy
+mode does not even compute it), so fused and lazy decide, and raise, alike.
+
 A :class:`Runtime` is not thread-safe (the executor keeps per-tick scratch); :meth:`Runtime.fork`
 gives another one sharing the same onnxruntime session, which is.
 """
@@ -48,9 +58,14 @@ from cerl_deploy.executor import Executor, TickResult
 from cerl_deploy.tree import TreeSpec
 
 MODES = ("fused", "lazy")
+NAN_POLICIES = ("raise", "false", "true")
 DEFAULT_THRESHOLD = 0.5
 CACHE_LIMIT = 1 << 16
 """At most this many distinct rows of answers are remembered (then new rows run py_trees uncached)."""
+
+
+class NaNProbability(CerlError):
+    """The model gave NaN for a condition a tick visited, and the runtime's ``nan_policy`` is ``"raise"``."""
 
 
 class Runtime:
@@ -58,9 +73,14 @@ class Runtime:
 
     def __init__(self, tree: TreeSpec, model: ConditionModel, *, mode: str = "fused",
                  threshold: float = DEFAULT_THRESHOLD, thresholds: Mapping[str, float] | None = None,
-                 profile_nodes: bool = False, cache: bool = True):
+                 profile_nodes: bool = False, cache: bool = True, nan_policy: str = "raise"):
         if mode not in MODES:
             raise CerlError(f"unknown runtime mode {mode!r}; expected one of {', '.join(MODES)}")
+        if nan_policy not in NAN_POLICIES:
+            raise CerlError(f"unknown nan_policy {nan_policy!r}; expected one of {', '.join(NAN_POLICIES)}")
+        self.nan_policy = nan_policy
+        self.nan_ticks = 0
+        """Ticks in which a visited condition's p(true) was NaN (read per ``nan_policy``)."""
         self.tree = tree
         self.model = model
         self.mode = mode
@@ -104,7 +124,7 @@ class Runtime:
         """Another runtime on the same session (for another thread, or another mode)."""
         threshold, thresholds = self._threshold_arg
         kwargs = dict(mode=self.mode, threshold=threshold, thresholds=thresholds, profile_nodes=self.profile_nodes,
-                      cache=self.cache)
+                      cache=self.cache, nan_policy=self.nan_policy)
         kwargs.update(changes)
         return Runtime(self.tree, self.model, **kwargs)
 
@@ -150,9 +170,11 @@ class Runtime:
         t2 = perf_counter()
         if not self._identity:
             p = p[self.columns]
-        row = (p >= self.thresholds).tolist()
+        row = self._answers(p)
         if self.profile_nodes:
-            return self._tick_profiled(row.__getitem__, t0, t1, t2, p)
+            decision = self._tick_profiled(row.__getitem__, t0, t1, t2, p)
+            self._check_nan(p, decision.trace)
+            return decision
         t3 = perf_counter()
         if self.cache:
             key = tuple(row)
@@ -162,8 +184,30 @@ class Runtime:
         else:
             result = self._executor.tick(row.__getitem__)
         t4 = perf_counter()
+        self._check_nan(p, result)
         latency = TickLatency(t0, t4 - t0, t2 - t1, t4 - t3, (t1 - t0) + (t3 - t2), 1, 1)
         return Decision(result.action, result, latency, p)
+
+    def _answers(self, p: np.ndarray) -> list:
+        """The thresholded answers of a row ``[V]`` or rows ``[N, V]``; NaN reads per ``nan_policy``
+        (as False for "raise": :meth:`_check_nan` then raises if a visited one was NaN)."""
+        answers = p >= self.thresholds
+        if self.nan_policy == "true":
+            answers |= np.isnan(p)
+        return answers.tolist()
+
+    def _check_nan(self, p: np.ndarray, result: TickResult) -> None:
+        """Apply ``nan_policy`` to the conditions ``result`` visited (``p``: the tick's row)."""
+        if not np.isnan(p).any():  # the common case: one vectorised test
+            return
+        bad = [v.query_id for v in result.visits if math.isnan(p[v.query_id])]
+        if not bad:
+            return
+        if self.nan_policy == "raise":
+            queries = ", ".join(repr(self.tree.vocabulary[q]) for q in dict.fromkeys(bad))
+            raise NaNProbability(f"{self.model.source}: the model gave p(true) = NaN for {queries}; no action "
+                                 "is taken on it (Runtime(nan_policy='false' or 'true') reads NaN as that answer)")
+        self.nan_ticks += 1
 
     def _remember(self, key: tuple[bool, ...], row: list[bool]) -> TickResult:
         result = self._executor.tick(row.__getitem__)
@@ -171,16 +215,21 @@ class Runtime:
             self._cache[key] = result
         return result
 
-    def _traverse_rows(self, rows: list[list[bool]]) -> list[TickResult]:
+    def _traverse_rows(self, p: np.ndarray) -> list[TickResult]:
+        rows = self._answers(p)
         if not self.cache:
             tick = self._executor.tick
-            return [tick(row.__getitem__) for row in rows]
-        get, remember = self._cache.get, self._remember
-        out = []
-        for row in rows:
-            key = tuple(row)
-            result = get(key)
-            out.append(result if result is not None else remember(key, row))
+            out = [tick(row.__getitem__) for row in rows]
+        else:
+            get, remember = self._cache.get, self._remember
+            out = []
+            for row in rows:
+                key = tuple(row)
+                result = get(key)
+                out.append(result if result is not None else remember(key, row))
+        if np.isnan(p).any():
+            for probs, result in zip(p, out):
+                self._check_nan(probs, result)
         return out
 
     def clear_cache(self) -> None:
@@ -213,6 +262,7 @@ class Runtime:
         model_time = 0.0
         calls = 0
         times: list[float] | None = [] if self.profile_nodes else None
+        nan_answer = self.nan_policy == "true"
 
         def decide(query_id: int) -> bool:
             nonlocal model_time, calls
@@ -225,11 +275,14 @@ class Runtime:
             if times is not None:
                 times.append(s)
                 times.append(e)
+            if p != p:  # NaN: answered per nan_policy; "raise" raises after the tick, not inside py_trees
+                return nan_answer
             return p >= thresholds[query_id]
 
         t1 = perf_counter()
         result = self._executor.tick(decide)
         t2 = perf_counter()
+        self._check_nan(probs, result)
         latency = TickLatency(t0, t2 - t0, model_time, (t2 - t1) - model_time, t1 - t0, calls, 1)
         return Decision(result.action, result, latency, probs, tuple(times) if times is not None else None)
 
@@ -247,11 +300,10 @@ class Runtime:
         t2 = perf_counter()
         if not self._identity:
             p = p[:, self.columns]
-        rows = (p >= self.thresholds).tolist()
         t3 = perf_counter()
-        results = self._traverse_rows(rows)
+        results = self._traverse_rows(p)
         t4 = perf_counter()
-        n = len(rows)
+        n = len(results)
         latency = TickLatency(t0, t4 - t0, t2 - t1, t4 - t3, (t1 - t0) + (t3 - t2), 1, n)
         return [Decision(r.action, r, latency, p[i]) for i, r in enumerate(results)]
 
@@ -263,7 +315,7 @@ class Runtime:
         p = self._run(batch)
         if not self._identity:
             p = p[:, self.columns]
-        return [r.action for r in self._traverse_rows((p >= self.thresholds).tolist())]
+        return [r.action for r in self._traverse_rows(p)]
 
     def __repr__(self) -> str:
         return (f"Runtime({self.tree.source!r}, {self.model.source!r}, mode={self.mode!r}, "
@@ -309,4 +361,4 @@ def load(path: str | Path, **kwargs: Any) -> Runtime:
     return Runtime.load(path, **kwargs)
 
 
-__all__ = ["Decision", "MODES", "Runtime", "SessionSettings", "TickLatency", "match_vocabulary"]
+__all__ = ["Decision", "MODES", "NAN_POLICIES", "NaNProbability", "Runtime", "SessionSettings", "TickLatency", "match_vocabulary"]

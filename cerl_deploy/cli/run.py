@@ -57,6 +57,9 @@ DEFAULT_IMAGE_SIZE = 128
               help="onnxruntime intra-op threads (default 1; 0 = one per physical core).")
 @click.option("--threshold", type=click.FloatRange(0.0, 1.0), default=0.5, show_default=True,
               help="A condition is true when p(true) >= THRESHOLD.")
+@click.option("--nan-policy", type=click.Choice(["raise", "false", "true"]), default="raise", show_default=True,
+              help="When the model gives NaN for a visited condition: stop with an error, or read it as "
+                   "false / true (the ticks where that happened are counted in the report).")
 @click.option("--node-profile/--no-node-profile", default=True, show_default=True,
               help="Time every condition node (py_trees then runs every tick; without it the runtime "
                    "reuses remembered traversals, as an embedded runtime does).")
@@ -72,7 +75,7 @@ DEFAULT_IMAGE_SIZE = 128
 def main(tree_path: str | None, model_path: str | None, bundle_path: str | None, env_name: str | None,
          expert: str | None, expert_noise: float, expert_noise_query: tuple[str, ...], expert_seed: int,
          episodes: int, seed_base: int, image_size: int | None, mode: str,
-         threads: int | None, threshold: float, node_profile: bool, json_path: str | None,
+         threads: int | None, threshold: float, nan_policy: str, node_profile: bool, json_path: str | None,
          trace_path: str | None, rerun_path: str | None, rerun_spawn: bool, no_check: bool,
          **vlm_settings) -> None:
     """Run greedy episodes and report success, decision accuracy, return, length and latency.
@@ -97,7 +100,8 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
 
     if use_model:
         runtime, spec, env_name, image_size = _load_model(tree_path, model_path, bundle_path, env_name,
-                                                          image_size, mode, threads, threshold, node_profile)
+                                                          image_size, mode, threads, threshold, node_profile,
+                                                          nan_policy)
         decider, who = runtime, f"model {bundle_path or model_path} ({mode})"
     else:
         expert = expert or "oracle"
@@ -167,6 +171,9 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
                f"(seeds {seed_base}..{seed_base + played - 1}) | image {image_size}x{image_size}")
     if graded and unanswerable:
         click.echo(f"note: {env_name}'s oracle cannot answer {unanswerable[0]!r}: no decision accuracy")
+    if runtime is not None and runtime.nan_ticks:
+        click.echo(f"note: in {runtime.nan_ticks} ticks the model gave NaN for a visited condition, read as "
+                   f"{nan_policy} (--nan-policy)")
     if runtime is not None and not runtime.tree_matches_model:
         click.echo("note: the tree differs from the one the model was exported with (matched by query text)")
     click.echo(format_report(report, oracle_mode=not use_model and expert != "vlm"))
@@ -189,7 +196,8 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
             data.update(vlm={k: v for k, v in vlm_config.to_dict().items() if k != "prompt_file"},
                         expert_usage=client.usage.to_dict())
         if runtime is not None:
-            data.update(model=bundle_path or model_path, mode=mode, threshold=threshold,
+            data.update(model=bundle_path or model_path, mode=mode, threshold=threshold, nan_policy=nan_policy,
+                        nan_ticks=runtime.nan_ticks,
                         session=runtime.model.settings.describe(), model_metadata=runtime.model.metadata.to_dict())
         data.update(report.to_dict())
         if stopped:
@@ -210,12 +218,13 @@ def _check_tree(spec: TreeSpec) -> None:
                              + f"; cerl-check {spec.source} prints the counterexample, --no-check runs it anyway")
 
 
-def _load_model(tree_path, model_path, bundle_path, env_name, image_size, mode, threads, threshold, node_profile):
+def _load_model(tree_path, model_path, bundle_path, env_name, image_size, mode, threads, threshold, node_profile,
+                nan_policy="raise"):
     from cerl_deploy.condition_model import SessionSettings
     from cerl_deploy.runtime import Runtime
 
     settings = SessionSettings() if threads is None else SessionSettings(threads=threads)
-    kwargs = dict(settings=settings, mode=mode, threshold=threshold, profile_nodes=node_profile)
+    kwargs = dict(settings=settings, mode=mode, threshold=threshold, profile_nodes=node_profile, nan_policy=nan_policy)
     if bundle_path is not None:
         runtime = Runtime.load(bundle_path, **kwargs)
     else:
