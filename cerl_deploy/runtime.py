@@ -38,13 +38,17 @@ would silently read as "no". ``nan_policy`` decides instead, for the conditions 
 A NaN in a query the tick does not visit changes no decision and is ignored in every mode (lazy
 mode does not even compute it), so fused and lazy decide, and raise, alike.
 
-A :class:`Runtime` is not thread-safe (the executor keeps per-tick scratch); :meth:`Runtime.fork`
-gives another one sharing the same onnxruntime session, which is.
+Threads: a :class:`Runtime` may be shared by any number of threads, in every mode. The py_trees
+executor keeps per-tick scratch, so each thread ticks an executor of its own (built on its first
+tick, about a millisecond); the onnxruntime session (whose ``run`` is thread-safe) and the
+traversal cache (whose entries never change once written) are shared. :meth:`Runtime.fork` still
+gives an independent runtime on the same session, e.g. in another mode.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from pathlib import Path
 from time import perf_counter
 from typing import Any, Mapping
@@ -88,7 +92,9 @@ class Runtime:
         self.columns = match_vocabulary(tree, model)
         self.thresholds = _thresholds(tree, threshold, thresholds)
         self._threshold_arg = (threshold, dict(thresholds or {}))
-        self._executor = Executor(tree)
+        self._local = threading.local()  # this thread's executor (py_trees keeps per-tick scratch)
+        self._local.executor = Executor(tree)
+        self._nan_lock = threading.Lock()
         self.cache = bool(cache)
         self._cache: dict[tuple[bool, ...], TickResult] = {}
         self._identity = self.columns.tolist() == list(range(len(model.vocabulary)))
@@ -127,6 +133,14 @@ class Runtime:
                       cache=self.cache, nan_policy=self.nan_policy)
         kwargs.update(changes)
         return Runtime(self.tree, self.model, **kwargs)
+
+    @property
+    def _executor(self) -> Executor:
+        """The calling thread's executor (see the module docstring, "Threads")."""
+        executor = getattr(self._local, "executor", None)
+        if executor is None:
+            executor = self._local.executor = Executor(self.tree)
+        return executor
 
     # --- properties ----------------------------------------------------------------------------
     @property
@@ -207,7 +221,8 @@ class Runtime:
             queries = ", ".join(repr(self.tree.vocabulary[q]) for q in dict.fromkeys(bad))
             raise NaNProbability(f"{self.model.source}: the model gave p(true) = NaN for {queries}; no action "
                                  "is taken on it (Runtime(nan_policy='false' or 'true') reads NaN as that answer)")
-        self.nan_ticks += 1
+        with self._nan_lock:
+            self.nan_ticks += 1
 
     def _remember(self, key: tuple[bool, ...], row: list[bool]) -> TickResult:
         result = self._executor.tick(row.__getitem__)
