@@ -34,7 +34,7 @@ from pathlib import Path
 import click
 
 from cerl_deploy.bundle import read_bundle, write_bundle
-from cerl_deploy.cli import reports_errors, write_json
+from cerl_deploy.cli import Command, check_output_path, reports_errors, write_json
 from cerl_deploy.errors import CerlError
 
 
@@ -70,7 +70,7 @@ def _needs_train_extra():
                         "pip install 'cerl-deploy[train]'") from None
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("checkpoint", required=False)
 @click.option("-o", "--output", type=click.Path(dir_okay=False),
               help="fp32 ONNX path [default: model.onnx next to the checkpoint]; int8 goes to NAME.int8.onnx.")
@@ -132,6 +132,10 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
     if ckpt_path.is_dir():
         raise CerlError(f"{ckpt_path}: is a directory, expected a checkpoint file (model.pt)")
     _precheck_checkpoint(ckpt_path)
+    out = Path(output) if output else ckpt_path.parent / "model.onnx"
+    for path, option in ((out, "-o/--output"), (int8_path_for(out) if quantize else None, "the int8 model"),
+                         (bundle_path, "--bundle"), (json_path, "--json")):
+        check_output_path(path, option)  # before any work, and not naming a temporary file later
     ck = Checkpoint.load(ckpt_path)
     _check_vocabulary(ck, ckpt_path)
     out = Path(output) if output else ckpt_path.parent / "model.onnx"

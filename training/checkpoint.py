@@ -26,6 +26,7 @@ from typing import Any
 
 import torch
 
+from cerl_deploy.cli import new_file_mode
 from cerl_deploy.errors import CerlError
 from cerl_deploy.tree import TreeSpec
 from training.model import ClassifierConfig, ConditionClassifier
@@ -70,6 +71,7 @@ class Checkpoint:
         os.close(fd)
         try:
             torch.save(self.to_payload(), tmp)
+            os.chmod(tmp, new_file_mode())  # mkstemp made it 0600
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from cerl_deploy.cli import reports_errors
+from cerl_deploy.cli import Command, check_output_folder, reports_errors
 from cerl_deploy.envs import TASKS
 from cerl_deploy.vlm.options import EXPERTS, noise_from_options, noise_options, pop_vlm_config, vlm_options
 from training import options
@@ -12,7 +12,7 @@ from training.config import INITS, METHODS, TrainArgs
 from training.precision import PRECISIONS
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--task", required=True, type=click.Choice(list(TASKS)), help="Built-in task.")
 @click.option("--method", type=click.Choice(METHODS), default="cerl", show_default=True,
               help="cerl = rl_f with --init bc and --er-coef 0.1.")
@@ -50,6 +50,8 @@ from training.precision import PRECISIONS
 def main(tree_path, quiet, **settings) -> None:
     """Buy expert labels, train, evaluate on the fixed evaluation episodes, write model.pt."""
     from training.train import train  # torch loads here, after the arguments are checked
+
+    check_output_folder(settings["out"], "--out")
 
     settings["vlm"] = pop_vlm_config(settings["expert"], settings)
     noise = noise_from_options(settings["expert"], settings["expert_noise"], settings.pop("expert_noise_query"))

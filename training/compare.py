@@ -26,7 +26,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from cerl_deploy.cli import reports_errors
+from cerl_deploy.cli import Command, reports_errors
 from cerl_deploy.envs import TASKS
 from cerl_deploy.errors import CerlError
 from training import options
@@ -135,7 +135,7 @@ def plot_curves(task: str, rows: dict[str, SeedCurves], path: Path) -> None:
     plt.close(fig)
 
 
-@click.command()
+@click.command(cls=Command)
 @click.option("--task", required=True, type=click.Choice(list(TASKS)))
 @click.option("--row", "rows", multiple=True, required=True, type=click.Choice(RL_ROWS),
               help="A Table 1 row with an RL phase (BC and DAgger have no learning curve).")

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+from cerl_deploy.cli import new_file_mode
 from cerl_deploy.errors import CerlError
 
 
@@ -60,6 +61,7 @@ class MetricsLog:
         fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.writelines(json.dumps(row) + "\n" for row in rows if not repeated(row))
+        os.chmod(tmp, new_file_mode())  # mkstemp made it 0600
         os.replace(tmp, self.path)
         self._fh = self.path.open("a", encoding="utf-8")
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import click
 
-from cerl_deploy.cli import reports_errors, write_json
+from cerl_deploy.cli import Command, reports_errors, write_json
 from cerl_deploy.envs import TASKS
 from cerl_deploy.errors import CerlError
 from cerl_deploy.tree import TreeSpec
@@ -108,7 +108,7 @@ def plot(results: dict[str, dict[str, dict]], path: Path) -> None:
     plt.close(fig)
 
 
-@click.command()
+@click.command(cls=Command)
 @click.option("--task", "tasks", multiple=True, required=True, type=click.Choice(list(TASKS)))
 @click.option("--row", "rows", multiple=True, type=click.Choice(list(ROWS)), help="Default: every row.")
 @click.option("--out", type=click.Path(file_okay=False), default="runs/table1", show_default=True)

@@ -1,4 +1,12 @@
-"""Command-line entry points. Shared here: how errors reach the user."""
+"""Command-line entry points. Shared here: how errors reach the user, and how outputs are written.
+
+Every error is one line ``Error: ...`` with exit code 2 (or the error's own code): the project's
+errors through :func:`reports_errors`, click's usage errors (a bad option value, a folder where a
+file is expected) through :class:`Command`, which drops click's usage block and hint. Output
+paths are checked with :func:`check_output_path` before any work, and files are written
+atomically with the mode the umask gives a new file (:func:`new_file_mode`, 0644 typically; a
+temporary file from ``mkstemp`` would otherwise stay 0600).
+"""
 
 from __future__ import annotations
 
@@ -6,6 +14,7 @@ import functools
 import json
 import os
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any, Callable, TypeVar
 
@@ -20,6 +29,80 @@ class UserError(click.ClickException):
     """Shown as one line ``Error: ...`` with exit code 2, never a traceback."""
 
     exit_code = 2
+
+
+def _one_line(text: str) -> str:
+    return " ".join(text.split())
+
+
+class Command(click.Command):
+    """A click command whose usage errors are one line ``Error: ...``, exit code 2 (click's own
+    print the usage and a "Try --help" hint around it). Use as ``@click.command(cls=Command)``."""
+
+    def make_context(self, info_name, args, parent=None, **extra):
+        try:
+            return super().make_context(info_name, args, parent=parent, **extra)
+        except click.UsageError as exc:
+            raise UserError(_one_line(exc.format_message())) from None
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except click.UsageError as exc:
+            raise UserError(_one_line(exc.format_message())) from None
+
+
+def check_output_path(path: str | Path | None, option: str) -> None:
+    """Fail now, in one line, when ``path`` (given with ``option``) cannot be written as a file
+    later: it is a folder, or its nearest existing ancestor is a file or not writable. A missing
+    parent folder is fine (writers create it)."""
+    if path is None:
+        return
+    target = Path(path)
+    if target.is_dir():
+        raise CerlError(f"{option} {path}: is a folder, expected a file path")
+    _check_parent(target, option, path)
+
+
+def check_output_folder(path: str | Path | None, option: str) -> None:
+    """:func:`check_output_path` for an output folder: ``path`` is a folder or can be made one."""
+    if path is None:
+        return
+    target = Path(path)
+    if target.exists() and not target.is_dir():
+        raise CerlError(f"{option} {path}: is a file, expected a folder")
+    if not target.exists():
+        _check_parent(target, option, path)
+    elif not os.access(target, os.W_OK | os.X_OK):
+        raise CerlError(f"{option} {path}: cannot write in this folder")
+
+
+def _check_parent(target: Path, option: str, shown) -> None:
+    ancestor = target.absolute().parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise CerlError(f"{option} {shown}: {ancestor} is a file, not a folder")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise CerlError(f"{option} {shown}: cannot write in {ancestor}")
+
+
+def new_file_mode() -> int:
+    """The mode ``open()`` gives a new file under the current umask (0o644 for umask 022)."""
+    try:  # Linux says it without changing it (os.umask can only be read by setting it)
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return 0o666 & ~int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    with _UMASK_LOCK:
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return 0o666 & ~mask
+
+
+_UMASK_LOCK = threading.Lock()
 
 
 def reports_errors(fn: F) -> F:
@@ -49,6 +132,7 @@ def write_json(path: str | Path, data: Any) -> None:
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             json.dump(data, fh, indent=2)
             fh.write("\n")
+        os.chmod(tmp, new_file_mode())  # mkstemp made it 0600
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

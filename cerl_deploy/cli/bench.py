@@ -15,7 +15,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from cerl_deploy.cli import reports_errors, write_json
+from cerl_deploy.cli import Command, check_output_path, reports_errors, write_json
 from cerl_deploy.errors import CerlError
 
 
@@ -29,7 +29,7 @@ def _batch_sizes(ctx, param, value: str) -> tuple[int, ...]:
     return sizes
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--bundle", "bundle_path", type=click.Path(dir_okay=False), help="A .cerl bundle (tree + model).")
 @click.option("--tree", "tree_path", type=click.Path(dir_okay=False), help="Behavior tree JSON (with --model).")
 @click.option("--model", "model_path", type=click.Path(dir_okay=False), help="Exported ONNX model (with --tree).")
@@ -64,6 +64,8 @@ def main(bundle_path, tree_path, model_path, int8_path, checkpoint, obs_path, en
     from cerl_deploy.envs import get_task
     from cerl_deploy.runtime import Runtime
 
+    check_output_path(json_path, "--json")  # before any work: not after the benchmark ran
+    check_output_path(save_obs, "--save-observations")
     if bundle_path is None and (tree_path is None or model_path is None):
         raise CerlError("give --bundle, or --tree and --model")
     if bundle_path is not None and (tree_path or model_path):

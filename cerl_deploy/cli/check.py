@@ -8,12 +8,12 @@ import click
 from gymnasium.envs.registration import load_env_creator
 
 from cerl_deploy.checker import check_tree, format_counterexample
-from cerl_deploy.cli import reports_errors
+from cerl_deploy.cli import Command, reports_errors
 from cerl_deploy.envs import TASKS, get_task
 from cerl_deploy.tree import TreeSpec
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("trees", nargs=-1, required=True, type=click.Path(dir_okay=False))
 @click.option("--env", "env_name", type=click.Choice(list(TASKS)), default=None,
               help="Also require that the env has every action label and its oracle every query.")

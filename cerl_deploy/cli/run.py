@@ -16,7 +16,7 @@ import click
 
 from cerl_deploy import MAX_IMAGE_SIZE
 from cerl_deploy.checker import check_tree
-from cerl_deploy.cli import reports_errors, write_json
+from cerl_deploy.cli import Command, check_output_path, reports_errors, write_json
 from cerl_deploy.envs import TASKS, get_task, make_env
 from cerl_deploy.episodes import (
     EVAL_SEED_BASE,
@@ -34,7 +34,7 @@ from cerl_deploy.vlm.options import EXPERTS, noise_from_options, noise_options, 
 DEFAULT_IMAGE_SIZE = 128
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--tree", "tree_path", type=click.Path(dir_okay=False), help="Behavior tree JSON.")
 @click.option("--model", "model_path", type=click.Path(dir_okay=False), help="Exported ONNX condition model.")
 @click.option("--bundle", "bundle_path", type=click.Path(dir_okay=False), help="A .cerl bundle (tree + model).")
@@ -83,6 +83,8 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
     Exit codes: 0 done, 1 the tree can tick into a dead end or two actions (found before the first
     episode, as cerl-check finds it), 2 bad input or an expert that could not answer.
     """
+    for path, option in ((json_path, "--json"), (trace_path, "--trace"), (rerun_path, "--rerun")):
+        check_output_path(path, option)  # before any episode: not after they ran
     use_model = model_path is not None or bundle_path is not None
     vlm_config = pop_vlm_config(expert or "", vlm_settings)
     noise = noise_from_options(expert or "oracle", expert_noise, expert_noise_query)

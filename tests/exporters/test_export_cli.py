@@ -355,3 +355,17 @@ def test_rollout_observations_close_their_env(track_envs):
     with pytest.raises(CerlError, match="seeds must stay below"):  # and when it fails part-way
         observations.rollout_observations("frozenlake-4x4", 16, ["q"], 200, seed_base=999_999)
     assert [env.closed for env in made] == [True, True]
+
+
+@pytest.mark.parametrize("option", ["-o", "--bundle", "--json"])
+def test_output_paths_are_checked_before_any_work(checkpoint_file, tmp_path, option):
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    line = assert_one_line_error(run(checkpoint_file, option, a_file / "out.x"), option, "is a file, not a folder")
+    assert ".tmp" not in line  # names the path given, never a temporary file
+    assert_one_line_error(run(checkpoint_file, option, tmp_path), str(tmp_path))
+
+
+def test_usage_errors_are_one_line(checkpoint_file, tmp_path):
+    assert_one_line_error(run(checkpoint_file, "--parity-samples", "-1"), "--parity-samples")
+    assert_one_line_error(run(checkpoint_file, "--quantize", "int4"), "--quantize")

@@ -163,3 +163,38 @@ class _Killed(Exception):
 class _Evil:
     def __reduce__(self):
         return (print, ("this must never run",))
+
+
+def _one_line_exit_2(result, *needles):
+    assert result.exit_code == 2, result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("Error: ") and "Usage:" not in result.output, result.output
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+
+
+def test_usage_errors_and_bad_out_folders_are_one_line(tmp_path):
+    base = ["--task", "numberline", "--method", "bc"]
+    _one_line_exit_2(train(tmp_path / "a", *base, "--budget", "-1"), "--budget")
+    _one_line_exit_2(train(tmp_path / "a", *base, "--image-size", "100000"), "--image-size")
+    _one_line_exit_2(CliRunner().invoke(main, ["--task", "numberline"]), "--out")
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    _one_line_exit_2(train(a_file, *base), "file")
+    _one_line_exit_2(train(a_file / "run", *base), "--out", "is a file, not a folder")
+    _one_line_exit_2(train(tmp_path / "b", *base, "--tree", str(tmp_path)), "--tree")
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_run_files_get_the_umask_mode(tmp_path):
+    import os
+    import stat
+
+    before = os.umask(0o022)
+    try:
+        result = train(tmp_path / "run", "--task", "numberline", "--method", "bc", "--budget", "20")
+        assert result.exit_code == 0, result.output
+        for name in ("model.pt", "init.pt", "metrics.jsonl", "report.json", "config.json"):
+            assert stat.S_IMODE((tmp_path / "run" / name).stat().st_mode) == 0o644, name
+    finally:
+        os.umask(before)
