@@ -119,7 +119,12 @@ class Checkpoint:
             raise CheckpointError(f"{source}: damaged cerl checkpoint: {exc}".splitlines()[0]) from None
         if len(vocabulary) != config.vocab_size:
             raise CheckpointError(f"{source}: vocabulary has {len(vocabulary)} queries, model expects {config.vocab_size}")
+        fields = {}
+        for name, kind in (("task", str), ("method", str), ("metrics", dict), ("extra", dict)):
+            value = payload.get(name, kind())
+            if not isinstance(value, kind):
+                raise CheckpointError(f"{source}: damaged cerl checkpoint: {name!r} must be "
+                                      f"{'a string' if kind is str else 'a dict'}, got {type(value).__name__}")
+            fields[name] = kind(value)
         model.eval()
-        return cls(model=model, vocabulary=vocabulary, tree=tree, task=str(payload.get("task", "")),
-                   method=str(payload.get("method", "")), metrics=dict(payload.get("metrics", {})),
-                   extra=dict(payload.get("extra", {})))
+        return cls(model=model, vocabulary=vocabulary, tree=tree, **fields)

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import click
 
-from cerl_deploy.cli import Command, check_output_folder, reports_errors
+from cerl_deploy.cli import (Command, Interrupted, check_output_folder, interrupt_on_sigterm, reports_errors,
+                             signal_name)
 from cerl_deploy.envs import TASKS
 from cerl_deploy.vlm.options import EXPERTS, noise_from_options, noise_options, pop_vlm_config, vlm_options
 from training import options
@@ -61,7 +62,13 @@ def main(tree_path, quiet, **settings) -> None:
         args.resolved()
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
-    report = train(args, tree_path=tree_path, progress=not quiet)
+    try:
+        with interrupt_on_sigterm():
+            report = train(args, tree_path=tree_path, progress=not quiet)
+    except KeyboardInterrupt as exc:  # everything bought is committed; train() closed the files on the way out
+        raise Interrupted(f"{signal_name(exc)}: stopped; every label bought is kept in {args.out}/labels.sqlite "
+                          f"(and the RL state of the last evaluation in state.pt): rerun with --resume to "
+                          "continue") from None
     click.echo(format_report(report))
     click.echo(f"wrote {args.out}/model.pt, metrics.jsonl, report.json, learning_curve.png")
 

@@ -80,7 +80,7 @@ from training.model import ClassifierConfig, ConditionClassifier, parameter_coun
 from training.ppo import update_expanded, update_factorized
 from training.precision import prepare_model, resolve_precision
 from training.rollout import RolloutRunner, make_vector_env
-from training.run_files import MetricsLog, read_json
+from training.run_files import MetricsLog, read_json, read_metrics
 from training.supervised import LabeledPairs, fit_supervised
 
 TREES_DIR = Path(__file__).resolve().parents[1] / "examples" / "trees"
@@ -158,6 +158,8 @@ def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool =
             critic="image_query" if cfg.method == "rl_b" else "image")))
         log = MetricsLog(out / "metrics.jsonl", time.time())
         resources.callback(log.close)
+        if args.resume:
+            _check_labels_kept(out, cfg)
         store = LabelStore.open(out / "labels.sqlite")
         resources.callback(store.close)
         usage = _ExpertUsage(expert, out / "expert_usage.json", args.resume)
@@ -182,6 +184,36 @@ def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool =
     from training.plots import plot_learning_curve  # matplotlib only when a run finishes
     plot_learning_curve(out / "metrics.jsonl", out / "learning_curve.png", f"{cfg.requested_method} on {cfg.task}")
     return report
+
+
+def _check_labels_kept(out: Path, cfg: ResolvedArgs) -> None:
+    """On --resume: refuse a run folder whose labels were bought but whose label store is gone or
+    emptied (resuming would silently buy every label again)."""
+    if not cfg.needs_labels:
+        return
+    path = out / "labels.sqlite"
+    stored = 0
+    if path.exists():
+        with LabelStore.open(path) as store:
+            stored = store.count()
+    if stored:
+        return
+    bought = max([0, *(r["labels_spent"] for r in _metric_rows(out) if type(r.get("labels_spent")) is int)])
+    usage = read_json(out / "expert_usage.json") if (out / "expert_usage.json").exists() else {}
+    answers = usage.get("answers", 0) if isinstance(usage, dict) else 0
+    bought = max(bought, answers if isinstance(answers, int) else 0)
+    if bought or (out / "dsup.npz").exists():
+        what = "missing" if not path.exists() else "empty"
+        raise CerlError(f"{path}: {what}, but this run bought {bought or 'some'} labels ({out}/metrics.jsonl); "
+                        f"--resume would buy them all again. Restore the file, or start over on purpose with "
+                        f"another --out (or delete {out})")
+
+
+def _metric_rows(out: Path) -> list[dict]:
+    path = out / "metrics.jsonl"
+    if not path.exists():
+        return []
+    return [r for r in read_metrics(path) if isinstance(r, dict)]
 
 
 def rl_env_seed(seed: int, iteration: int, num_envs: int) -> int:
@@ -259,7 +291,7 @@ def _imitation_phase(cfg: ResolvedArgs, spec, model, session, log: MetricsLog, o
     if dsup_path.exists():  # a resumed run whose imitation phase had finished
         if init_path.exists():
             model.load_state_dict(Checkpoint.load(init_path).model.state_dict())
-        return _load_pairs(dsup_path)
+        return _load_pairs(dsup_path, len(spec.vocabulary))
     if not dagger:  # BC is replayed from its start (DAgger continues, so its rows stay)
         log.drop(lambda row: row.get("phase") == "bc")
     if dagger:
@@ -299,9 +331,33 @@ def _save_pairs(path: Path, pairs: LabeledPairs) -> None:
     tmp.replace(path)
 
 
-def _load_pairs(path: Path) -> LabeledPairs:
-    with np.load(path, allow_pickle=False) as data:
-        return LabeledPairs(data["images"], data["query_ids"], data["labels"])
+def _load_pairs(path: Path, vocab_size: int | None = None) -> LabeledPairs:
+    """D_sup saved by a finished imitation phase; a file that is not one is a one-line error."""
+    redo = f"delete it to redo the imitation phase from the labels in {path.parent / 'labels.sqlite'} (no label is bought twice)"
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            missing = [name for name in ("images", "query_ids", "labels") if name not in data.files]
+            if missing:
+                raise CerlError(f"{path}: not a D_sup file (no array {missing[0]!r}); {redo}")
+            images, query_ids, labels = data["images"], data["query_ids"], data["labels"]
+    except CerlError:
+        raise
+    except Exception as exc:  # zip, zlib, pickle refusal, EOF, bad headers: any damage is one line
+        reason = (str(exc).splitlines() or [type(exc).__name__])[0][:200]
+        raise CerlError(f"{path}: not a readable D_sup file ({reason}); {redo}") from None
+    n = len(labels) if labels.ndim == 1 else -1
+    problem = None
+    if images.dtype != np.uint8 or images.ndim != 4 or images.shape[-1] != 3:
+        problem = f"images are {images.dtype}{list(images.shape)}, expected uint8[N, H, W, 3]"
+    elif n < 0 or images.shape[0] != n or query_ids.shape != (n,):
+        problem = f"{images.shape[0]} images, {query_ids.shape} query ids and {labels.shape} labels do not match"
+    elif not np.issubdtype(query_ids.dtype, np.integer) or labels.dtype not in (np.bool_, np.uint8, np.int64):
+        problem = f"query ids are {query_ids.dtype} and labels {labels.dtype}, expected integers and booleans"
+    elif n and vocab_size is not None and not (0 <= query_ids.min() and query_ids.max() < vocab_size):
+        problem = f"query ids outside the tree's {vocab_size} queries"
+    if problem:
+        raise CerlError(f"{path}: not a usable D_sup file ({problem}); {redo}")
+    return LabeledPairs(images, query_ids.astype(np.int64), labels.astype(bool))
 
 
 def _fit_bc(cfg: ResolvedArgs, model, pairs: LabeledPairs, log: MetricsLog, precision: str, progress: bool) -> None:
@@ -333,9 +389,16 @@ def _rl_phase(cfg: ResolvedArgs, spec, model, expert_pairs, session, log: Metric
     state_path = out / "state.pt"
     if resume and state_path.exists():
         state = Checkpoint.load(state_path)
-        model.load_state_dict(state.model.state_dict())
-        optimizer.load_state_dict(state.extra["optimizer"])
-        start, env_steps = int(state.extra["iteration"]), int(state.extra["env_steps"])
+        try:
+            model.load_state_dict(state.model.state_dict())
+            optimizer.load_state_dict(state.extra["optimizer"])
+            start, env_steps = int(state.extra["iteration"]), int(state.extra["env_steps"])
+            if not 0 <= start <= cfg.iterations or env_steps < 0:
+                raise ValueError(f"iteration {start} of {cfg.iterations}")
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            reason = (str(exc).splitlines() or [type(exc).__name__])[0][:200]
+            raise CerlError(f"{state_path}: not a resumable RL state ({type(exc).__name__}: {reason}); delete it "
+                            "to restart the RL phase (the labels are kept)") from None
     # rows after the checkpoint (or all, from the start) are about to be written again
     log.drop(lambda row: row.get("phase") == "rl" and (start == 0 or row["iteration"] > start))
     steps_per_env = max(1, cfg.rollout_steps // cfg.num_envs)
@@ -344,7 +407,12 @@ def _rl_phase(cfg: ResolvedArgs, spec, model, expert_pairs, session, log: Metric
                            normalize_rewards=cfg.normalize_rewards,
                            env_seed=rl_env_seed(cfg.seed, start, cfg.num_envs))
     if start:
-        runner.load_state(state.extra)
+        try:
+            runner.load_state(state.extra)
+        except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as exc:
+            reason = (str(exc).splitlines() or [type(exc).__name__])[0][:200]
+            raise CerlError(f"{state_path}: not a resumable RL state ({type(exc).__name__}: {reason}); delete it "
+                            "to restart the RL phase (the labels are kept)") from None
     collect = runner.collect_expanded if cfg.method == "rl_b" else runner.collect_factorized
     update = update_expanded if cfg.method == "rl_b" else update_factorized
     er_pairs = expert_pairs if cfg.er_coef > 0 else None

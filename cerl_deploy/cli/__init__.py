@@ -10,13 +10,15 @@ temporary file from ``mkstemp`` would otherwise stay 0600).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
+import signal
 import tempfile
 import threading
 from pathlib import Path
-from typing import Any, Callable, TypeVar
+from typing import Any, Callable, Iterator, TypeVar
 
 import click
 
@@ -50,6 +52,36 @@ class Command(click.Command):
             return super().invoke(ctx)
         except click.UsageError as exc:
             raise UserError(_one_line(exc.format_message())) from None
+
+
+class Interrupted(CerlError):
+    """SIGINT or SIGTERM stopped a command (exit code 130, as a shell reports Ctrl-C)."""
+
+    exit_code = 130
+
+
+@contextlib.contextmanager
+def interrupt_on_sigterm() -> Iterator[None]:
+    """Within the block, SIGTERM (what batch schedulers and Ray send first) raises
+    ``KeyboardInterrupt`` in the main thread, as SIGINT does, so one ``except`` handles both and
+    every ``finally`` on the way out runs. Outside the main thread this does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def signal_name(exc: KeyboardInterrupt) -> str:
+    """``SIGTERM`` for an interrupt raised by :func:`interrupt_on_sigterm`, else ``SIGINT``."""
+    return exc.args[0] if exc.args and exc.args[0] == "SIGTERM" else "SIGINT"
 
 
 def check_output_path(path: str | Path | None, option: str) -> None:

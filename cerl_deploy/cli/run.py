@@ -16,7 +16,8 @@ import click
 
 from cerl_deploy import MAX_IMAGE_SIZE
 from cerl_deploy.checker import check_tree
-from cerl_deploy.cli import Command, check_output_path, reports_errors, write_json
+from cerl_deploy.cli import (Command, Interrupted, check_output_path, interrupt_on_sigterm, reports_errors, signal_name,
+                             write_json)
 from cerl_deploy.envs import TASKS, get_task, make_env
 from cerl_deploy.episodes import (
     EVAL_SEED_BASE,
@@ -158,15 +159,22 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
             logger = RerunLogger(spec, save=rerun_path, spawn=rerun_spawn)
             stack.callback(logger.close)
             hooks.append(logger)
-        report, stopped = RunReport(spec=spec), None
+        report, stopped, stop_error = RunReport(spec=spec), None, ExpertUnavailable
         try:
-            run_episodes(env, spec, decider, episodes, seed_base, check_oracle=graded and not unanswerable,
-                         hooks=hooks, into=report)
+            with interrupt_on_sigterm():
+                run_episodes(env, spec, decider, episodes, seed_base, check_oracle=graded and not unanswerable,
+                             hooks=hooks, into=report)
         except ExpertUnavailable as exc:
             stopped = f"{exc} (VLM usage so far: {client.usage.summary()})" if client is not None else str(exc)
             if not report.episodes:
                 raise ExpertUnavailable(stopped) from None
             # the episodes finished before the expert stopped were paid for: report them, then fail
+        except KeyboardInterrupt as exc:  # Ctrl-C or SIGTERM: the finished episodes are still reported
+            stopped, stop_error = f"interrupted by {signal_name(exc)}", Interrupted
+            if client is not None:
+                stopped += f" (VLM usage so far: {client.usage.summary()})"
+            if not report.episodes:
+                raise Interrupted(f"{stopped} before the first episode finished") from None
 
     played = len(report.episodes)
     click.echo(f"{env_name} | tree {spec.source} | {who} | {played}{f' of {episodes}' if stopped else ''} episodes "
@@ -207,8 +215,8 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
         write_json(json_path, data)
         click.echo(f"wrote {json_path}")
     if stopped:
-        raise ExpertUnavailable(f"{stopped}; the report above covers the {played} "
-                                f"episode{'s' * (played != 1)} finished before it")
+        raise stop_error(f"{stopped}; the report above covers the {played} "
+                         f"episode{'s' * (played != 1)} finished before it")
 
 
 def _check_tree(spec: TreeSpec) -> None:

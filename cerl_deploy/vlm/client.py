@@ -51,7 +51,9 @@ import io
 import json
 import os
 import random
+import socket
 import threading
+import weakref
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass, fields
@@ -294,8 +296,19 @@ def _time_left(timeout: float | None, error: type[Exception]) -> float | None:
 
 
 class _DeadlineStream(httpcore.NetworkStream):
-    def __init__(self, inner: httpcore.NetworkStream):
+    def __init__(self, inner: httpcore.NetworkStream, backend: "_DeadlineBackend | None" = None):
         self._inner = inner
+        if backend is not None:
+            backend.streams.add(self)
+
+    def shutdown(self) -> None:
+        """Wake any thread blocked reading this connection (close() alone does not, on Linux)."""
+        sock = self._inner.get_extra_info("socket")
+        if sock is not None:
+            try:
+                sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
 
     def read(self, max_bytes: int, timeout: float | None = None) -> bytes:
         return self._inner.read(max_bytes, _time_left(timeout, httpcore.ReadTimeout))
@@ -317,29 +330,36 @@ class _DeadlineStream(httpcore.NetworkStream):
 class _DeadlineBackend(httpcore.NetworkBackend):
     def __init__(self, inner: httpcore.NetworkBackend):
         self._inner = inner
+        self.streams: weakref.WeakSet[_DeadlineStream] = weakref.WeakSet()
+        """The connections made, so that :meth:`VLMClient.close` can end requests in flight."""
 
     def connect_tcp(self, host, port, timeout=None, local_address=None, socket_options=None):
         return _DeadlineStream(self._inner.connect_tcp(host, port, _time_left(timeout, httpcore.ConnectTimeout),
-                                                       local_address, socket_options))
+                                                       local_address, socket_options), self)
 
     def connect_unix_socket(self, path, timeout=None, socket_options=None):
         return _DeadlineStream(self._inner.connect_unix_socket(path, _time_left(timeout, httpcore.ConnectTimeout),
-                                                               socket_options))
+                                                               socket_options), self)
+
+    def shutdown_all(self) -> None:
+        for stream in list(self.streams):
+            stream.shutdown()
 
     def sleep(self, seconds: float) -> None:
         self._inner.sleep(seconds)
 
 
-def _deadline_transport(limits: httpx.Limits) -> httpx.HTTPTransport:
+def _deadline_transport(limits: httpx.Limits) -> tuple[httpx.HTTPTransport, _DeadlineBackend | None]:
     """httpx's own transport, its connection pool given the deadline backend. (The pool's backend
     is not a public setting of httpx 0.2x; if it moves, the body loop still checks the deadline
     between reads, which bounds a dripping body but not dripping headers.)"""
     transport = httpx.HTTPTransport(limits=limits)
     pool = getattr(transport, "_pool", None)
     inner = getattr(pool, "_network_backend", None)
-    if isinstance(inner, httpcore.NetworkBackend):
-        pool._network_backend = _DeadlineBackend(inner)  # type: ignore[union-attr]
-    return transport
+    if not isinstance(inner, httpcore.NetworkBackend):
+        return transport, None
+    backend = pool._network_backend = _DeadlineBackend(inner)  # type: ignore[union-attr]
+    return transport, backend
 
 
 def _check_api_key(key: str, variable: str) -> None:
@@ -359,10 +379,12 @@ class VLMClient:
         self._secret = key
         headers = {"Authorization": f"Bearer {key}"} if key else {}
         limits = httpx.Limits(max_connections=config.concurrency, max_keepalive_connections=config.concurrency)
-        self._http = httpx.Client(
-            headers=headers, transport=transport or _deadline_transport(limits),
-            timeout=httpx.Timeout(config.timeout_s), limits=limits,
-        )
+        self._backend: _DeadlineBackend | None = None
+        if transport is None:
+            transport, self._backend = _deadline_transport(limits)
+        self._http = httpx.Client(headers=headers, transport=transport, timeout=httpx.Timeout(config.timeout_s),
+                                  limits=limits)
+        self._closed = threading.Event()
         self._slots = threading.BoundedSemaphore(config.concurrency)
         self._lock = threading.Lock()
         self._rng = random.Random(seed)
@@ -379,6 +401,11 @@ class VLMClient:
         return f"VLMClient({self.config.base_url!r}, model={self.config.model!r})"
 
     def close(self) -> None:
+        """Close the client; requests in flight in other threads end now (their connections are
+        shut down) and none is retried, so a process stopping on a signal does not wait for them."""
+        self._closed.set()
+        if self._backend is not None:
+            self._backend.shutdown_all()
         self._http.close()
 
     def __enter__(self) -> "VLMClient":
@@ -481,6 +508,8 @@ class VLMClient:
         for attempt in range(1, cfg.max_attempts + 1):
             if abort is not None and abort.is_set():
                 raise _Cancelled("not retried: another question of the same batch failed")
+            if self._closed.is_set():
+                raise _Cancelled("the client was closed")
             if attempt > 1:
                 self._add(http_retries=1)
             retry_after = None
@@ -531,8 +560,8 @@ class VLMClient:
             if abort is not None:
                 if abort.wait(delay):
                     raise _Cancelled("not retried: another question of the same batch failed")
-            else:
-                time.sleep(delay)
+            elif self._closed.wait(delay):
+                raise _Cancelled("the client was closed")
         self._add(failures=1)
         raise ServerUnavailable(f"the VLM server at {cfg.base_url} is not answering: {cfg.max_attempts} attempts "
                                 f"failed, the last with {self._redact(reason)}")

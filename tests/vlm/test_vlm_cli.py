@@ -214,3 +214,35 @@ def test_requests_in_flight_when_the_trainer_dies_are_counted(server, tmp_path):
             proc.kill()
     usage = json.loads((out / "expert_usage.json").read_text())
     assert usage["http_requests"] >= server.requests > 6  # every request the server got is on disk
+
+
+def test_sigterm_stops_the_trainer_within_seconds_while_requests_hang(server, tmp_path):
+    out = tmp_path / "run"
+    held, release = threading.Event(), threading.Event()
+
+    def hold_after_three(exchange):
+        if exchange.index >= 3:  # the server stops answering (for a minute)
+            held.set()
+            release.wait(60)
+
+    server.on_request = hold_after_three
+    args = [sys.executable, "-m", "training.cli", "--out", str(out), *TINY, "--budget", "25", *vlm(server)]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert held.wait(120), proc.communicate(timeout=5)
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGTERM)
+        t0 = time.monotonic()
+        _, stderr = proc.communicate(timeout=30)
+        elapsed = time.monotonic() - t0
+    finally:
+        release.set()
+        if proc.poll() is None:
+            proc.kill()
+    assert elapsed < 5 and proc.returncode == 130, (elapsed, stderr)
+    assert stderr.strip().splitlines()[-1].startswith("Error: SIGTERM: stopped") and SECRET not in stderr
+    with LabelStore.open(out / "labels.sqlite") as store:
+        assert store.count() == 3  # the three answers are kept
+    usage = json.loads((out / "expert_usage.json").read_text())
+    assert usage["answers"] == 3 and usage["http_requests"] >= server.requests

@@ -184,3 +184,33 @@ def test_hostile_servers_never_hang_a_batch(server, make_client):
     except (ServerUnavailable, UnreadableAnswers) as exc:
         one_line(exc)
     assert time.monotonic() - t0 < 10
+
+
+def test_closing_the_client_ends_requests_in_flight_at_once(server, make_client):
+    """What lets cerl-train stop on SIGTERM in seconds while a server hangs: close() shuts the
+    connections down (closing a socket does not wake a thread blocked reading it)."""
+    server.default_fault = "hang"
+    client = make_client(timeout_s=8.0, max_attempts=3)
+    ended = []
+
+    def ask():
+        try:
+            client.ask("q", IMAGE)
+        except ServerUnavailable as exc:
+            ended.append((time.monotonic(), str(exc)))
+
+    worker = threading.Thread(target=ask)
+    worker.start()
+    assert _wait(lambda: server.in_flight == 1)
+    t0 = time.monotonic()
+    client.close()
+    worker.join(10)
+    assert ended and ended[0][0] - t0 < 1.0, ended  # not the 8 s timeout, and no retry
+    assert len(server.exchanges) == 1
+
+
+def _wait(predicate, timeout=5.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and not predicate():
+        time.sleep(0.01)
+    return predicate()
