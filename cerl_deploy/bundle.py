@@ -243,6 +243,8 @@ def _check_name(name: str, source: str) -> None:
     shown = name if name.isprintable() else repr(name)
     if not name or "\x00" in name:
         raise BundleError(f"{source}: {shown!r}: empty or NUL in member name; refusing")
+    if not name.isprintable():  # every later message names the member: it must not reach a terminal raw
+        raise BundleError(f"{source}: {shown}: control characters in member name; refusing")
     if "\\" in name:
         raise BundleError(f"{source}: {shown}: backslash in member path; refusing")
     if name.startswith("/") or (len(name) >= 2 and name[1] == ":"):

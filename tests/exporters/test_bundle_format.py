@@ -366,3 +366,14 @@ def test_a_vocabulary_past_the_cap_is_refused(good, tmp_path):
     with pytest.raises(BundleError) as exc:
         read_bundle(bad)
     one_line_error(exc, "queries; at most 65,536")
+
+
+@pytest.mark.parametrize("name", ["\x01anifest.json", "model.onnx\n", "vocab\x1b[2J.json"])
+def test_a_member_name_with_control_characters_is_refused_escaped(good, tmp_path, name):
+    members = zip_members(good)
+    members[name] = members.pop(name.replace("\x01", "m").replace("\n", "").replace("\x1b[2J", ""))
+    bad = rewritten(good, tmp_path, members=members)
+    with pytest.raises(BundleError) as exc:
+        read_bundle(bad)
+    message = one_line_error(exc, "control characters in member name")
+    assert message.isprintable()
