@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+from cerl_deploy import safe_json
 from cerl_deploy.cli import new_file_mode
 from cerl_deploy.errors import CerlError
 
@@ -23,7 +24,9 @@ def read_json(path: str | Path) -> Any:
     """A run folder's JSON file (config, report, expert usage)."""
     path = Path(path)
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        return safe_json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise CerlError(f"{path}: not UTF-8 text") from None
     except json.JSONDecodeError as exc:
         raise CerlError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
 
@@ -35,7 +38,7 @@ def read_metrics(path: str | Path) -> list[dict]:
     for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
         if line.strip():
             try:
-                rows.append(json.loads(line))
+                rows.append(safe_json.loads(line))
             except json.JSONDecodeError as exc:
                 raise CerlError(f"{path}:{number}: not a JSON row ({exc.msg})") from None
     return rows

@@ -246,6 +246,12 @@ class _ExpertUsage:
         self.expert, self.path = expert, path
         self.client = getattr(expert, "client", None)
         self.before = read_json(path) if resume and self.client is not None and path.exists() else {}
+        if self.client is not None:
+            try:
+                self.client.usage.merged(self.before)
+            except CerlError as exc:
+                raise CerlError(f"{path}: {exc}; fix or delete the file (the labels bought are in labels.sqlite, "
+                                "only the spending record would restart)") from None
         self._lock = threading.Lock()  # concurrent requests save in turn: the file never goes back
         if self.client is not None and hasattr(expert, "on_answer"):
             expert.on_answer = self.save  # on disk before the label is: a killed run's spending is kept

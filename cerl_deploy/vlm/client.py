@@ -176,9 +176,19 @@ class VLMUsage:
 
     def merged(self, other: dict | "VLMUsage" | None) -> "VLMUsage":
         """This usage plus ``other`` (e.g. the usage recorded by an earlier run of the same folder)."""
-        other = other.to_dict() if isinstance(other, VLMUsage) else dict(other or {})
-        return VLMUsage(**{f.name: getattr(self, f.name) + type(getattr(self, f.name))(other.get(f.name, 0))
-                           for f in fields(self)})
+        other = other.to_dict() if isinstance(other, VLMUsage) else other
+        if other is None:
+            other = {}
+        if not isinstance(other, dict):
+            raise CerlError(f"the recorded VLM usage must be an object of counts, got {type(other).__name__}")
+        total = {}
+        for f in fields(self):
+            value = other.get(f.name, 0)
+            kind = (int, float) if f.name == "cost_usd" else int
+            if isinstance(value, bool) or not isinstance(value, kind) or not 0 <= value <= 1e15:
+                raise CerlError(f"the recorded VLM usage {f.name!r} is not a count: {str(value)[:40]!r}")
+            total[f.name] = getattr(self, f.name) + value
+        return VLMUsage(**total)
 
     def summary(self) -> str:
         return (f"{self.answers:,} answers, {self.failures} failed; {self.http_requests:,} HTTP requests "

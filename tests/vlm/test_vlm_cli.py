@@ -246,3 +246,15 @@ def test_sigterm_stops_the_trainer_within_seconds_while_requests_hang(server, tm
         assert store.count() == 3  # the three answers are kept
     usage = json.loads((out / "expert_usage.json").read_text())
     assert usage["answers"] == 3 and usage["http_requests"] >= server.requests
+
+
+def test_a_damaged_usage_record_is_one_line_on_resume(server, tmp_path):
+    out = tmp_path / "run"
+    assert train(out, "--budget", "10", *vlm(server)).exit_code == 0
+    for text in ('{"answers": "many"}', '{"http_requests": ' + "9" * 5000 + "}", '{"cost_usd": NaN}', "[1, 2]",
+                 '{"answers": -3}'):
+        (out / "expert_usage.json").write_text(text)
+        result = train(out, "--budget", "10", "--resume", *vlm(server))
+        assert result.exit_code == 2, result.output
+        lines = result.output.strip().splitlines()
+        assert len(lines) == 1 and "expert_usage.json" in lines[0], result.output
