@@ -23,6 +23,13 @@ import torch
 from torch import nn
 
 
+MIN_IMAGE_SIZE = 6
+MAX_IMAGE_SIZE = 512
+"""The classifier's largest input side: 117M weights (470 MB) at 512, 6.9M at the paper's 128."""
+MAX_VOCAB_SIZE = 65_536
+MAX_WIDTH = 4096
+
+
 @dataclass(frozen=True)
 class ClassifierConfig:
     """Architecture of :class:`ConditionClassifier`; stored in every checkpoint."""
@@ -39,6 +46,16 @@ class ClassifierConfig:
     """Hidden width of the actor and critic heads."""
     critic: str = "image"
     """``image``: V(s) on the image feature (RL_f); ``image_query``: V(s, q) (RL_b)."""
+
+    def __post_init__(self) -> None:
+        # A checkpoint's config is read from a file: bound every size before a layer is allocated
+        # (the flattened image feature grows with the square of the side: 16384 would ask for
+        # 10^11 weights).
+        for name, low, high in (("vocab_size", 1, MAX_VOCAB_SIZE), ("image_size", MIN_IMAGE_SIZE, MAX_IMAGE_SIZE),
+                                ("image_dim", 1, MAX_WIDTH), ("text_dim", 1, MAX_WIDTH), ("hidden_dim", 1, MAX_WIDTH)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+                raise ValueError(f"{name} must be an integer from {low} to {high}, got {str(value)[:40]}")
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import click
 
-from cerl_deploy import MAX_IMAGE_SIZE
 from training.config import PROFILES
+from training.model import MAX_IMAGE_SIZE, MIN_IMAGE_SIZE
 
 profile = click.option("--profile", type=click.Choice(list(PROFILES)), default="cpu", show_default=True,
                        help="paper = Table 5; cpu = minutes on a 2-core CPU.")
@@ -17,7 +17,7 @@ threads = click.option("--threads", type=click.IntRange(min=1), default=None,
                        help="torch intra-op threads (per run).")
 iterations = click.option("--iterations", type=click.IntRange(min=1), default=None,
                           help="PPO iterations (default: the profile's).")
-image_size = click.option("--image-size", type=click.IntRange(min=6, max=MAX_IMAGE_SIZE), default=None,
+image_size = click.option("--image-size", type=click.IntRange(min=MIN_IMAGE_SIZE, max=MAX_IMAGE_SIZE), default=None,
                           help="Image side in pixels (default: the profile's).")
 num_envs = click.option("--num-envs", type=click.IntRange(min=1), default=None,
                         help="Vectorized envs (default: the profile's).")

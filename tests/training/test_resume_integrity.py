@@ -183,3 +183,16 @@ def test_cerl_run_on_sigint_reports_the_finished_episodes(tmp_path):
     assert len(lines) == 1 and "interrupted by SIGINT" in lines[0] and "the report above covers the" in lines[0]
     data = json.loads((tmp_path / "r.json").read_text())
     assert 0 < data["episodes"] < 1000000 and data["stopped"].startswith("interrupted by SIGINT")
+
+
+@pytest.mark.parametrize("field, value", [("image_size", 16384), ("vocab_size", 10**9), ("hidden_dim", 10**7),
+                                          ("image_size", "128"), ("text_dim", -1)])
+def test_a_checkpoint_asking_for_a_huge_network_is_refused_before_allocating(finished_cerl_run, tmp_path,
+                                                                             field, value):
+    payload = torch.load(finished_cerl_run / "model.pt", weights_only=True)
+    payload["config"][field] = value
+    torch.save(payload, tmp_path / "huge.pt")
+    t0 = time.monotonic()
+    with pytest.raises(CheckpointError, match=f"{field} must be an integer from") as exc:
+        Checkpoint.load(tmp_path / "huge.pt")
+    assert time.monotonic() - t0 < 5 and "\n" not in str(exc.value)
