@@ -369,3 +369,17 @@ def test_output_paths_are_checked_before_any_work(checkpoint_file, tmp_path, opt
 def test_usage_errors_are_one_line(checkpoint_file, tmp_path):
     assert_one_line_error(run(checkpoint_file, "--parity-samples", "-1"), "--parity-samples")
     assert_one_line_error(run(checkpoint_file, "--quantize", "int4"), "--quantize")
+
+
+@pytest.mark.parametrize("name", ["\\ud800", "Go\\u001b[2K\\rFAKE", "two\\nlines"])
+def test_a_bundle_whose_tree_holds_a_hostile_name_is_refused_everywhere(tmp_path_factory, tmp_path, name):
+    from cerl_deploy.cli.run import main as run_main
+
+    ck, onnx_path = shared_export(tmp_path_factory)
+    tree = ck.tree.canonical_json().replace('"name":"', f'"name":"{name}', 1)
+    assert name in tree
+    path = tmp_path / "hostile.cerl"
+    write_bundle(path, tree_json=tree, vocabulary=list(ck.vocabulary), model_onnx=onnx_path.read_bytes())
+    assert_one_line_error(run("--verify-bundle", path), "tree: $.", ".name: 'name' holds")
+    result = CliRunner().invoke(run_main, ["--bundle", str(path), "--episodes", "1"])
+    assert_one_line_error(result, "tree: $.", ".name: 'name' holds")
