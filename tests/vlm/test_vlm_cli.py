@@ -258,3 +258,17 @@ def test_a_damaged_usage_record_is_one_line_on_resume(server, tmp_path):
         assert result.exit_code == 2, result.output
         lines = result.output.strip().splitlines()
         assert len(lines) == 1 and "expert_usage.json" in lines[0], result.output
+
+
+def test_a_server_turning_hostile_stops_cerl_train_in_one_line_and_keeps_the_labels(server, tmp_path):
+    server.faults.extend([None] * 7)
+    server.default_fault = lambda: ["deep", "bigint", "inf-usage", "huge"][server.requests % 4]
+    out = tmp_path / "run"
+    failed = train(out, "--budget", "30", *vlm(server, "--vlm-max-attempts", "2"))
+    assert failed.exit_code == 2
+    lines = failed.output.strip().splitlines()
+    assert len(lines) == 1 and "not answering" in lines[0] and "The 7 labels bought so far are kept" in lines[0]
+    with LabelStore.open(out / "labels.sqlite") as store:
+        assert store.count() == 7
+    usage = json.loads((out / "expert_usage.json").read_text())
+    assert usage["answers"] == 7 and usage["failures"] >= 1 and usage["http_requests"] == server.requests
