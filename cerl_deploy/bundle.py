@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from cerl_deploy import safe_json
 from cerl_deploy.errors import CerlError
 
 FORMAT = "cerl-bundle"
@@ -53,12 +54,13 @@ OPTIONAL_MEMBERS = (PROBE,)
 MiB = 1 << 20
 MAX_MEMBER_BYTES = {MANIFEST: 1 * MiB, TREE: 16 * MiB, VOCAB: 16 * MiB, MODEL: 1024 * MiB, PROBE: 64 * MiB}
 """Uncompressed size caps per member (the Table 3 network is about 26 MiB in fp32)."""
+MAX_VOCABULARY = 65_536
+"""Queries of a vocabulary at most (a tree has tens; the model's output has one column per query)."""
 MAX_ENTRIES = 64
 """More entries than this is not a bundle (and not worth listing one by one)."""
 
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)  # fixed timestamps: the same inputs give the same bytes
 _CHUNK = 1 * MiB
-_TOO_DEEP = "JSON nested too deeply to parse"  # json recurses per level: 100k '[' exhaust the stack
 
 
 class BundleError(CerlError):
@@ -97,11 +99,9 @@ def write_bundle(path: str | Path, *, tree_json: str, vocabulary: list[str], mod
     if not isinstance(tree_json, str):
         raise BundleError(f"{source}: {TREE}: the tree must be JSON text (str), got {type(tree_json).__name__}")
     try:
-        json.loads(tree_json)
+        safe_json.loads(tree_json)
     except json.JSONDecodeError as exc:
         raise BundleError(f"{source}: {TREE}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
-    except RecursionError:
-        raise BundleError(f"{source}: {TREE}: {_TOO_DEEP}") from None
     check_vocabulary(vocabulary, source)
     if not isinstance(model_onnx, (bytes, bytearray, memoryview)) or not len(model_onnx):
         raise BundleError(f"{source}: {MODEL}: expected the non-empty bytes of an ONNX model")
@@ -172,13 +172,15 @@ def _read_verified(path: str | Path) -> tuple[Bundle, dict[str, bytes]]:
                 raise BundleError(f"{source}: {name}: " + ("present but not listed in the manifest" if name in entries
                                                            else "listed in the manifest but missing"))
         present = [name for name in (*MEMBERS, *OPTIONAL_MEMBERS) if name in entries]
+        # Hash every member while streaming it (bounded memory) before any is held whole: a
+        # small zip declaring a 1000 MiB member costs a pass over it, not 1000 MiB, when its hash
+        # is wrong. The verified members are then read, and hashed again as they are (the file
+        # may change between the passes).
+        for name in present:
+            _check_digest(name, _stream_digest(zf, entries[name], source), manifest, source)
         data = {name: _read_member(zf, entries[name], source) for name in present}
     for name in present:
-        actual = sha256_hex(data[name])
-        expected = manifest["members"][name]
-        if not hmac.compare_digest(actual, expected):
-            raise BundleError(f"{source}: {name}: sha256 mismatch (manifest {expected[:16]}..., "
-                              f"content {actual[:16]}...): the bundle was modified or damaged")
+        _check_digest(name, sha256_hex(data[name]), manifest, source)
     _parse_json(data[TREE], f"{source}: {TREE}")
     tree_json = data[TREE].decode("utf-8")  # valid UTF-8: it just parsed
     vocabulary = _parse_json(data[VOCAB], f"{source}: {VOCAB}")
@@ -259,6 +261,8 @@ def _check_name(name: str, source: str) -> None:
     shown = name if name.isprintable() else repr(name)
     if not name or "\x00" in name:
         raise BundleError(f"{source}: {shown!r}: empty or NUL in member name; refusing")
+    if not name.isprintable():  # every later message names the member: it must not reach a terminal raw
+        raise BundleError(f"{source}: {shown}: control characters in member name; refusing")
     if "\\" in name:
         raise BundleError(f"{source}: {shown}: backslash in member path; refusing")
     if name.startswith("/") or (len(name) >= 2 and name[1] == ":"):
@@ -270,26 +274,47 @@ def _check_name(name: str, source: str) -> None:
         raise BundleError(f"{source}: {shown}: irregular member path; refusing")
 
 
-def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, source: str) -> bytes:
-    """The member's bytes, read in bounded chunks: never more than its cap, whatever the header says."""
+def _chunks(zf: zipfile.ZipFile, info: zipfile.ZipInfo, source: str):
+    """The member's bytes in pieces of at most 1 MiB: never more than its cap, whatever the header says."""
     cap = MAX_MEMBER_BYTES[info.filename]
-    chunks: list[bytes] = []
     total = 0
     try:
         with zf.open(info) as fh:
             while True:
                 chunk = fh.read(min(_CHUNK, cap + 1 - total))
                 if not chunk:
-                    break
-                chunks.append(chunk)
+                    return
                 total += len(chunk)
                 if total > cap:
                     raise BundleError(f"{source}: {info.filename}: more than {cap} bytes uncompressed; refusing")
+                yield chunk
     except BundleError:
         raise
     except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, NotImplementedError, OSError) as exc:
         raise BundleError(f"{source}: {info.filename}: damaged zip data ({_first_line(exc)})") from None
-    return b"".join(chunks)
+
+
+def _stream_digest(zf: zipfile.ZipFile, info: zipfile.ZipInfo, source: str) -> str:
+    """sha256 hex of the member, read in bounded pieces and never held whole."""
+    digest = hashlib.sha256()
+    for chunk in _chunks(zf, info, source):
+        digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _check_digest(name: str, actual: str, manifest: dict[str, Any], source: str) -> None:
+    expected = manifest["members"][name]
+    if not hmac.compare_digest(actual, expected):
+        raise BundleError(f"{source}: {name}: sha256 mismatch (manifest {expected[:16]}..., "
+                          f"content {actual[:16]}...): the bundle was modified or damaged")
+
+
+def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, source: str) -> bytes:
+    """The member's bytes: pieces go into one growing buffer (not a list of pieces, then a join)."""
+    buffer = bytearray()
+    for chunk in _chunks(zf, info, source):
+        buffer += chunk
+    return bytes(buffer)  # a second copy for a moment, of a member whose hash has been checked
 
 
 def _read_manifest(raw: bytes, source: str) -> dict[str, Any]:
@@ -315,28 +340,55 @@ def _read_manifest(raw: bytes, source: str) -> dict[str, Any]:
             raise BundleError(f"{where}: {name}: sha256 must be 64 lowercase hex digits, got {digest!r}")
     if not isinstance(manifest.get("info", {}), dict):
         raise BundleError(f"{where}: \"info\" must be an object")
+    _check_info_text(manifest.get("info", {}), where)
     manifest.setdefault("info", {})
     return manifest
+
+
+def _check_info_text(info: dict, where: str) -> None:
+    """Every key and string in ``info`` is printable text (it is shown by the CLIs)."""
+    stack: list[tuple[str, Any]] = [("$.info", info)]
+    while stack:
+        path, value = stack.pop()
+        if isinstance(value, str):
+            problem = safe_json.text_problem(value)
+            if problem:
+                raise BundleError(f"{where}: {path}: the text {problem}")
+        elif isinstance(value, dict):
+            for key, item in value.items():
+                problem = safe_json.text_problem(key)
+                if problem:
+                    raise BundleError(f"{where}: {path}: a key {problem}")
+                stack.append((safe_json.json_path_key(path, key), item))
+        elif isinstance(value, list):
+            stack.extend((f"{path}[{i}]", item) for i, item in enumerate(value))
 
 
 def _parse_json(raw: bytes, where: str) -> Any:
     """A member's UTF-8 JSON, or a one-line :class:`BundleError` naming ``where``."""
     try:
-        return json.loads(raw.decode("utf-8"))
+        # strict: NaN, 5,000-digit integers and 100k '[' are invalid JSON, not ValueError/RecursionError
+        return safe_json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise BundleError(f"{where}: not valid UTF-8 JSON ({_first_line(exc)})") from None
-    except RecursionError:
-        raise BundleError(f"{where}: {_TOO_DEEP}") from None
 
 
 def check_vocabulary(vocabulary: Any, where: str) -> None:
-    """What a deployable vocabulary is: a non-empty list of distinct, non-empty query strings."""
+    """What a deployable vocabulary is: a non-empty list of distinct, non-empty query strings of
+    printable text (no lone surrogate, control character or terminal escape: see
+    :func:`cerl_deploy.safe_json.text_problem`)."""
     if (not isinstance(vocabulary, (list, tuple)) or not vocabulary
             or not all(isinstance(q, str) and q for q in vocabulary)):
         raise BundleError(f"{where}: the vocabulary must be a non-empty list of query strings")
+    if len(vocabulary) > MAX_VOCABULARY:
+        raise BundleError(f"{where}: the vocabulary lists {len(vocabulary):,} queries; at most {MAX_VOCABULARY:,}")
+    for i, query in enumerate(vocabulary):
+        problem = safe_json.text_problem(query)
+        if problem:
+            raise BundleError(f"{where}: $[{i}]: the query {problem}")
     if len(set(vocabulary)) != len(vocabulary):
         dup = next(q for i, q in enumerate(vocabulary) if q in vocabulary[:i])
-        raise BundleError(f"{where}: the vocabulary lists the query {dup!r} twice")
+        raise BundleError(f"{where}: the vocabulary lists the query {dup[:80]!r} twice")
 
 
 def _first_line(exc: BaseException) -> str:

@@ -26,6 +26,7 @@ from typing import Any
 
 import torch
 
+from cerl_deploy.cli import new_file_mode
 from cerl_deploy.errors import CerlError
 from cerl_deploy.tree import TreeSpec
 from training.model import ClassifierConfig, ConditionClassifier
@@ -70,6 +71,7 @@ class Checkpoint:
         os.close(fd)
         try:
             torch.save(self.to_payload(), tmp)
+            os.chmod(tmp, new_file_mode())  # mkstemp made it 0600
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
@@ -117,7 +119,12 @@ class Checkpoint:
             raise CheckpointError(f"{source}: damaged cerl checkpoint: {exc}".splitlines()[0]) from None
         if len(vocabulary) != config.vocab_size:
             raise CheckpointError(f"{source}: vocabulary has {len(vocabulary)} queries, model expects {config.vocab_size}")
+        fields = {}
+        for name, kind in (("task", str), ("method", str), ("metrics", dict), ("extra", dict)):
+            value = payload.get(name, kind())
+            if not isinstance(value, kind):
+                raise CheckpointError(f"{source}: damaged cerl checkpoint: {name!r} must be "
+                                      f"{'a string' if kind is str else 'a dict'}, got {type(value).__name__}")
+            fields[name] = kind(value)
         model.eval()
-        return cls(model=model, vocabulary=vocabulary, tree=tree, task=str(payload.get("task", "")),
-                   method=str(payload.get("method", "")), metrics=dict(payload.get("metrics", {})),
-                   extra=dict(payload.get("extra", {})))
+        return cls(model=model, vocabulary=vocabulary, tree=tree, **fields)

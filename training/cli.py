@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import click
 
-from cerl_deploy.cli import reports_errors
+from cerl_deploy.cli import (Command, Interrupted, check_output_folder, interrupt_on_sigterm, reports_errors,
+                             signal_name)
 from cerl_deploy.envs import TASKS
 from cerl_deploy.stats import format_percent_interval
 from cerl_deploy.vlm.options import EXPERTS, noise_from_options, noise_options, pop_vlm_config, vlm_options
@@ -13,7 +14,7 @@ from training.config import INITS, METHODS, TrainArgs
 from training.precision import PRECISIONS
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--task", required=True, type=click.Choice(list(TASKS)), help="Built-in task.")
 @click.option("--method", type=click.Choice(METHODS), default="cerl", show_default=True,
               help="cerl = rl_f with --init bc and --er-coef 0.1.")
@@ -52,6 +53,8 @@ def main(tree_path, quiet, **settings) -> None:
     """Buy expert labels, train, evaluate on the fixed evaluation episodes, write model.pt."""
     from training.train import train  # torch loads here, after the arguments are checked
 
+    check_output_folder(settings["out"], "--out")
+
     settings["vlm"] = pop_vlm_config(settings["expert"], settings)
     noise = noise_from_options(settings["expert"], settings["expert_noise"], settings.pop("expert_noise_query"))
     settings["expert_noise_query"] = tuple(noise.per_query.items())
@@ -60,7 +63,13 @@ def main(tree_path, quiet, **settings) -> None:
         args.resolved()
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
-    report = train(args, tree_path=tree_path, progress=not quiet)
+    try:
+        with interrupt_on_sigterm():
+            report = train(args, tree_path=tree_path, progress=not quiet)
+    except KeyboardInterrupt as exc:  # everything bought is committed; train() closed the files on the way out
+        raise Interrupted(f"{signal_name(exc)}: stopped; every label bought is kept in {args.out}/labels.sqlite "
+                          f"(and the RL state of the last evaluation in state.pt): rerun with --resume to "
+                          "continue") from None
     click.echo(format_report(report))
     click.echo(f"wrote {args.out}/model.pt, metrics.jsonl, report.json, learning_curve.png")
 

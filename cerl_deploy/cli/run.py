@@ -14,8 +14,10 @@ from contextlib import ExitStack
 
 import click
 
+from cerl_deploy import MAX_IMAGE_SIZE
 from cerl_deploy.checker import check_tree
-from cerl_deploy.cli import load_bundle, probe_option, reports_errors, write_json
+from cerl_deploy.cli import (Command, Interrupted, check_output_path, interrupt_on_sigterm, load_bundle, probe_option,
+                             reports_errors, signal_name, write_json)
 from cerl_deploy.envs import TASKS, get_task, make_env
 from cerl_deploy.episodes import (
     EVAL_SEED_BASE,
@@ -34,7 +36,7 @@ from cerl_deploy.vlm.options import EXPERTS, noise_from_options, noise_options, 
 DEFAULT_IMAGE_SIZE = 128
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--tree", "tree_path", type=click.Path(dir_okay=False), help="Behavior tree JSON.")
 @click.option("--model", "model_path", type=click.Path(dir_okay=False), help="Exported ONNX condition model.")
 @click.option("--bundle", "bundle_path", type=click.Path(dir_okay=False), help="A .cerl bundle (tree + model).")
@@ -50,7 +52,7 @@ DEFAULT_IMAGE_SIZE = 128
 @click.option("--episodes", type=click.IntRange(min=1), default=100, show_default=True)
 @click.option("--seed-base", type=int, default=EVAL_SEED_BASE, show_default=True,
               help="Episode i is reset with seed SEED_BASE + i (the fixed evaluation episodes).")
-@click.option("--image-size", type=click.IntRange(min=8), default=None,
+@click.option("--image-size", type=click.IntRange(min=8, max=MAX_IMAGE_SIZE), default=None,
               help=f"Env image size (expert mode, default {DEFAULT_IMAGE_SIZE}); a model fixes its own.")
 @click.option("--mode", type=click.Choice(["fused", "lazy"]), default="fused", show_default=True,
               help="fused: one model call per tick; lazy: one per visited condition.")
@@ -58,6 +60,9 @@ DEFAULT_IMAGE_SIZE = 128
               help="onnxruntime intra-op threads (default 1; 0 = one per physical core).")
 @click.option("--threshold", type=click.FloatRange(0.0, 1.0), default=0.5, show_default=True,
               help="A condition is true when p(true) >= THRESHOLD.")
+@click.option("--nan-policy", type=click.Choice(["raise", "false", "true"]), default="raise", show_default=True,
+              help="When the model gives NaN for a visited condition: stop with an error, or read it as "
+                   "false / true (the ticks where that happened are counted in the report).")
 @click.option("--node-profile/--no-node-profile", default=True, show_default=True,
               help="Time every condition node (py_trees then runs every tick; without it the runtime "
                    "reuses remembered traversals, as an embedded runtime does).")
@@ -74,7 +79,7 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
          env_name: str | None,
          expert: str | None, expert_noise: float, expert_noise_query: tuple[str, ...], expert_seed: int,
          episodes: int, seed_base: int, image_size: int | None, mode: str,
-         threads: int | None, threshold: float, node_profile: bool, json_path: str | None,
+         threads: int | None, threshold: float, nan_policy: str, node_profile: bool, json_path: str | None,
          trace_path: str | None, rerun_path: str | None, rerun_spawn: bool, no_check: bool,
          **vlm_settings) -> None:
     """Run greedy episodes and report success, decision accuracy, return, length and latency.
@@ -82,6 +87,8 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
     Exit codes: 0 done, 1 the tree can tick into a dead end or two actions (found before the first
     episode, as cerl-check finds it), 2 bad input or an expert that could not answer.
     """
+    for path, option in ((json_path, "--json"), (trace_path, "--trace"), (rerun_path, "--rerun")):
+        check_output_path(path, option)  # before any episode: not after they ran
     use_model = model_path is not None or bundle_path is not None
     vlm_config = pop_vlm_config(expert or "", vlm_settings)
     noise = noise_from_options(expert or "oracle", expert_noise, expert_noise_query)
@@ -99,7 +106,8 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
 
     if use_model:
         runtime, spec, env_name, image_size = _load_model(tree_path, model_path, bundle_path, probe_policy, env_name,
-                                                          image_size, mode, threads, threshold, node_profile)
+                                                          image_size, mode, threads, threshold, node_profile,
+                                                          nan_policy)
         decider, who = runtime, f"model {bundle_path or model_path} ({mode})"
     else:
         expert = expert or "oracle"
@@ -154,21 +162,31 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
             logger = RerunLogger(spec, save=rerun_path, spawn=rerun_spawn)
             stack.callback(logger.close)
             hooks.append(logger)
-        report, stopped = RunReport(spec=spec), None
+        report, stopped, stop_error = RunReport(spec=spec), None, ExpertUnavailable
         try:
-            run_episodes(env, spec, decider, episodes, seed_base, check_oracle=graded and not unanswerable,
-                         hooks=hooks, into=report)
+            with interrupt_on_sigterm():
+                run_episodes(env, spec, decider, episodes, seed_base, check_oracle=graded and not unanswerable,
+                             hooks=hooks, into=report)
         except ExpertUnavailable as exc:
             stopped = f"{exc} (VLM usage so far: {client.usage.summary()})" if client is not None else str(exc)
             if not report.episodes:
                 raise ExpertUnavailable(stopped) from None
             # the episodes finished before the expert stopped were paid for: report them, then fail
+        except KeyboardInterrupt as exc:  # Ctrl-C or SIGTERM: the finished episodes are still reported
+            stopped, stop_error = f"interrupted by {signal_name(exc)}", Interrupted
+            if client is not None:
+                stopped += f" (VLM usage so far: {client.usage.summary()})"
+            if not report.episodes:
+                raise Interrupted(f"{stopped} before the first episode finished") from None
 
     played = len(report.episodes)
     click.echo(f"{env_name} | tree {spec.source} | {who} | {played}{f' of {episodes}' if stopped else ''} episodes "
                f"(seeds {seed_base}..{seed_base + played - 1}) | image {image_size}x{image_size}")
     if graded and unanswerable:
         click.echo(f"note: {env_name}'s oracle cannot answer {unanswerable[0]!r}: no decision accuracy")
+    if runtime is not None and runtime.nan_ticks:
+        click.echo(f"note: in {runtime.nan_ticks} ticks the model gave NaN for a visited condition, read as "
+                   f"{nan_policy} (--nan-policy)")
     if runtime is not None and not runtime.tree_matches_model:
         click.echo("note: the tree differs from the one the model was exported with (matched by query text)")
     click.echo(format_report(report, oracle_mode=not use_model and expert != "vlm"))
@@ -191,7 +209,8 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
             data.update(vlm={k: v for k, v in vlm_config.to_dict().items() if k != "prompt_file"},
                         expert_usage=client.usage.to_dict())
         if runtime is not None:
-            data.update(model=bundle_path or model_path, mode=mode, threshold=threshold,
+            data.update(model=bundle_path or model_path, mode=mode, threshold=threshold, nan_policy=nan_policy,
+                        nan_ticks=runtime.nan_ticks,
                         session=runtime.model.settings.describe(), model_metadata=runtime.model.metadata.to_dict())
         data.update(report.to_dict())
         data["success_ci95"] = list(success_interval(report))
@@ -200,8 +219,8 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
         write_json(json_path, data)
         click.echo(f"wrote {json_path}")
     if stopped:
-        raise ExpertUnavailable(f"{stopped}; the report above covers the {played} "
-                                f"episode{'s' * (played != 1)} finished before it")
+        raise stop_error(f"{stopped}; the report above covers the {played} "
+                         f"episode{'s' * (played != 1)} finished before it")
 
 
 def _check_tree(spec: TreeSpec) -> None:
@@ -214,12 +233,12 @@ def _check_tree(spec: TreeSpec) -> None:
 
 
 def _load_model(tree_path, model_path, bundle_path, probe_policy, env_name, image_size, mode, threads, threshold,
-                node_profile):
+                node_profile, nan_policy="raise"):
     from cerl_deploy.condition_model import SessionSettings
     from cerl_deploy.runtime import Runtime
 
     settings = SessionSettings() if threads is None else SessionSettings(threads=threads)
-    kwargs = dict(settings=settings, mode=mode, threshold=threshold, profile_nodes=node_profile)
+    kwargs = dict(settings=settings, mode=mode, threshold=threshold, profile_nodes=node_profile, nan_policy=nan_policy)
     if bundle_path is not None:
         runtime = load_bundle(bundle_path, probe_policy, **kwargs)
     else:

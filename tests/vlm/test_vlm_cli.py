@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -185,3 +186,89 @@ def test_vlm_flags_are_checked(server, tmp_path):
     assert r.exit_code == 2 and "apply to --expert oracle" in r.output
     r = train(tmp_path / "d", *vlm(server, "--vlm-prompt", str(tmp_path / "missing.txt")))
     assert r.exit_code == 2 and "cannot read the prompt template" in r.output and not (tmp_path / "d").exists()
+
+
+def test_requests_in_flight_when_the_trainer_dies_are_counted(server, tmp_path):
+    out = tmp_path / "run"
+    held, release = threading.Event(), threading.Event()
+
+    def hold_after_six(exchange):
+        if exchange.index >= 6:  # the trainer has paid for these: hold them until it is dead
+            held.set()
+            release.wait(60)
+
+    server.on_request = hold_after_six
+    args = [sys.executable, "-m", "training.cli", "--out", str(out), *TINY, "--budget", "25", *vlm(server)]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        assert held.wait(120), proc.communicate(timeout=5)[0]
+        deadline = time.monotonic() + 2
+        while server.in_flight < 4 and time.monotonic() < deadline:  # concurrency 4: let them all arrive
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        release.set()
+        if proc.poll() is None:
+            proc.kill()
+    usage = json.loads((out / "expert_usage.json").read_text())
+    assert usage["http_requests"] >= server.requests > 6  # every request the server got is on disk
+
+
+def test_sigterm_stops_the_trainer_within_seconds_while_requests_hang(server, tmp_path):
+    out = tmp_path / "run"
+    held, release = threading.Event(), threading.Event()
+
+    def hold_after_three(exchange):
+        if exchange.index >= 3:  # the server stops answering (for a minute)
+            held.set()
+            release.wait(60)
+
+    server.on_request = hold_after_three
+    args = [sys.executable, "-m", "training.cli", "--out", str(out), *TINY, "--budget", "25", *vlm(server)]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert held.wait(120), proc.communicate(timeout=5)
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGTERM)
+        t0 = time.monotonic()
+        _, stderr = proc.communicate(timeout=30)
+        elapsed = time.monotonic() - t0
+    finally:
+        release.set()
+        if proc.poll() is None:
+            proc.kill()
+    assert elapsed < 5 and proc.returncode == 130, (elapsed, stderr)
+    assert stderr.strip().splitlines()[-1].startswith("Error: SIGTERM: stopped") and SECRET not in stderr
+    with LabelStore.open(out / "labels.sqlite") as store:
+        assert store.count() == 3  # the three answers are kept
+    usage = json.loads((out / "expert_usage.json").read_text())
+    assert usage["answers"] == 3 and usage["http_requests"] >= server.requests
+
+
+def test_a_damaged_usage_record_is_one_line_on_resume(server, tmp_path):
+    out = tmp_path / "run"
+    assert train(out, "--budget", "10", *vlm(server)).exit_code == 0
+    for text in ('{"answers": "many"}', '{"http_requests": ' + "9" * 5000 + "}", '{"cost_usd": NaN}', "[1, 2]",
+                 '{"answers": -3}'):
+        (out / "expert_usage.json").write_text(text)
+        result = train(out, "--budget", "10", "--resume", *vlm(server))
+        assert result.exit_code == 2, result.output
+        lines = result.output.strip().splitlines()
+        assert len(lines) == 1 and "expert_usage.json" in lines[0], result.output
+
+
+def test_a_server_turning_hostile_stops_cerl_train_in_one_line_and_keeps_the_labels(server, tmp_path):
+    server.faults.extend([None] * 7)
+    server.default_fault = lambda: ["deep", "bigint", "inf-usage", "huge"][server.requests % 4]
+    out = tmp_path / "run"
+    failed = train(out, "--budget", "30", *vlm(server, "--vlm-max-attempts", "2"))
+    assert failed.exit_code == 2
+    lines = failed.output.strip().splitlines()
+    assert len(lines) == 1 and "not answering" in lines[0] and "The 7 labels bought so far are kept" in lines[0]
+    with LabelStore.open(out / "labels.sqlite") as store:
+        assert store.count() == 7
+    usage = json.loads((out / "expert_usage.json").read_text())
+    assert usage["answers"] == 7 and usage["failures"] >= 1 and usage["http_requests"] == server.requests
