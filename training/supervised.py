@@ -13,6 +13,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from training.early_stopping import EarlyStopping
 from training.model import ConditionClassifier
 from training.precision import autocast
 
@@ -52,7 +53,9 @@ class SupervisedConfig:
     epochs: int = 100
     """Maximum number of epochs."""
     patience: int = 30
-    """Stop after this many epochs without a better validation score; the best weights are kept."""
+    """Stop after this many epochs without a higher validation accuracy (``select="accuracy"``; the
+    loss only breaks ties between the epochs kept) or a lower loss (``select="loss"``); the best
+    weights are kept (:mod:`training.early_stopping`)."""
     lr: float = 1e-4
     """Adam learning rate."""
     select: str = "accuracy"
@@ -154,7 +157,8 @@ def fit_supervised(model: ConditionClassifier, pairs: LabeledPairs, cfg: Supervi
     train_idx, val_idx, test_idx = split.indices(len(pairs), rng)
     train, val, test = pairs.take(train_idx), pairs.take(val_idx), pairs.take(test_idx)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    best_score, best_loss, best_epoch, best_state, history = None, float("inf"), 0, copy.deepcopy(model.state_dict()), []
+    stopper = EarlyStopping(cfg.patience, cfg.select)
+    best_loss, best_state, history = float("inf"), copy.deepcopy(model.state_dict()), []
     epoch = 0
     for epoch in range(1, cfg.epochs + 1):
         model.train()
@@ -170,12 +174,12 @@ def fit_supervised(model: ConditionClassifier, pairs: LabeledPairs, cfg: Supervi
         history.append({"epoch": epoch, "val_loss": val_loss, "val_accuracy": val_acc})
         if on_epoch is not None:
             on_epoch(history[-1])
-        score = (val_acc, -val_loss) if cfg.select == "accuracy" else (-val_loss,)
-        if best_score is None or score > best_score:
-            best_score, best_loss, best_epoch, best_state = score, val_loss, epoch, copy.deepcopy(model.state_dict())
-        elif epoch - best_epoch >= cfg.patience:
+        keep, stop = stopper.update(epoch, val_acc, val_loss)
+        if keep:
+            best_loss, best_state = val_loss, copy.deepcopy(model.state_dict())
+        if stop:
             break
     model.load_state_dict(best_state)
     _, val_acc = evaluate_pairs(model, val if len(val) else train, precision)
     _, test_acc = evaluate_pairs(model, test, precision)
-    return FitResult(epoch, best_epoch, best_loss, val_acc, test_acc, (len(train), len(val), len(test)), history)
+    return FitResult(epoch, stopper.best_epoch, best_loss, val_acc, test_acc, (len(train), len(val), len(test)), history)
