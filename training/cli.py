@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import click
 
 from cerl_deploy.cli import reports_errors
@@ -44,6 +46,7 @@ from training.precision import PRECISIONS
               help="oracle: the env's ground truth; vlm: an OpenAI-compatible server (--vlm-base-url, --vlm-model).")
 @noise_options
 @vlm_options
+@options.tensorboard
 @click.option("--resume", is_flag=True, help="Continue the run in --out without buying labels again.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @reports_errors
@@ -61,7 +64,8 @@ def main(tree_path, quiet, **settings) -> None:
         raise click.UsageError(str(exc)) from None
     report = train(args, tree_path=tree_path, progress=not quiet)
     click.echo(format_report(report))
-    click.echo(f"wrote {args.out}/model.pt, metrics.jsonl, report.json, learning_curve.png")
+    views = "metrics.csv, tensorboard/" if args.tensorboard and (Path(args.out) / "tensorboard").is_dir() else "metrics.csv"
+    click.echo(f"wrote {args.out}/model.pt, metrics.jsonl, {views}, report.json, learning_curve.png")
 
 
 def format_report(report: dict) -> str:

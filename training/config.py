@@ -173,6 +173,8 @@ class TrainArgs:
     """The VLM expert's server and settings (``expert == "vlm"``); holds no API key."""
     resume: bool = False
     """Continue the run in ``out`` from its last checkpoint (labels already bought are reused)."""
+    tensorboard: bool = True
+    """Also write TensorBoard event files (``out/tensorboard``) when the tensorboard package is installed."""
 
     def resolved(self) -> "ResolvedArgs":
         if self.method not in METHODS:
@@ -217,6 +219,7 @@ class TrainArgs:
             supervised=sup, dagger=profile.dagger(self.task), precision=self.precision, threads=self.threads,
             expert=self.expert, expert_noise=self.expert_noise,
             expert_noise_query=tuple((str(q), float(r)) for q, r in self.expert_noise_query), vlm=self.vlm,
+            tensorboard=self.tensorboard,
         )
 
 
@@ -253,6 +256,7 @@ class ResolvedArgs:
     expert_noise: float
     expert_noise_query: tuple[tuple[str, float], ...] = ()
     vlm: VLMConfig | None = None
+    tensorboard: bool = True
 
     @property
     def label_noise(self) -> LabelNoise:

@@ -34,3 +34,7 @@ value_loss = click.option(
 normalize_rewards = click.option(
     "--normalize-rewards/--raw-rewards", default=None,
     help="Scale PPO rewards by the running std of the discounted return (default: the profile's).")
+tensorboard = click.option(
+    "--tensorboard/--no-tensorboard", default=True, show_default=True,
+    help="Also write TensorBoard event files to OUT/tensorboard (needs the tensorboard package: "
+         "pip install 'cerl-deploy[tensorboard]'; metrics.jsonl and metrics.csv are always written).")

@@ -2,6 +2,8 @@
 
 ``metrics.jsonl`` is appended one flushed line per row; a row that a kill cut short is dropped when
 the log is opened again, and a resumed phase first removes the rows it is about to write again.
+``metrics.csv`` and the TensorBoard event files (:mod:`training.metric_views`) follow every row and
+are rebuilt from ``metrics.jsonl`` when it is reopened or rewritten.
 (JSON files are written atomically with ``cerl_deploy.cli.write_json``.) A file that does not
 parse is reported in one line that names it, and the line for the metrics.
 """
@@ -41,17 +43,33 @@ def read_metrics(path: str | Path) -> list[dict]:
 
 
 class MetricsLog:
-    """Appends one JSON object per line and flushes it (a killed run keeps its metrics)."""
+    """Appends one JSON object per line and flushes it (a killed run keeps its metrics); mirrors
+    every row into ``metrics.csv`` and, with ``tensorboard``, TensorBoard event files."""
 
-    def __init__(self, path: Path, start: float):
+    def __init__(self, path: Path, start: float, tensorboard: bool = False):
+        from training.metric_views import CSV_NAME, TENSORBOARD_DIR, CsvView, TensorBoardView
+
         self.path, self.start = path, start
         _drop_partial_last_line(path)
+        self.rows = read_metrics(path) if path.exists() else []
+        self.csv = CsvView(path.with_name(CSV_NAME))
+        self.tensorboard = TensorBoardView(path.with_name(TENSORBOARD_DIR), start) if tensorboard else None
+        self._rebuild_views()
         self._fh = path.open("a", encoding="utf-8")
 
     def write(self, **row) -> None:
         row = {"wall_time_s": round(time.time() - self.start, 3), **row}
         self._fh.write(json.dumps(row) + "\n")
         self._fh.flush()
+        self.rows.append(json.loads(json.dumps(row)))  # as read back: tuples become lists
+        self.csv.append(self.rows[-1], self.rows)
+        if self.tensorboard is not None:
+            self.tensorboard.add(self.rows[-1])
+
+    def _rebuild_views(self) -> None:
+        self.csv.rebuild(self.rows)
+        if self.tensorboard is not None:
+            self.tensorboard.rebuild(self.rows)
 
     def drop(self, repeated: Callable[[dict], bool]) -> None:
         """Remove the rows a resumed phase is about to write again (rewritten atomically)."""
@@ -61,10 +79,14 @@ class MetricsLog:
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.writelines(json.dumps(row) + "\n" for row in rows if not repeated(row))
         os.replace(tmp, self.path)
+        self.rows = [row for row in rows if not repeated(row)]
+        self._rebuild_views()
         self._fh = self.path.open("a", encoding="utf-8")
 
     def close(self) -> None:
         self._fh.close()
+        if self.tensorboard is not None:
+            self.tensorboard.close()
 
 
 def _drop_partial_last_line(path: Path) -> None:

@@ -5,6 +5,9 @@ Run folder (``--out``)::
     config.json          every resolved setting
     labels.sqlite        the label store (D_sup); every label bought, committed before use
     metrics.jsonl        one JSON object per line; names below
+    metrics.csv          the same rows as CSV, a header of every metric name
+    tensorboard/         TensorBoard event files, one run per phase, the same names as scalars
+                         (global_step: env steps; epochs for BC; see training.metric_views)
     init.pt              the model after the imitation phase (BC / DAgger), when there is one
     dsup.npz             the expert pairs kept by that phase (D_sup for ER), plain numpy arrays
     state.pt             the latest RL state (model + optimizer + iteration) for --resume
@@ -74,6 +77,7 @@ from training.evaluate import EvalResult, evaluate
 from training.experts import Expert, LabelingSession, OracleExpert
 from training.imitation import collect_expert_episodes, run_dagger
 from training.label_store import LabelStore
+from training.metric_views import tensorboard_available
 from training.model import ClassifierConfig, ConditionClassifier, parameter_count
 from training.ppo import update_expanded, update_factorized
 from training.precision import prepare_model, resolve_precision
@@ -90,7 +94,7 @@ def default_tree(task: str) -> Path:
 
 # Settings a resumed run may change: where things are and how hard to push the server, not what
 # is labelled or trained. Of the VLM settings, only the model and the prompt must stay the same.
-_RESUMABLE = ("out", "threads", "vlm")
+_RESUMABLE = ("out", "threads", "vlm", "tensorboard")
 _VLM_FIXED = ("model", "prompt_file")
 
 
@@ -154,7 +158,11 @@ def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool =
         model = prepare_model(ConditionClassifier(ClassifierConfig(
             vocab_size=len(spec.vocabulary), image_size=cfg.image_size,
             critic="image_query" if cfg.method == "rl_b" else "image")))
-        log = MetricsLog(out / "metrics.jsonl", time.time())
+        tensorboard = cfg.tensorboard and tensorboard_available()
+        if cfg.tensorboard and not tensorboard and progress:
+            print("note: the tensorboard package is not installed, so no event files are written "
+                  "(pip install 'cerl-deploy[tensorboard]'); metrics.jsonl and metrics.csv are written as usual")
+        log = MetricsLog(out / "metrics.jsonl", time.time(), tensorboard=tensorboard)
         resources.callback(log.close)
         store = LabelStore.open(out / "labels.sqlite")
         resources.callback(store.close)
