@@ -1,4 +1,10 @@
-"""Learning-curve and comparison plots (matplotlib, headless)."""
+"""Learning-curve and comparison plots (matplotlib, headless).
+
+:func:`plot_learning_curve` draws what the run logged: the RL evaluations against env steps; or,
+for a run without RL, BC's per-epoch validation accuracy and loss against epochs, or DAgger's
+validation accuracy per iteration against labels bought. The final evaluation is named in the
+figure with its 95% Wilson interval. A run folder is one seed, and the title says so.
+"""
 
 from __future__ import annotations
 
@@ -9,29 +15,103 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from cerl_deploy.stats import wilson_interval  # noqa: E402
 from training.run_files import read_metrics  # noqa: E402
 
 
-def plot_learning_curve(metrics_path: str | Path, png_path: str | Path, title: str) -> None:
-    """Evaluation success rate and decision accuracy against env steps (RL), or a single point."""
-    rows = [r for r in read_metrics(metrics_path) if "eval/success_rate" in r]
-    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=120)
-    rl = [r for r in rows if r.get("phase") == "rl"]
+def plot_learning_curve(metrics_path: str | Path, png_path: str | Path, title: str, seed: int | None = None) -> dict:
+    """Write the run's learning curve to ``png_path``; returns what was drawn (title, axis labels,
+    ``series``: name -> (x, y)), for tests and callers that want the numbers.
+
+    ``title`` names the run (``"bc on numberline"``); ``seed`` is the run's seed.
+    """
+    rows = read_metrics(metrics_path)
+    runs = "1 seed" + (f" (seed {seed})" if seed is not None else "")
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    drawn: dict = {"series": {}}
+    rl = [r for r in rows if r.get("phase") == "rl" and "eval/success_rate" in r]
+    epochs = [r for r in rows if r.get("phase") == "bc" and "epoch" in r]
+    dagger = [r for r in rows if r.get("phase") == "dagger"]
     if rl:
-        steps = [r["env_steps"] for r in rl]
-        ax.plot(steps, [r["eval/success_rate"] for r in rl], marker="o", label="success rate")
-        ax.plot(steps, [r["eval/decision_accuracy"] for r in rl], marker="s", label="decision accuracy")
-        ax.set_xlabel("env steps")
-    final = [r for r in rows if r.get("phase") == "final"]
+        _rl_curve(ax, rl, drawn)
+        drawn["title"] = f"{title}, {runs}: greedy evaluation during PPO"
+    elif epochs:
+        _epoch_curve(ax, epochs, [r for r in rows if r.get("phase") == "bc" and "bc_best_epoch" in r], drawn)
+        drawn["title"] = f"{title}, {runs}: BC validation accuracy and loss per epoch"
+    elif dagger:
+        _dagger_curve(ax, dagger, drawn)
+        drawn["title"] = f"{title}, {runs}: DAgger validation accuracy per iteration"
+    else:
+        drawn["title"] = f"{title}, {runs}: nothing logged per step"
+    final = [r for r in rows if r.get("phase") == "final" and "eval/success_rate" in r]
     if final:
-        x = rl[-1]["env_steps"] if rl else 0
-        ax.scatter([x], [final[-1]["eval/success_rate"]], color="C0", marker="*", s=150, zorder=3, label="final success")
-        ax.scatter([x], [final[-1]["eval/decision_accuracy"]], color="C1", marker="*", s=150, zorder=3, label="final accuracy")
-    ax.set_ylim(-0.02, 1.02)
-    ax.set_ylabel("fraction (100 eval episodes)")
-    ax.set_title(title)
+        drawn["final"] = _final_note(fig, final[-1])
+    ax.set_title(drawn["title"], fontsize=9)
+    drawn["xlabel"], drawn["ylabel"] = ax.get_xlabel(), ax.get_ylabel()
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.07 if final else 0, 1, 1))
     fig.savefig(png_path)
     plt.close(fig)
+    return drawn
+
+
+def _rl_curve(ax, rl: list[dict], drawn: dict) -> None:
+    steps = [r["env_steps"] for r in rl]
+    for name, marker, label in (("eval/success_rate", "o", "success rate"),
+                                ("eval/decision_accuracy", "s", "decision accuracy")):
+        values = [r[name] for r in rl]
+        ax.plot(steps, values, marker=marker, label=label)
+        drawn["series"][label] = (steps, values)
+    episodes = int(rl[-1].get("eval/episodes", 0))
+    ax.set_xlabel("env steps of PPO")
+    ax.set_ylabel(f"fraction ({episodes} evaluation episodes)" if episodes else "fraction")
+    ax.set_ylim(-0.02, 1.02)
+    ax.legend(loc="lower right", fontsize=8)
+
+
+def _epoch_curve(ax, epochs: list[dict], fits: list[dict], drawn: dict) -> None:
+    x = [r["epoch"] for r in epochs]
+    accuracy = [r["sup/val_accuracy"] for r in epochs]
+    loss = [r["sup/val_loss"] for r in epochs]
+    val_rows = fits[-1]["bc_split"][1] if fits and fits[-1].get("bc_split") else None
+    ax.plot(x, accuracy, color="C0", marker="." if len(x) < 40 else None, label="validation accuracy")
+    ax.set_xlabel("epoch (passes over the BC training pairs)")
+    ax.set_ylabel(f"accuracy (fraction of {val_rows} validation pairs)" if val_rows else "validation accuracy (fraction)")
+    ax.set_ylim(-0.02, 1.02)
+    twin = ax.twinx()
+    twin.plot(x, loss, color="C1", marker="." if len(x) < 40 else None, label="validation loss")
+    twin.set_ylabel("cross-entropy loss (nats per pair)")
+    drawn["series"]["validation accuracy"] = (x, accuracy)
+    drawn["series"]["validation loss"] = (x, loss)
+    handles = ax.get_lines() + twin.get_lines()
+    if fits:
+        best = fits[-1]["bc_best_epoch"]
+        handles.append(ax.axvline(best, color="0.4", linestyle="--", linewidth=1, label=f"weights kept (epoch {best})"))
+        drawn["best_epoch"] = best
+    ax.legend(handles=handles, labels=[h.get_label() for h in handles], loc="center right", fontsize=8)
+
+
+def _dagger_curve(ax, dagger: list[dict], drawn: dict) -> None:
+    x = [r["labels_spent"] for r in dagger]
+    accuracy = [r["val_accuracy"] for r in dagger]
+    ax.plot(x, accuracy, marker="o", label="validation accuracy of the refit")
+    drawn["series"]["validation accuracy"] = (x, accuracy)
+    ax.set_xlabel("expert labels bought")
+    ax.set_ylabel("validation accuracy (fraction)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.legend(loc="lower right", fontsize=8)
+
+
+def _final_note(fig, row: dict) -> str:
+    """One line under the axes: the final evaluation, success with its 95% Wilson interval."""
+    episodes = int(row.get("eval/episodes", 0))
+    success = row["eval/success_rate"]
+    text = f"final greedy evaluation: success {100 * success:.0f}%"
+    if episodes:
+        lo, hi = wilson_interval(round(success * episodes), episodes)
+        text += f" (95% CI {100 * lo:.1f}-{100 * hi:.1f}%) over {episodes} episodes"
+    accuracy = row.get("eval/decision_accuracy")
+    if accuracy is not None and accuracy == accuracy:  # NaN when the oracle cannot grade the tree
+        text += f", decision accuracy {100 * accuracy:.1f}%"
+    fig.text(0.01, 0.015, text, fontsize=8, color="0.25")
+    return text

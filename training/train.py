@@ -186,7 +186,8 @@ def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool =
     Checkpoint(model, spec.vocabulary, spec, cfg.task, cfg.requested_method, report).save(out / "model.pt")
     write_json(out / "report.json", report)
     from training.plots import plot_learning_curve  # matplotlib only when a run finishes
-    plot_learning_curve(out / "metrics.jsonl", out / "learning_curve.png", f"{cfg.requested_method} on {cfg.task}")
+    plot_learning_curve(out / "metrics.jsonl", out / "learning_curve.png", f"{cfg.requested_method} on {cfg.task}",
+                        seed=cfg.seed)
     return report
 
 
