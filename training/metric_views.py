@@ -6,8 +6,7 @@ hold a row the record lost, nor miss one a kill left unflushed.
 
 - ``metrics.csv``: the same rows, one column per metric name (the header lists every name seen,
   in order of first appearance; a row lacking one leaves it empty; lists are JSON text, booleans
-  0 or 1). When a
-  row brings a new name, the file is rewritten with the wider header.
+  0 or 1). When a row brings a new name, the file is rewritten with the wider header.
 - ``tensorboard/<phase>/``: one TensorBoard run per phase (``bc``, ``dagger``, ``rl``, ``final``,
   ``expert_failure``), each numeric metric a scalar under its ``metrics.jsonl`` name, at the event
   time ``start + wall_time_s``. ``global_step``: env steps for ``rl`` (and ``final``: the run's
