@@ -1,16 +1,18 @@
 """The ``.cerl`` bundle: one zip file holding everything the runtime needs to run a tree.
 
-Members (these, flat, nothing else; ``probe.npz`` is optional)::
+Members (these, flat, nothing else; ``probe.npz`` and ``card.json`` are optional)::
 
     manifest.json   {"format": "cerl-bundle", "format_version": 1,
                      "members": {"tree.json": sha256, "vocab.json": sha256, "model.onnx": sha256,
-                                 "probe.npz": sha256},   # the last one only when present
+                                 "probe.npz": sha256, "card.json": sha256},  # these two when present
                      "info": {...}}                      # plain provenance data (precision, task, ...)
     tree.json       the behavior tree (canonical JSON text)
     vocab.json      the model's query vocabulary: a JSON list of strings, position = column of probs
     model.onnx      the self-contained ONNX classifier (see :mod:`cerl_deploy.condition_model`)
     probe.npz       a few dozen images and the fp32 model's p(true) on them, checked at load time
                     on the deployment machine (see :mod:`cerl_deploy.probe`)
+    card.json       the model card: one JSON object of plain data, at most 256 KiB and nested at most
+                    8 deep (see :mod:`cerl_deploy.model_card`, which renders it as Markdown)
 
 :func:`read_bundle` trusts nothing in the file: it refuses absolute paths, ``..`` (or ``.``,
 backslash, empty) path components, symlink and directory entries, encrypted entries, duplicate,
@@ -27,6 +29,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import json
+import math
 import os
 import stat
 import tempfile
@@ -45,14 +48,19 @@ TREE = "tree.json"
 VOCAB = "vocab.json"
 MODEL = "model.onnx"
 PROBE = "probe.npz"
+CARD = "card.json"
 MEMBERS = (TREE, VOCAB, MODEL)
 """The payload members every bundle has, each listed with its sha256 in the manifest."""
-OPTIONAL_MEMBERS = (PROBE,)
-"""Payload members a bundle may have (listed in the manifest when present): see :mod:`cerl_deploy.probe`."""
+OPTIONAL_MEMBERS = (PROBE, CARD)
+"""Payload members a bundle may have (listed in the manifest when present): see :mod:`cerl_deploy.probe`
+and :mod:`cerl_deploy.model_card`."""
 
 MiB = 1 << 20
-MAX_MEMBER_BYTES = {MANIFEST: 1 * MiB, TREE: 16 * MiB, VOCAB: 16 * MiB, MODEL: 1024 * MiB, PROBE: 64 * MiB}
+MAX_MEMBER_BYTES = {MANIFEST: 1 * MiB, TREE: 16 * MiB, VOCAB: 16 * MiB, MODEL: 1024 * MiB, PROBE: 64 * MiB,
+                    CARD: 256 * 1024}
 """Uncompressed size caps per member (the Table 3 network is about 26 MiB in fp32)."""
+MAX_CARD_DEPTH = 8
+"""Deepest nesting of objects and lists in ``card.json`` (a card is a few levels deep)."""
 MAX_ENTRIES = 64
 """More entries than this is not a bundle (and not worth listing one by one)."""
 
@@ -75,6 +83,8 @@ class Bundle:
     manifest: dict[str, Any]
     source: str
     probe_npz: bytes | None = field(default=None, repr=False)
+    card: dict[str, Any] | None = None
+    """The model card (``card.json``), when the bundle has one."""
 
     @property
     def info(self) -> dict[str, Any]:
@@ -87,10 +97,11 @@ def sha256_hex(data: bytes) -> str:
 
 # --- writing -----------------------------------------------------------------------------------
 def write_bundle(path: str | Path, *, tree_json: str, vocabulary: list[str], model_onnx: bytes,
-                 info: dict | None = None, probe_npz: bytes | None = None) -> None:
+                 info: dict | None = None, probe_npz: bytes | None = None, card: dict | None = None) -> None:
     """Write a bundle atomically (a temp file in the same folder, then ``os.replace``).
 
-    ``probe_npz``: the optional probe set (:meth:`cerl_deploy.probe.ProbeSet.to_bytes`).
+    ``probe_npz``: the optional probe set (:meth:`cerl_deploy.probe.ProbeSet.to_bytes`);
+    ``card``: the optional model card, a dict of plain JSON data (:mod:`cerl_deploy.model_card`).
     """
     path = Path(path)
     source = str(path)
@@ -115,6 +126,9 @@ def write_bundle(path: str | Path, *, tree_json: str, vocabulary: list[str], mod
     }
     if probe_npz is not None:
         payload[PROBE] = bytes(probe_npz)
+    if card is not None:
+        check_card(card, f"{source}: {CARD}")
+        payload[CARD] = json.dumps(card, ensure_ascii=False, indent=1, sort_keys=True).encode("utf-8")
     manifest = {"format": FORMAT, "format_version": FORMAT_VERSION,
                 "members": {name: sha256_hex(data) for name, data in payload.items()}, "info": info}
     try:
@@ -185,8 +199,12 @@ def _read_verified(path: str | Path) -> tuple[Bundle, dict[str, bytes]]:
     check_vocabulary(vocabulary, f"{source}: {VOCAB}")
     if not data[MODEL]:
         raise BundleError(f"{source}: {MODEL}: empty member")
+    card = None
+    if CARD in data:
+        card = _parse_json(data[CARD], f"{source}: {CARD}")
+        check_card(card, f"{source}: {CARD}")
     bundle = Bundle(tree_json=tree_json, vocabulary=list(vocabulary), model_onnx=data[MODEL],
-                    manifest=manifest, source=source, probe_npz=data.get(PROBE))
+                    manifest=manifest, source=source, probe_npz=data.get(PROBE), card=card)
     return bundle, {MANIFEST: manifest_raw, **data}
 
 
@@ -339,10 +357,45 @@ def check_vocabulary(vocabulary: Any, where: str) -> None:
         raise BundleError(f"{where}: the vocabulary lists the query {dup!r} twice")
 
 
+def check_card(card: Any, where: str) -> None:
+    """What a model card is: a JSON object of plain data (strings, finite numbers, booleans, null,
+    lists and objects with string keys), nested at most :data:`MAX_CARD_DEPTH` deep."""
+    if not isinstance(card, dict):
+        raise BundleError(f"{where}: a model card must be a JSON object, got {_json_type(card)}")
+    stack = [(card, 1, "$")]
+    while stack:  # iterative: a hostile card cannot exhaust the recursion limit here
+        value, depth, path = stack.pop()
+        if isinstance(value, (dict, list)):
+            if depth > MAX_CARD_DEPTH:
+                raise BundleError(f"{where}: {path}: nested deeper than {MAX_CARD_DEPTH} levels")
+            if isinstance(value, dict):
+                if not all(isinstance(key, str) for key in value):
+                    raise BundleError(f"{where}: {path}: object keys must be strings")
+                stack += [(item, depth + 1, f"{path}.{_shown_key(key)}") for key, item in value.items()]
+            else:
+                stack += [(item, depth + 1, f"{path}[{i}]") for i, item in enumerate(value)]
+        elif isinstance(value, float) and not math.isfinite(value):
+            raise BundleError(f"{where}: {path}: {value} is not plain JSON (write null)")
+        elif not (value is None or isinstance(value, (str, int, float, bool))):
+            raise BundleError(f"{where}: {path}: a value of type {type(value).__name__} is not plain JSON data")
+
+
+def _shown_key(key: str) -> str:
+    """A key as an error line may show it: printable, short, on one line."""
+    shown = key if key.isprintable() and key.isidentifier() else json.dumps(key)
+    return shown if len(shown) <= 60 else shown[:57] + "..."
+
+
+def _json_type(value: Any) -> str:
+    names = {list: "a list", str: "a string", bool: "a boolean", int: "a number", float: "a number", type(None): "null"}
+    return names.get(type(value), type(value).__name__)
+
+
 def _first_line(exc: BaseException) -> str:
     lines = str(exc).strip().splitlines()
     return lines[0][:300] if lines else type(exc).__name__
 
 
-__all__ = ["Bundle", "BundleError", "FORMAT", "FORMAT_VERSION", "MANIFEST", "MAX_MEMBER_BYTES", "MEMBERS",
-           "MODEL", "OPTIONAL_MEMBERS", "PROBE", "TREE", "VOCAB", "extract_bundle", "read_bundle", "sha256_hex", "write_bundle"]
+__all__ = ["Bundle", "BundleError", "CARD", "FORMAT", "FORMAT_VERSION", "MANIFEST", "MAX_MEMBER_BYTES", "MEMBERS",
+           "MODEL", "OPTIONAL_MEMBERS", "PROBE", "TREE", "VOCAB", "check_card", "extract_bundle", "read_bundle", "sha256_hex",
+           "write_bundle"]

@@ -13,7 +13,9 @@ Steps, each of which must pass before the next runs and before anything is repor
    labels (accuracy), and timed against fp32 one image per call, side by side;
 5. ``--bundle out.cerl``: tree + vocabulary + model (the int8 one when quantized) + a probe set
    (``--probe-samples`` calibration images with the fp32 model's p(true), which ``Runtime.load``
-   checks again on the deployment machine), read back and verified before it is moved into place.
+   checks again on the deployment machine) + the model card ``card.json``, built from the
+   checkpoint and the run folder beside it (:mod:`exporters.model_card`), read back and verified
+   before it is moved into place.
 
 The int8 model records in ``cerl.quantization`` (and the bundle in ``info.quantization``) its
 configuration, the CPU it was calibrated on, and the CPU and figures of the agreement check.
@@ -24,7 +26,7 @@ signature, vocabulary against the tree) before it is moved into place, so "verif
 checked against what the runtime will require, and every output path must be distinct.
 
 ``cerl-export --verify-bundle out.cerl`` checks an existing bundle as ``Runtime.load`` does and
-prints its manifest; it needs neither torch nor onnx.
+prints its model card (Markdown) and manifest; it needs neither torch nor onnx.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ from cerl_deploy.bundle import read_bundle, write_bundle
 from cerl_deploy.cli import reports_errors, write_json
 from cerl_deploy.cpu import describe_cpu
 from cerl_deploy.errors import CerlError
+from cerl_deploy.model_card import card_text
 from cerl_deploy.probe import ProbeSet
 
 
@@ -234,18 +237,24 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
             images = pool[:probe_samples]
             probe_npz = ProbeSet(images, onnx_probs(session(out), images)).to_bytes()
             info["probe"] = {"samples": len(images), "min_agreement": min_agreement, "reference": "fp32"}
+        from exporters.model_card import build_card
+
+        card, card_notes = build_card(ck, ckpt_path, precision=bundle_precision,
+                                      int8_agreement=q.agreement_vs_fp32 if quantize else None)
+        for note in card_notes:
+            echo(f"note: {note}")
         tmpb = _temp_sibling(bundle, ".tmp")
         try:
             write_bundle(tmpb, tree_json=ck.tree.canonical_json(), vocabulary=list(ck.vocabulary),
-                         model_onnx=bundle_model.read_bytes(), info=info, probe_npz=probe_npz)
+                         model_onnx=bundle_model.read_bytes(), info=info, probe_npz=probe_npz, card=card)
             b = read_bundle(tmpb)  # verify what was written: hashes, members, sizes
             runtime = _runtime_accepts_bundle(tmpb, shown=bundle)
             os.replace(tmpb, bundle)
         finally:
             tmpb.unlink(missing_ok=True)
-        members = "manifest.json, tree.json, vocab.json, model.onnx" + (", probe.npz" if probe_npz else "")
+        members = "manifest.json, tree.json, vocab.json, model.onnx" + (", probe.npz" if probe_npz else "") + ", card.json"
         echo(f"wrote {bundle} ({_size(bundle)}: {members} [{bundle_precision}]); read back and verified")
-        report["bundle"] = {"path": str(bundle), "bytes": bundle.stat().st_size, "manifest": b.manifest}
+        report["bundle"] = {"path": str(bundle), "bytes": bundle.stat().st_size, "manifest": b.manifest, "card": b.card}
         if runtime.probe_report is not None:
             echo(runtime.probe_report.line())
             report["bundle"]["probe"] = runtime.probe_report.to_dict()
@@ -342,6 +351,7 @@ def _verify_bundle(path: str) -> None:
                f"{len(b.vocabulary)} queries, model {len(b.model_onnx) / 2**20:.1f} MiB")
     click.echo(runtime.probe_report.line() if runtime.probe_report else
                "probe set: none in this bundle (the model's faithfulness on this CPU is not checked)")
+    click.echo(card_text(b.card))
     click.echo(json.dumps(b.manifest, indent=2, sort_keys=True))
 
 

@@ -34,7 +34,7 @@ import cerl_deploy
 from cerl_deploy.condition_model import FORMAT_VERSION, INPUT_NAME, META_PREFIX, OUTPUT_NAME
 from cerl_deploy.errors import CerlError
 from training.checkpoint import Checkpoint
-from training.model import ConditionClassifier
+from training.model import ConditionClassifier, deployed_parameter_count
 
 BATCH_DIM = "batch"
 OPSET = 18
@@ -59,9 +59,9 @@ class ProbsModule(nn.Module):
 
 
 def exported_parameter_count(model: ConditionClassifier) -> int:
-    """Parameters in the exported graph: everything but the critic (training only)."""
-    critic = {id(p) for p in model.critic.parameters()}
-    return sum(p.numel() for p in model.parameters() if id(p) not in critic)
+    """Parameters in the exported graph: everything but the critic (training only); the one
+    definition is :func:`training.model.deployed_parameter_count`."""
+    return deployed_parameter_count(model)
 
 
 def utc_now() -> str:

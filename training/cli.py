@@ -75,10 +75,17 @@ def format_report(report: dict) -> str:
         f"  decision accuracy    {100 * report['decision_accuracy']:6.2f} %   "
         f"({100 * report['distinct_decision_accuracy']:.2f} % of the distinct image-query pairs)",
         f"  inference / episode  {1e3 * report['inference_s_per_episode']:6.2f} ms",
-        f"  parameters           {report['parameter_count']:,}",
+        f"  parameters           {report['parameter_count']:,}" + _deployed(report),
         f"  labels spent         {report['labels_spent']}",
         *_usage_lines(report),
     ])
+
+
+def _deployed(report: dict) -> str:
+    deployed = report.get("deployed_parameter_count")
+    if deployed is None:
+        return ""
+    return f"   ({deployed:,} deployed; the critic's {report['parameter_count'] - deployed:,} are training-only)"
 
 
 def _usage_lines(report: dict) -> list[str]:

@@ -135,4 +135,12 @@ class ConditionClassifier(nn.Module):
 
 
 def parameter_count(model: nn.Module) -> int:
+    """Every trained parameter, the critic's included (``report.json``'s ``parameter_count``)."""
     return sum(p.numel() for p in model.parameters())
+
+
+def deployed_parameter_count(model: ConditionClassifier) -> int:
+    """The parameters of what the exported model computes: everything but the critic, which only
+    PPO uses (``cerl.parameter_count`` in the ONNX metadata and the model card's count)."""
+    critic = {id(p) for p in model.critic.parameters()}
+    return sum(p.numel() for p in model.parameters() if id(p) not in critic)

@@ -12,7 +12,9 @@ Run folder (``--out``)::
     dsup.npz             the expert pairs kept by that phase (D_sup for ER), plain numpy arrays
     state.pt             the latest RL state (model + optimizer + iteration) for --resume
     model.pt             the final checkpoint (training.checkpoint format)
-    report.json          the final metrics; learning_curve.png the evaluation curve
+    report.json          the final metrics (``parameter_count`` counts the critic, which only training
+                         uses; ``deployed_parameter_count`` what the exported model computes);
+                         learning_curve.png the evaluation curve
     expert_usage.json    with ``--expert vlm``: requests, tokens and cost, summed over resumed runs
                          (saved at every answer, before its label is committed)
 
@@ -78,7 +80,7 @@ from training.experts import Expert, LabelingSession, OracleExpert
 from training.imitation import collect_expert_episodes, run_dagger
 from training.label_store import LabelStore
 from training.metric_views import tensorboard_available
-from training.model import ClassifierConfig, ConditionClassifier, parameter_count
+from training.model import ClassifierConfig, ConditionClassifier, deployed_parameter_count, parameter_count
 from training.ppo import update_expanded, update_factorized
 from training.precision import prepare_model, resolve_precision
 from training.rollout import RolloutRunner, make_vector_env
@@ -249,7 +251,8 @@ def _final_report(cfg: ResolvedArgs, model, result: EvalResult, session: Labelin
             "distinct_decision_accuracy": result.distinct_decision_accuracy,
             "inference_s_per_episode": result.inference_s_per_episode,
             "mean_return": result.mean_return, "mean_length": result.mean_length,
-            "parameter_count": parameter_count(model), "labels_spent": session.spent, "eval_episodes": result.episodes}
+            "parameter_count": parameter_count(model), "deployed_parameter_count": deployed_parameter_count(model),
+            "labels_spent": session.spent, "eval_episodes": result.episodes}
 
 
 # --- imitation: buy labels, BC or DAgger --------------------------------------------------------

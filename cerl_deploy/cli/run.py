@@ -37,6 +37,7 @@ DEFAULT_IMAGE_SIZE = 128
 @click.option("--tree", "tree_path", type=click.Path(dir_okay=False), help="Behavior tree JSON.")
 @click.option("--model", "model_path", type=click.Path(dir_okay=False), help="Exported ONNX condition model.")
 @click.option("--bundle", "bundle_path", type=click.Path(dir_okay=False), help="A .cerl bundle (tree + model).")
+@click.option("--info", is_flag=True, help="With --bundle: print the bundle's model card (Markdown) and exit.")
 @probe_option
 @click.option("--env", "env_name", type=click.Choice(list(TASKS)),
               help="Built-in environment (default with a model: the model's cerl.task).")
@@ -69,7 +70,7 @@ DEFAULT_IMAGE_SIZE = 128
               help="Skip cerl-check's proof before the first episode (it takes the conditions as "
                    "independent; a tree whose conditions exclude each other may fail it and still run).")
 @reports_errors
-def main(tree_path: str | None, model_path: str | None, bundle_path: str | None, probe_policy: str,
+def main(tree_path: str | None, model_path: str | None, bundle_path: str | None, info: bool, probe_policy: str,
          env_name: str | None,
          expert: str | None, expert_noise: float, expert_noise_query: tuple[str, ...], expert_seed: int,
          episodes: int, seed_base: int, image_size: int | None, mode: str,
@@ -81,6 +82,9 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
     Exit codes: 0 done, 1 the tree can tick into a dead end or two actions (found before the first
     episode, as cerl-check finds it), 2 bad input or an expert that could not answer.
     """
+    if info:
+        _print_card(bundle_path)
+        return
     use_model = model_path is not None or bundle_path is not None
     vlm_config = pop_vlm_config(expert or "", vlm_settings)
     noise = noise_from_options(expert or "oracle", expert_noise, expert_noise_query)
@@ -200,6 +204,16 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
     if stopped:
         raise ExpertUnavailable(f"{stopped}; the report above covers the {played} "
                                 f"episode{'s' * (played != 1)} finished before it")
+
+
+def _print_card(bundle_path: str | None) -> None:
+    """``--info``: the verified bundle's model card; nothing runs."""
+    from cerl_deploy.bundle import read_bundle
+    from cerl_deploy.model_card import card_text
+
+    if bundle_path is None:
+        raise CerlError("--info prints a bundle's model card: give --bundle X.cerl")
+    click.echo(card_text(read_bundle(bundle_path).card))
 
 
 def _check_tree(spec: TreeSpec) -> None:
