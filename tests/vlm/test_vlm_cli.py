@@ -63,8 +63,8 @@ def test_vlm_expert_trains_exactly_like_the_oracle(server, tmp_path, monkeypatch
     config = json.loads((tmp_path / "vlm" / "config.json").read_text())
     assert config["vlm"]["model"] == "oracle-echo" and config["vlm"]["api_key_env"] == "CERL_TEST_KEY"
     assert server.exchanges[0].headers["Authorization"] == f"Bearer {SECRET}"
-    for path in (tmp_path / "vlm").iterdir():  # the key is in no file of the run, nor in the output
-        assert SECRET.encode() not in path.read_bytes(), path
+    for path in (p for p in (tmp_path / "vlm").rglob("*") if p.is_file()):  # the key is in no file of the run
+        assert SECRET.encode() not in path.read_bytes(), path  # (event files and metrics.csv included), nor in the output
     assert SECRET not in a.output
 
 
