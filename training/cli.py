@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import click
 
 from cerl_deploy.cli import (Command, Interrupted, check_output_folder, interrupt_on_sigterm, reports_errors,
@@ -46,6 +48,7 @@ from training.precision import PRECISIONS
               help="oracle: the env's ground truth; vlm: an OpenAI-compatible server (--vlm-base-url, --vlm-model).")
 @noise_options
 @vlm_options
+@options.tensorboard
 @click.option("--resume", is_flag=True, help="Continue the run in --out without buying labels again.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @reports_errors
@@ -71,7 +74,8 @@ def main(tree_path, quiet, **settings) -> None:
                           f"(and the RL state of the last evaluation in state.pt): rerun with --resume to "
                           "continue") from None
     click.echo(format_report(report))
-    click.echo(f"wrote {args.out}/model.pt, metrics.jsonl, report.json, learning_curve.png")
+    views = "metrics.csv, tensorboard/" if args.tensorboard and (Path(args.out) / "tensorboard").is_dir() else "metrics.csv"
+    click.echo(f"wrote {args.out}/model.pt, metrics.jsonl, {views}, report.json, learning_curve.png")
 
 
 def format_report(report: dict) -> str:
@@ -82,10 +86,17 @@ def format_report(report: dict) -> str:
         f"  decision accuracy    {100 * report['decision_accuracy']:6.2f} %   "
         f"({100 * report['distinct_decision_accuracy']:.2f} % of the distinct image-query pairs)",
         f"  inference / episode  {1e3 * report['inference_s_per_episode']:6.2f} ms",
-        f"  parameters           {report['parameter_count']:,}",
+        f"  parameters           {report['parameter_count']:,}" + _deployed(report),
         f"  labels spent         {report['labels_spent']}",
         *_usage_lines(report),
     ])
+
+
+def _deployed(report: dict) -> str:
+    deployed = report.get("deployed_parameter_count")
+    if deployed is None:
+        return ""
+    return f"   ({deployed:,} deployed; the critic's {report['parameter_count'] - deployed:,} are training-only)"
 
 
 def _usage_lines(report: dict) -> list[str]:

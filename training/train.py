@@ -5,11 +5,16 @@ Run folder (``--out``)::
     config.json          every resolved setting
     labels.sqlite        the label store (D_sup); every label bought, committed before use
     metrics.jsonl        one JSON object per line; names below
+    metrics.csv          the same rows as CSV, a header of every metric name
+    tensorboard/         TensorBoard event files, one run per phase, the same names as scalars
+                         (global_step: env steps; epochs for BC; see training.metric_views)
     init.pt              the model after the imitation phase (BC / DAgger), when there is one
     dsup.npz             the expert pairs kept by that phase (D_sup for ER), plain numpy arrays
     state.pt             the latest RL state (model + optimizer + iteration) for --resume
     model.pt             the final checkpoint (training.checkpoint format)
-    report.json          the final metrics (``success_ci95``: the success rate's 95% Wilson interval);
+    report.json          the final metrics (``success_ci95``: the success rate's 95% Wilson interval;
+                         ``parameter_count`` counts the critic, which only training uses;
+                         ``deployed_parameter_count`` what the exported model computes);
                          learning_curve.png the evaluation curve
     expert_usage.json    with ``--expert vlm``: requests, tokens and cost, summed over resumed runs
                          (saved before each request is sent and at every answer, before its label
@@ -77,7 +82,8 @@ from training.evaluate import EvalResult, evaluate
 from training.experts import Expert, LabelingSession, OracleExpert
 from training.imitation import collect_expert_episodes, run_dagger
 from training.label_store import LabelStore
-from training.model import ClassifierConfig, ConditionClassifier, parameter_count
+from training.metric_views import tensorboard_available
+from training.model import ClassifierConfig, ConditionClassifier, deployed_parameter_count, parameter_count
 from training.ppo import update_expanded, update_factorized
 from training.precision import prepare_model, resolve_precision
 from training.rollout import RolloutRunner, make_vector_env
@@ -93,7 +99,7 @@ def default_tree(task: str) -> Path:
 
 # Settings a resumed run may change: where things are and how hard to push the server, not what
 # is labelled or trained. Of the VLM settings, only the model and the prompt must stay the same.
-_RESUMABLE = ("out", "threads", "vlm")
+_RESUMABLE = ("out", "threads", "vlm", "tensorboard")
 _VLM_FIXED = ("model", "prompt_file")
 
 
@@ -157,7 +163,11 @@ def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool =
         model = prepare_model(ConditionClassifier(ClassifierConfig(
             vocab_size=len(spec.vocabulary), image_size=cfg.image_size,
             critic="image_query" if cfg.method == "rl_b" else "image")))
-        log = MetricsLog(out / "metrics.jsonl", time.time())
+        tensorboard = cfg.tensorboard and tensorboard_available()
+        if cfg.tensorboard and not tensorboard and progress:
+            print("note: the tensorboard package is not installed, so no event files are written "
+                  "(pip install 'cerl-deploy[tensorboard]'); metrics.jsonl and metrics.csv are written as usual")
+        log = MetricsLog(out / "metrics.jsonl", time.time(), tensorboard=tensorboard)
         resources.callback(log.close)
         if args.resume:
             _check_labels_kept(out, cfg)
@@ -183,7 +193,8 @@ def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool =
     Checkpoint(model, spec.vocabulary, spec, cfg.task, cfg.requested_method, report).save(out / "model.pt")
     write_json(out / "report.json", report)
     from training.plots import plot_learning_curve  # matplotlib only when a run finishes
-    plot_learning_curve(out / "metrics.jsonl", out / "learning_curve.png", f"{cfg.requested_method} on {cfg.task}")
+    plot_learning_curve(out / "metrics.jsonl", out / "learning_curve.png", f"{cfg.requested_method} on {cfg.task}",
+                        seed=cfg.seed)
     return report
 
 
@@ -286,7 +297,8 @@ def _final_report(cfg: ResolvedArgs, model, result: EvalResult, session: Labelin
             "distinct_decision_accuracy": result.distinct_decision_accuracy,
             "inference_s_per_episode": result.inference_s_per_episode,
             "mean_return": result.mean_return, "mean_length": result.mean_length,
-            "parameter_count": parameter_count(model), "labels_spent": session.spent, "eval_episodes": result.episodes}
+            "parameter_count": parameter_count(model), "deployed_parameter_count": deployed_parameter_count(model),
+            "labels_spent": session.spent, "eval_episodes": result.episodes}
 
 
 # --- imitation: buy labels, BC or DAgger --------------------------------------------------------
