@@ -1,7 +1,10 @@
 """cerl-deploy: behavior trees whose condition nodes are answered by a compact learned classifier.
 
 This package is the runtime. It never imports torch: training lives in ``training`` and the
-ONNX exporters in ``exporters``, both behind the ``[train]`` extra.
+ONNX exporters in ``exporters``, both behind the ``[train]`` extra. Its root modules need only
+the base install (numpy, onnxruntime, py_trees, click); above them, imports pointing down only:
+``cerl_deploy.experts`` (oracle, noisy oracle, VLM: ``[vlm]``), ``cerl_deploy.tasks`` (one folder
+per task, the registry, the episode harness: ``[tasks]``) and ``cerl_deploy.cli``.
 
 The deployment API (``Runtime``, ``Decision``, ``ConditionModel``, ``SessionSettings``, ...) is
 imported on first use, so ``import cerl_deploy`` stays light (onnxruntime loads only when needed)::

@@ -6,7 +6,8 @@ about ``round_time`` seconds, so slow drifts of the machine (frequency, other lo
 them alike; a variant's figure is the median over its calls, and ratios are taken between
 medians of the same run.
 
-Torch is imported only for the torch-eager comparison, and only when a checkpoint is given.
+Other variants come in as a plug-in (``extra_variants``): ``cerl-bench --checkpoint`` passes the
+torch-eager one of :mod:`exporters.torch_eager`, so this module never imports torch or exporters.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import numpy as np
 
 from cerl_deploy.condition_model import ConditionModel, SessionSettings
 from cerl_deploy.errors import CerlError
-from cerl_deploy.executor import Executor
+from cerl_deploy.executor import Executor, greedy
 from cerl_deploy.runtime import Runtime
 
 TARGETS = {
@@ -39,6 +40,8 @@ COLD_START_TIMEOUT_S = 120
 
 @dataclass
 class Variant:
+    """One timed unit of work."""
+
     name: str
     fn: Callable[[int], Any]  # fn(i): one unit of work on observation i
     per: int = 1  # images per call (batch size), for per-image figures
@@ -49,6 +52,10 @@ class Variant:
         return {"median_us": float(np.median(x)), "p90_us": float(np.percentile(x, 90)),
                 "mean_us": float(x.mean()), "min_us": float(x.min()), "calls": int(x.size),
                 "per_image_us": float(np.median(x)) / self.per, "batch": self.per}
+
+
+ExtraVariants = Callable[["Runtime", int, np.ndarray], "tuple[list[Variant], dict[str, Any]]"]
+"""A plug-in adding variants: ``(runtime, threads, observations) -> (variants, facts)``."""
 
 
 def time_variants(variants: list[Variant], n_obs: int, rounds: int = 5, round_time: float = 0.2,
@@ -100,30 +107,8 @@ def load_observations(path: str | Path, model: ConditionModel) -> np.ndarray:
     return batch
 
 
-def generate_observations(runtime: Runtime, env_name: str | None, count: int, seed: int = 0) -> tuple[np.ndarray, str]:
-    """Observations from the env (tree rollouts answered by the oracle), else seeded random images."""
-    if env_name:
-        from cerl_deploy.envs import make_env
-        from cerl_deploy.episodes import AnswererStepper, OracleAnswerer
-
-        env = make_env(env_name, image_size=runtime.model.image_size)
-        try:
-            if all(q in env.ORACLE for q in runtime.tree.vocabulary):
-                stepper = AnswererStepper(runtime.tree, OracleAnswerer(env, runtime.tree), profile_nodes=False)
-                index = {a: env.action_index(a) for a in runtime.tree.actions}
-                frames = []
-                episode = 0
-                while len(frames) < count:
-                    obs, _ = env.reset(seed=seed + episode)
-                    episode += 1
-                    done = False
-                    while not done and len(frames) < count:
-                        frames.append(obs)
-                        obs, _, terminated, truncated, _ = env.step(index[stepper.step(obs).action])
-                        done = terminated or truncated
-                return np.stack(frames), f"{len(frames)} frames of {env_name} oracle rollouts ({episode} episodes)"
-        finally:
-            env.close()
+def random_observations(runtime: Runtime, count: int, seed: int = 0) -> tuple[np.ndarray, str]:
+    """Seeded random images of the model's size (when no env gives real ones)."""
     rng = np.random.default_rng(seed)
     side = runtime.model.image_size
     return rng.integers(0, 256, (count, side, side, 3), dtype=np.uint8), f"{count} random images"
@@ -183,14 +168,15 @@ print(json.dumps({"import_s": t1 - t0, "cold_start_s": t3 - t2, "rss_before_load
 
 
 def run_benchmark(runtime: Runtime, obs: np.ndarray, *, int8: ConditionModel | None = None,
-                  checkpoint: str | None = None, batch_sizes: tuple[int, ...] = (1, 8, 64),
+                  extra_variants: ExtraVariants | None = None, batch_sizes: tuple[int, ...] = (1, 8, 64),
                   rounds: int = 5, round_time: float = 0.2, cold_start: dict[str, Any] | None = None,
                   all_threads: int = 0,
                   open_model: Callable[[SessionSettings], ConditionModel] | None = None) -> dict[str, Any]:
     """Time the variants side by side and return figures and ratios (a JSON-able dict).
 
     ``open_model(settings)`` opens the same model again with other session settings (for the
-    thread comparison); without it that comparison is skipped.
+    thread comparison); without it that comparison is skipped. ``extra_variants(runtime, threads,
+    observations)`` returns more variants and a dict of facts about them (e.g. torch eager).
     """
     model = runtime.model
     threads = model.settings.threads
@@ -207,7 +193,7 @@ def run_benchmark(runtime: Runtime, obs: np.ndarray, *, int8: ConditionModel | N
     # decisions identical in both modes, on every observation
     identical = all(fused.step(f).trace == lazy.step(f).trace for f in frames)
     # the executor alone, on the decisions the model makes for these observations
-    rows = (fused.probs(batch_obs) >= fused.thresholds).tolist()
+    rows = greedy(fused.probs(batch_obs), fused.thresholds)
     executor = Executor(runtime.tree)
 
     variants = [
@@ -215,7 +201,7 @@ def run_benchmark(runtime: Runtime, obs: np.ndarray, *, int8: ConditionModel | N
         Variant("fused tick", lambda i: fused.step(frames[i])),
         Variant("fused tick, no traversal cache", lambda i: uncached.step(frames[i])),
         Variant("lazy tick", lambda i: lazy.step(frames[i])),
-        Variant("executor alone (precomputed decisions)", lambda i: executor.tick(rows[i].__getitem__)),
+        Variant("executor alone (precomputed decisions)", lambda i: executor.tick_row(rows[i])),
     ]
     all_model = None
     if all_threads != threads and open_model is not None:
@@ -231,10 +217,8 @@ def run_benchmark(runtime: Runtime, obs: np.ndarray, *, int8: ConditionModel | N
         nb = len(batches)
         variants.append(Variant(f"act_batch (batch {b})", lambda i, bs=batches, nb=nb: fused.act_batch(bs[i % nb]), per=b))
     torch_info: dict[str, Any] = {}
-    if checkpoint:
-        from exporters.torch_eager import torch_variants  # the torch side lives with the exporters
-
-        tv, torch_info = torch_variants(runtime, checkpoint, threads, batch_obs)
+    if extra_variants is not None:
+        tv, torch_info = extra_variants(runtime, threads, batch_obs)
         variants += tv
 
     time_variants(variants, n, rounds=rounds, round_time=round_time)
@@ -266,7 +250,7 @@ def run_benchmark(runtime: Runtime, obs: np.ndarray, *, int8: ConditionModel | N
     base = stats[f"act_batch (batch {batch_sizes[0]})"]["per_image_us"] if batch_sizes else None
     for b in batch_sizes:
         ratios[f"per_image_batch{b}_over_batch{batch_sizes[0]}"] = stats[f"act_batch (batch {b})"]["per_image_us"] / base
-    if checkpoint:
+    if "torch eager: tick" in med:
         ratios["torch_over_runtime"] = med["torch eager: tick"] / med["fused tick"]
         ratios["torch_bare_over_bare"] = med["torch eager: bare model call"] / med["bare session.run (batch 1)"]
     out = {

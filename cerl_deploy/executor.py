@@ -9,8 +9,9 @@ succeed. A tick must end at exactly one action (the paper's assumption); anythin
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable, Sequence
 
+import numpy as np
 import py_trees
 from py_trees.common import ParallelPolicy, Status
 
@@ -18,6 +19,13 @@ from cerl_deploy.errors import TickError
 from cerl_deploy.tree import Node, TreeSpec
 
 Decide = Callable[[int], bool]
+
+
+def greedy(probs: Any, thresholds: Any = 0.5) -> list:
+    """The greedy decisions: a query is true when its p(true) >= its threshold. ``probs`` is one
+    row ``[V]`` or a batch ``[B, V]``; ``thresholds`` a scalar or one per query. Plain lists of
+    bools come back (what :meth:`Executor.tick_row` reads fastest)."""
+    return (np.asarray(probs) >= thresholds).tolist()
 
 
 @dataclass(frozen=True, slots=True)
@@ -142,6 +150,14 @@ class Executor:
             raise TickError(self.describe_invalid(t))
         node = self.spec.nodes[t.action_nodes[0]]
         return TickResult(action=node.function, action_node=node.id, visits=t.visits)  # type: ignore[arg-type]
+
+    def tick_row(self, row: Sequence[bool]) -> TickResult:
+        """Tick with every query's decision known up front: ``row[query_id]``."""
+        return self.tick(row.__getitem__)
+
+    def tick_probs(self, probs: Any, thresholds: Any = 0.5) -> TickResult:
+        """Threshold one row of p(true) (:func:`greedy`) and tick: the greedy policy's tick."""
+        return self.tick_row(greedy(probs, thresholds))
 
     def describe_invalid(self, t: Traversal) -> str:
         """Why a traversal is not a valid tick, naming the nodes involved."""

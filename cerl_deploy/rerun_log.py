@@ -41,6 +41,9 @@ _X_STEP, _Y_STEP = 140.0, 90.0
 
 def _rr():
     os.environ.setdefault("RERUN_ANALYTICS", "false")  # never phone home from a deployment
+    from cerl_deploy.extras import require
+
+    require("rerun", "rerun logging")
     import rerun as rr
 
     return rr

@@ -44,7 +44,7 @@ import numpy as np
 from cerl_deploy.condition_model import ConditionModel, ImageError, ModelError, SessionSettings
 from cerl_deploy.decision import Decision, TickLatency
 from cerl_deploy.errors import CerlError, UnknownQueryError
-from cerl_deploy.executor import Executor, TickResult
+from cerl_deploy.executor import Executor, TickResult, greedy
 from cerl_deploy.tree import TreeSpec
 
 MODES = ("fused", "lazy")
@@ -150,7 +150,7 @@ class Runtime:
         t2 = perf_counter()
         if not self._identity:
             p = p[self.columns]
-        row = (p >= self.thresholds).tolist()
+        row = greedy(p, self.thresholds)
         if self.profile_nodes:
             return self._tick_profiled(row.__getitem__, t0, t1, t2, p)
         t3 = perf_counter()
@@ -160,13 +160,13 @@ class Runtime:
             if result is None:
                 result = self._remember(key, row)
         else:
-            result = self._executor.tick(row.__getitem__)
+            result = self._executor.tick_row(row)
         t4 = perf_counter()
         latency = TickLatency(t0, t4 - t0, t2 - t1, t4 - t3, (t1 - t0) + (t3 - t2), 1, 1)
         return Decision(result.action, result, latency, p)
 
     def _remember(self, key: tuple[bool, ...], row: list[bool]) -> TickResult:
-        result = self._executor.tick(row.__getitem__)
+        result = self._executor.tick_row(row)
         if len(self._cache) < CACHE_LIMIT:
             self._cache[key] = result
         return result
@@ -247,7 +247,7 @@ class Runtime:
         t2 = perf_counter()
         if not self._identity:
             p = p[:, self.columns]
-        rows = (p >= self.thresholds).tolist()
+        rows = greedy(p, self.thresholds)
         t3 = perf_counter()
         results = self._traverse_rows(rows)
         t4 = perf_counter()
@@ -263,7 +263,7 @@ class Runtime:
         p = self._run(batch)
         if not self._identity:
             p = p[:, self.columns]
-        return [r.action for r in self._traverse_rows((p >= self.thresholds).tolist())]
+        return [r.action for r in self._traverse_rows(greedy(p, self.thresholds))]
 
     def __repr__(self) -> str:
         return (f"Runtime({self.tree.source!r}, {self.model.source!r}, mode={self.mode!r}, "

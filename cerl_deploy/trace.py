@@ -20,6 +20,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from cerl_deploy.jsonio import write_json
 from cerl_deploy.tree import TreeSpec
 
 PID, TID = 1, 1
@@ -108,6 +109,4 @@ class ChromeTrace:
 
     def write(self, path: str | Path) -> None:
         """Write atomically."""
-        from cerl_deploy.cli import write_json
-
         write_json(path, self.to_dict())

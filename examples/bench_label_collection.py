@@ -1,6 +1,6 @@
 """How much ``--vlm-concurrency`` speeds up BC's label collection (expert episodes in lockstep).
 
-    python examples/bench_label_collection.py [--budget 200] [--delay 0.2]
+    python -m examples.bench_label_collection [--budget 200] [--delay 0.2]
 
 Buys ``--budget`` FrozenLake 4x4 labels from a local OpenAI-compatible server that answers with
 the oracle's verdict after ``--delay`` seconds (a stand-in for a VLM's latency), one run per
@@ -15,12 +15,13 @@ import time
 from pathlib import Path
 
 from cerl_deploy.tree import TreeSpec
-from cerl_deploy.vlm.client import VLMClient, VLMConfig
-from cerl_deploy.vlm.fake_server import FakeVLMServer
+from cerl_deploy.experts.vlm.client import VLMClient, VLMConfig
+from tests.helpers.fake_vlm_server import FakeVLMServer
 from training.experts import LabelingSession
 from training.imitation import collect_expert_episodes
 from training.label_store import LabelStore
-from training.vlm_expert import VLMExpert
+from cerl_deploy.experts.vlm.expert import VLMExpert
+from cerl_deploy.tasks import get_task
 
 TREE = Path(__file__).resolve().parent / "trees" / "frozenlake.json"
 
@@ -37,7 +38,7 @@ def main() -> None:
         for k in args.concurrency:
             client = VLMClient(VLMConfig(server.url, "oracle-echo", concurrency=k), seed=0)
             with tempfile.TemporaryDirectory() as folder, LabelStore.open(Path(folder) / "labels.sqlite") as store:
-                session = LabelingSession(VLMExpert(client, "frozenlake-4x4"), store, budget=args.budget)
+                session = LabelingSession(VLMExpert(client, get_task("frozenlake-4x4").prompt_template()), store, budget=args.budget)
                 start = time.perf_counter()
                 _, stats = collect_expert_episodes("frozenlake-4x4", spec, session, 64, seed=0, parallel=k)
                 seconds, spent = time.perf_counter() - start, session.spent

@@ -18,12 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
-from cerl_deploy.envs import TASKS, get_task, make_env
-from cerl_deploy.episodes import EVAL_SEED_BASE, NoisyOracleAnswerer, run_episodes
-from cerl_deploy.noise import LabelNoise
+from cerl_deploy.tasks import TASKS, get_task, make_env
+from cerl_deploy.experts import make_expert
+from cerl_deploy.experts.answerer import ExpertAnswerer
+from cerl_deploy.tasks.episodes import EVAL_SEED_BASE, run_episodes
+from cerl_deploy.experts.noise import LabelNoise
 from cerl_deploy.tree import TreeSpec
 
-TREES = Path(__file__).resolve().parent / "trees"
 SHORT = {"numberline": "NL", "blackjack": "BJ", "ezpoints": "EZP", "frozenlake-4x4": "FL4x4",
          "frozenlake-8x8": "FL8x8", "babyai-goto": "GoTo", "babyai-pickup": "PickUp"}
 PAPER_EXPERT = {"numberline": 100.00, "blackjack": 36.75, "ezpoints": 78.00, "frozenlake-4x4": 98.25,
@@ -32,10 +33,10 @@ PAPER_EXPERT = {"numberline": 100.00, "blackjack": 36.75, "ezpoints": 78.00, "fr
 
 def measure(task: str, noise: float, episodes: int, seeds: int, image_size: int) -> dict:
     env = make_env(task, image_size=image_size)
-    spec = TreeSpec.load(TREES / get_task(task).tree)
+    spec = TreeSpec.load(get_task(task).tree_file)
     runs = []
     for seed in range(1 if noise == 0 else seeds):
-        answerer = NoisyOracleAnswerer(env, spec, LabelNoise(noise), seed=seed)
+        answerer = ExpertAnswerer(make_expert("oracle", noise=LabelNoise(noise), seed=seed), env, spec)
         report = run_episodes(env, spec, answerer, episodes, EVAL_SEED_BASE, check_oracle=True)
         runs.append({"seed": seed, "success_rate": report.success_rate, "decision_accuracy": report.decision_accuracy,
                      "mean_return": report.mean_return, "mean_length": report.mean_length})

@@ -6,12 +6,12 @@ their text), asks the env's oracle, and answers ``{"thought": ..., "action": "Tr
 a code fence, with a ``usage`` block, exactly as a Chat Completions server does. Optional chaos
 makes it an imperfect or unreliable expert.
 
-    python examples/oracle_vlm_server.py --port 8000 &
+    python -m examples.oracle_vlm_server --port 8000 &
     cerl-train --task frozenlake-4x4 --method bc --expert vlm \\
         --vlm-base-url http://127.0.0.1:8000/v1 --vlm-model oracle-echo --out runs/vlm-bc
 
     # an unreliable one: 10% wrong verdicts, 5% unreadable answers, 5% HTTP 500, 5% 429
-    python examples/oracle_vlm_server.py --port 8000 --flip 0.1 --malformed 0.05 --error 0.05 --rate-limit 0.05
+    python -m examples.oracle_vlm_server --port 8000 --flip 0.1 --malformed 0.05 --error 0.05 --rate-limit 0.05
 """
 
 from __future__ import annotations
@@ -22,7 +22,8 @@ import signal
 import sys
 import threading
 
-from cerl_deploy.vlm.fake_server import FakeVLMServer, prompt_oracle
+# The fake server is a test fixture; run this from the repository root (`python -m examples...`).
+from tests.helpers.fake_vlm_server import FakeVLMServer, prompt_oracle
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import click
 import torch
 
-from cerl_deploy.envs import TASKS
+from cerl_deploy.tasks import TASKS
 from training.config import TrainArgs
 from training.model import ConditionClassifier
 from training.train import train

@@ -34,8 +34,9 @@ from pathlib import Path
 import click
 
 from cerl_deploy.bundle import read_bundle, write_bundle
-from cerl_deploy.cli import reports_errors, write_json
+from cerl_deploy.cli import reports_errors
 from cerl_deploy.errors import CerlError
+from cerl_deploy.jsonio import write_json
 
 
 def int8_path_for(output: Path) -> Path:
@@ -142,7 +143,7 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
     size = ck.model.config.image_size
     task = env_name or ck.task
     if env_name:
-        from cerl_deploy.envs import get_task
+        from cerl_deploy.tasks import get_task
 
         get_task(env_name)  # fail now on an unknown name, listing the built-in ones
     evaluation, calibration, notes = gather_observations(

@@ -8,7 +8,7 @@ Two sources, in order of preference:
    every vocabulary query. The policy is the checkpoint's tree answered by the oracle, with a
    share of random actions so that off-expert states appear too. Episode ``i`` of a block is
    reset with seed ``seed_base + i``; every seed stays below 1_000_000, the first evaluation
-   seed (:data:`cerl_deploy.episodes.EVAL_SEED_BASE`), so exported-model checks never peek at
+   seed (:data:`cerl_deploy.tasks.episodes.EVAL_SEED_BASE`), so exported-model checks never peek at
    evaluation episodes.
 """
 
@@ -22,7 +22,7 @@ from typing import Sequence
 
 import numpy as np
 
-from cerl_deploy.envs import make_env
+from cerl_deploy.tasks import make_env
 from cerl_deploy.errors import CerlError, TickError, UnknownQueryError
 from cerl_deploy.executor import Executor
 from cerl_deploy.tree import TreeSpec

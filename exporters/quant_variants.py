@@ -18,7 +18,8 @@ from pathlib import Path
 
 import click
 
-from cerl_deploy.cli import reports_errors, write_json
+from cerl_deploy.cli import reports_errors
+from cerl_deploy.jsonio import write_json
 
 VARIANTS = {
     "conv+gemm (default)": dict(),

@@ -38,8 +38,7 @@ def torch_variants(runtime: Runtime, checkpoint: str, threads: int, obs: np.ndar
     def tick(i: int) -> str:
         with torch.inference_mode():
             p = model.probs(tensors[i])[0].numpy()
-        row = (p[cols] >= thresholds).tolist()
-        return executor.tick(row.__getitem__).action
+        return executor.tick_probs(p[cols], thresholds).action
 
     with torch.inference_mode():
         ref = model.probs(tensors[0])[0].numpy()[cols]

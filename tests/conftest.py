@@ -1,14 +1,10 @@
 import os
-from pathlib import Path
 
 import pytest
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("RERUN_ANALYTICS", "false")
 
-ROOT = Path(__file__).resolve().parents[1]
-TREES = ROOT / "examples" / "trees"
-TREE_FILES = sorted(TREES.glob("*.json"))
 
 
 @pytest.fixture

@@ -7,8 +7,8 @@ import pytest
 from cerl_deploy.checker import check_tree
 from cerl_deploy.executor import Executor
 from cerl_deploy.tree import TreeSpec
-from conftest import TREE_FILES
-from trees import act, cond, deco, node
+from tests.helpers.trees import TREE_FILES
+from tests.helpers.trees import act, cond, deco, node
 
 
 @pytest.mark.parametrize("path", TREE_FILES, ids=lambda p: p.stem)

@@ -5,9 +5,9 @@ import pytest
 from click.testing import CliRunner
 
 from cerl_deploy.cli.check import main
-from conftest import TREE_FILES, TREES
-from test_tree import BAD
-from trees import act, cond, node
+from tests.helpers.trees import TREE_FILES, TREES
+from tests.test_tree import BAD
+from tests.helpers.trees import act, cond, node
 
 
 def run(*args):

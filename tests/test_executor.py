@@ -3,8 +3,8 @@ import pytest
 from cerl_deploy.errors import TickError
 from cerl_deploy.executor import Executor, Visit
 from cerl_deploy.tree import TreeSpec
-from conftest import TREES
-from trees import act, cond, deco, node
+from tests.helpers.trees import TREES
+from tests.helpers.trees import act, cond, deco, node
 
 
 def tick(tree, answers):
@@ -76,3 +76,18 @@ def test_decide_errors_propagate_and_the_executor_recovers():
     with pytest.raises(KeyError):
         ex.tick({}.__getitem__)
     assert ex.tick(lambda q: True).action == "X"
+
+
+def test_greedy_thresholds_each_query_and_a_tie_is_true():
+    from cerl_deploy.executor import greedy
+
+    assert greedy([0.2, 0.5, 0.9]) == [False, True, True]
+    assert greedy([[0.2, 0.5], [0.7, 0.1]], [0.1, 0.6]) == [[True, False], [True, False]]
+
+
+def test_tick_probs_is_threshold_then_tick():
+    spec = TreeSpec.load(TREES / "numberline.json")
+    ex = Executor(spec)
+    for probs, thresholds in [([0.9, 0.1], 0.5), ([0.4, 0.6], 0.5), ([0.4, 0.6], [0.3, 0.7])]:
+        row = [p >= t for p, t in zip(probs, thresholds if isinstance(thresholds, list) else [thresholds] * 2)]
+        assert ex.tick_probs(probs, thresholds) == ex.tick(row.__getitem__) == ex.tick_row(row)

@@ -2,12 +2,10 @@
 
 import subprocess
 import sys
-from pathlib import Path
 
-from conftest import TREES
+from tests.helpers.trees import TREES
 
-sys.path.insert(0, str(Path(__file__).resolve().parent / "runtime"))
-from toy_onnx import write_toy_model  # noqa: E402  (onnx.helper, no torch)
+from tests.helpers.toy_onnx import write_toy_model  # noqa: E402  (onnx.helper, no torch)
 
 BLOCK_TORCH = """
 import sys
@@ -25,8 +23,8 @@ sys.meta_path.insert(0, BlockTorch())
 """
 
 SCRIPT = BLOCK_TORCH + """
-import cerl_deploy, cerl_deploy.checker, cerl_deploy.episodes, cerl_deploy.cli.run, cerl_deploy.cli.check
-from cerl_deploy.envs import TASKS, make_env
+import cerl_deploy, cerl_deploy.checker, cerl_deploy.tasks.episodes, cerl_deploy.cli.run, cerl_deploy.cli.check
+from cerl_deploy.tasks import TASKS, make_env
 for name in TASKS:
     make_env(name, image_size=32).reset(seed=0)
 from cerl_deploy.cli.run import main

@@ -4,8 +4,8 @@ import pytest
 
 from cerl_deploy.errors import TreeError
 from cerl_deploy.tree import TreeSpec
-from conftest import TREE_FILES, TREES
-from trees import act, cond, deco, node
+from tests.helpers.trees import TREE_FILES, TREES
+from tests.helpers.trees import act, cond, deco, node
 
 
 def _queries(obj):

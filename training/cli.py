@@ -4,12 +4,17 @@ from __future__ import annotations
 
 import click
 
-from cerl_deploy.cli import reports_errors
-from cerl_deploy.envs import TASKS
-from cerl_deploy.vlm.options import EXPERTS, noise_from_options, noise_options, pop_vlm_config, vlm_options
-from training import options
-from training.config import INITS, METHODS, TrainArgs
-from training.precision import PRECISIONS
+from cerl_deploy.extras import exit_unless_installed
+
+exit_unless_installed("train", "cerl-train")  # one line, even for --help, before torch is imported below
+
+from cerl_deploy.cli import reports_errors  # noqa: E402
+from cerl_deploy.tasks import TASKS  # noqa: E402
+from cerl_deploy.experts import EXPERTS  # noqa: E402
+from cerl_deploy.experts.vlm.options import noise_from_options, noise_options, pop_vlm_config, vlm_options  # noqa: E402
+from training import options  # noqa: E402
+from training.config import INITS, METHODS, TrainArgs  # noqa: E402
+from training.precision import PRECISIONS  # noqa: E402
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})

@@ -27,7 +27,7 @@ import click
 import numpy as np
 
 from cerl_deploy.cli import reports_errors
-from cerl_deploy.envs import TASKS
+from cerl_deploy.tasks import TASKS
 from cerl_deploy.errors import CerlError
 from training import options
 from training.config import TrainArgs

@@ -22,30 +22,28 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
 
-from cerl_deploy.noise import LabelNoise
-from cerl_deploy.vlm.client import VLMConfig
+from cerl_deploy.experts import EXPERTS
+from cerl_deploy.experts.noise import LabelNoise
+from cerl_deploy.tasks.registry import get_task
+from cerl_deploy.experts.vlm.config import VLMConfig
 from training.imitation import DaggerConfig
 from training.ppo import PPOConfig
 from training.supervised import SupervisedConfig
 
 METHODS = ("bc", "dagger", "rl_f", "rl_b", "cerl")
-EXPERTS = ("oracle", "vlm")
 INITS = ("none", "bc", "dagger")
-SMALL_TASKS = ("numberline", "frozenlake-4x4")  # Table 5: budget 1,000 and DAgger quota 100
-SHORT_TASKS = ("numberline", "blackjack")  # Table 5: 200 PPO iterations instead of 500
 
 
 @dataclass(frozen=True)
 class Profile:
-    """Everything a profile fixes; :meth:`budget`, :meth:`dagger` and :meth:`rl_iterations` give per-task values."""
+    """Everything a profile fixes. The per-task values (label budget, DAgger quota, PPO iterations)
+    are data in each task's ``task.json`` under the profile's name: :meth:`budget`, :meth:`dagger`
+    and :meth:`rl_iterations` read them. Why each value is what it is: docs/results.md."""
 
     name: str
+    """``paper`` or ``cpu``: also the key of the per-task values in each ``task.json``."""
     image_size: int
     """Side of the square observation."""
-    rl_iterations_short: int
-    """PPO iterations for NumberLine and BlackJack."""
-    rl_iterations_long: int
-    """PPO iterations for the other tasks."""
     rollout_steps: int
     """Env steps per PPO iteration (T), across all envs."""
     num_envs: int
@@ -53,66 +51,45 @@ class Profile:
     lr: float
     """PPO learning rate (Adam), linearly annealed to 0 when ``anneal_lr``."""
     anneal_lr: bool
+    """Anneal the PPO learning rate linearly to 0 over the iterations."""
     eval_interval: int
     """Greedy evaluation every this many PPO iterations."""
     eval_episodes: int
+    """Fixed evaluation episodes per evaluation (seeds ``EVAL_SEED_BASE + i``)."""
     ppo: PPOConfig
+    """PPO's epochs, minibatches, clipping and loss weights."""
     supervised: SupervisedConfig
-    budget_small: int
-    """Expert label budget for NumberLine and FrozenLake 4x4."""
-    budget_large: int
-    dagger_quota_small: int
-    dagger_quota_large: int
-    rl_iterations_per_task: tuple[tuple[str, int], ...] = ()
-    """(task, PPO iterations) pairs that override ``rl_iterations_short`` / ``_long``."""
+    """BC's (and DAgger's) supervised fitting: batch size, epochs, patience, learning rate."""
     gamma: float = 0.99
+    """Discount factor."""
     gae_lambda: float = 0.95
+    """GAE's lambda."""
     normalize_rewards: bool = False
     """Divide PPO rewards by the running std of the discounted return (gymnasium's NormalizeReward)."""
 
     def budget(self, task: str) -> int:
-        return self.budget_small if task in SMALL_TASKS else self.budget_large
+        return get_task(task).values(self.name).budget
 
     def dagger(self, task: str) -> DaggerConfig:
-        return DaggerConfig(quota=self.dagger_quota_small if task in SMALL_TASKS else self.dagger_quota_large)
+        return DaggerConfig(quota=get_task(task).values(self.name).dagger_quota)
 
     def rl_iterations(self, task: str) -> int:
-        override = dict(self.rl_iterations_per_task).get(task)
-        if override is not None:
-            return override
-        return self.rl_iterations_short if task in SHORT_TASKS else self.rl_iterations_long
+        return get_task(task).values(self.name).rl_iterations
 
 
 PROFILES = {
     "paper": Profile(
-        name="paper", image_size=128, rl_iterations_short=200, rl_iterations_long=500, rollout_steps=2000,
+        name="paper", image_size=128, rollout_steps=2000,
         num_envs=8, lr=5e-5, anneal_lr=True, eval_interval=10, eval_episodes=100,
         ppo=PPOConfig(epochs=4, minibatch_size=256, clip=0.2, value_coef=0.5, entropy_coef=0.05),
         supervised=SupervisedConfig(batch_size=64, epochs=100, patience=30, lr=1e-4),
-        budget_small=1000, budget_large=10000, dagger_quota_small=100, dagger_quota_large=1000,
     ),
-    # Measured on FrozenLake 4x4 (seed 0): 512-step rollouts plateaued at 90-94% success over 150
-    # iterations; 1,024-step rollouts reached 95-96% by iteration 60. 96x96 images did no better
-    # than 64x64 at twice the cost. NumberLine's RL_f from scratch was at 89% after 30 iterations.
+    # The cpu profile's values were chosen by measurement: see docs/results.md.
     "cpu": Profile(
-        name="cpu", image_size=64, rl_iterations_short=60, rl_iterations_long=80, rollout_steps=1024,
+        name="cpu", image_size=64, rollout_steps=1024,
         num_envs=16, lr=2.5e-4, anneal_lr=True, eval_interval=5, eval_episodes=100,
-        # Huber value loss: EZPoints' +10 rewards gave value errors near 10, whose MSE gradient through
-        # the shared image encoder wrecked a perfect BC policy on seed 1 (100% -> 0% success; 100% with
-        # Huber). Below an error of 1 it is the MSE, so tasks with rewards in [0, 1] see nearly the
-        # same loss (FrozenLake 4x4's CERL from the same BC policy: 98% success, 97% with the MSE).
         ppo=PPOConfig(epochs=4, minibatch_size=256, clip=0.2, value_coef=0.5, entropy_coef=0.05, value_loss="huber"),
-        # Table 5's 100 epochs and patience 30: FrozenLake 8x8's BC sat on the per-query base rates
-        # (82.2% validation accuracy) for 25 epochs before it learned the images; patience 15 had
-        # stopped it there (BC success 0% -> 21%, the best epoch picked by validation accuracy).
         supervised=SupervisedConfig(batch_size=64, epochs=100, patience=30, lr=1e-3),
-        # 3,000 labels instead of the paper's 10,000 on the larger tasks: BC on EZPoints' 10,000
-        # (16,923 kept rows with repeats) ran 100 epochs in 15 min here, longer than the RL phase.
-        budget_small=1000, budget_large=3000, dagger_quota_small=100, dagger_quota_large=300,
-        # FrozenLake 4x4's CERL: 80 iterations ended seed 0 (2 threads) and seed 2 (1 thread) at 94%,
-        # still rising; 160 (10 min idle, 2 threads) end seeds 0, 1, 2 at 98, 100, 98% success and
-        # 96.5-98.5% decision accuracy.
-        rl_iterations_per_task=(("frozenlake-4x4", 160),),
     ),
 }
 
@@ -142,7 +119,9 @@ class TrainArgs:
     rollout_steps: int | None = None
     """Env steps per PPO iteration."""
     num_envs: int | None = None
+    """Vectorized envs (one batched forward per vector step)."""
     image_size: int | None = None
+    """Side of the square observation in pixels."""
     lr: float | None = None
     """PPO learning rate (annealed linearly to 0 when the profile anneals)."""
     minibatch_size: int | None = None
@@ -156,7 +135,9 @@ class TrainArgs:
     target_kl: float | None = None
     """Stop an iteration's PPO minibatches past 1.5x this approx-KL (:class:`~training.ppo.PPOConfig`)."""
     eval_interval: int | None = None
+    """PPO iterations between greedy evaluations."""
     eval_episodes: int | None = None
+    """Fixed evaluation episodes per evaluation."""
     sup_epochs: int | None = None
     """Maximum supervised epochs (BC, DAgger updates)."""
     precision: str = "auto"

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from cerl_deploy.envs import make_env
-from cerl_deploy.episodes import EVAL_SEED_BASE, image_digest
+from cerl_deploy.tasks import make_env
+from cerl_deploy.tasks.episodes import EVAL_SEED_BASE, DecisionGrader
 from cerl_deploy.tree import TreeSpec
 from training.model import ConditionClassifier
 from training.precision import inference_threads
@@ -57,13 +57,12 @@ def evaluate(model: ConditionClassifier, spec: TreeSpec, task: str, image_size: 
     driver = TreeDriver(spec, envs[0], pool)
     vocabulary = spec.vocabulary
     graded = all(q in envs[0].ORACLE for q in vocabulary)  # as cerl-run: all or no decisions graded
+    grader = DecisionGrader(vocabulary)
     obs = [None] * pool
     episode_of = [-1] * pool
     next_episode = 0
     successes, returns, lengths = [], [], []
     running_return, running_length = np.zeros(pool), np.zeros(pool, dtype=np.int64)
-    agree = total = 0
-    agrees_on: dict[tuple[bytes, int], bool] = {}  # per distinct (image, query) pair
     inference = 0.0
 
     def start(slot: int) -> None:
@@ -82,16 +81,12 @@ def evaluate(model: ConditionClassifier, spec: TreeSpec, task: str, image_size: 
         t0 = time.perf_counter()
         logits = model(torch.from_numpy(np.stack([obs[s] for s in active])))
         decisions = (logits[..., 1] >= logits[..., 0]).numpy()
-        results = [driver.executors[s].tick(row.__getitem__) for s, row in zip(active, decisions)]
+        results = [driver.executors[s].tick_row(row) for s, row in zip(active, decisions)]
         inference += time.perf_counter() - t0
         for s, result in zip(active, results):
             env = envs[s]
-            image_key = image_digest(obs[s])
-            for v in result.visits if graded else ():
-                agrees = v.decision == env.answer(vocabulary[v.query_id])
-                agree += int(agrees)
-                total += 1
-                agrees_on[image_key, v.query_id] = agrees
+            if graded:
+                grader.grade(env, obs[s], result.visits)
             obs[s], reward, terminated, truncated, info = env.step(driver.action_index[result.action])
             running_return[s] += reward
             running_length[s] += 1
@@ -102,7 +97,6 @@ def evaluate(model: ConditionClassifier, spec: TreeSpec, task: str, image_size: 
                 episode_of[s] = -1
                 if next_episode < episodes:
                     start(s)
-    accuracy = agree / total if total else float("nan")
-    distinct = sum(agrees_on.values()) / len(agrees_on) if agrees_on else float("nan")
-    return EvalResult(episodes, float(np.mean(successes)), accuracy, distinct, float(np.mean(returns)),
+    return EvalResult(episodes, float(np.mean(successes)), grader.accuracy, grader.distinct_accuracy,
+                      float(np.mean(returns)),
                       float(np.mean(lengths)), inference / episodes)

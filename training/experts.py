@@ -1,10 +1,8 @@
-"""Experts that answer condition queries, and the budgeted session that buys their labels.
+"""The budgeted session that buys expert labels for training.
 
-- :class:`LabelRequest`: one (image, query) to be labelled, with the env's text context (for VLM
-  prompts), the ground truth where the env has it (for oracle experts) and provenance.
-- :class:`Expert`: the interface, batched (``answer(requests)``) so a VLM client can run requests
-  concurrently. :class:`OracleExpert` answers from the env's privileged state, optionally with
-  label noise.
+The experts themselves (the interface :class:`~cerl_deploy.experts.base.Expert`, the oracle, the
+VLM) live in :mod:`cerl_deploy.experts`, torch-free, shared with ``cerl-run``.
+
 - :class:`LabelingSession`: the only way training buys labels. It charges an exact budget, looks
   every request up in the :class:`~training.label_store.LabelStore` first (a label already bought
   is free), and commits every bought label to the store before returning it.
@@ -32,18 +30,15 @@ each pay for the same label (the store keeps one).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from functools import partial
-from typing import Any, Callable, Iterator, Mapping, Protocol, Sequence, runtime_checkable
+from typing import Sequence
 
 import numpy as np
 
-from cerl_deploy.errors import CerlError, ExpertUnavailable, UnknownQueryError
-from cerl_deploy.noise import LabelNoise
-from training.label_store import LabelStore, check_image
+from cerl_deploy.errors import CerlError, ExpertUnavailable
+from cerl_deploy.experts.base import Expert, LabelRequest
+from training.label_store import LabelStore
 
-__all__ = ["BudgetExhausted", "Expert", "ExpertAnswer", "ExpertUnavailable", "LabelRequest", "LabelingSession",
-           "OracleExpert", "StreamingExpert"]
+__all__ = ["BudgetExhausted", "LabelingSession"]
 
 Pair = tuple[str, str]
 """(image key, query): what one label is bought for."""
@@ -51,129 +46,6 @@ Pair = tuple[str, str]
 
 class BudgetExhausted(CerlError):
     """A labelling call needed more new labels than the budget has left."""
-
-
-@dataclass(frozen=True, eq=False)
-class LabelRequest:
-    """One (image, query) to be labelled. Build from a built-in env with :meth:`from_env`."""
-
-    image: np.ndarray
-    """The observation the model sees: uint8 HxWx3."""
-    query: str
-    """The condition node's natural-language query."""
-    context: str = ""
-    """The env's text description of the state (``info["text"]``), for VLM prompts."""
-    oracle: Callable[[], bool] | None = None
-    """Ground truth from the env's privileged state *at request time*; only oracle experts call it."""
-    episode: int = -1
-    """Provenance: the episode the request came from (-1: unknown)."""
-    step: int = -1
-    """Provenance: the env step within the episode (-1: unknown)."""
-
-    def __post_init__(self) -> None:
-        check_image(self.image)
-        if not isinstance(self.query, str) or not self.query:
-            raise CerlError(f"a label request needs a non-empty query string, got {self.query!r}")
-
-    @classmethod
-    def from_env(cls, env: Any, image: np.ndarray, query: str, *, episode: int = -1, step: int = -1) -> "LabelRequest":
-        """A request for a built-in env's current state, with the oracle's verdict taken now.
-
-        ``functools.partial(env.answer, query)`` would read the env's state when the label is
-        bought, which is wrong once the env has stepped; this snapshots the verdict instead. A
-        query the env's oracle cannot answer gets an oracle that raises (a VLM never calls it).
-        """
-        env = getattr(env, "unwrapped", env)
-        try:
-            oracle = partial(bool, bool(env.answer(query)))  # a picklable constant callable
-        except UnknownQueryError as exc:
-            oracle = partial(_unanswerable, str(exc))
-        return cls(image, query, env.describe(), oracle, episode, step)
-
-
-def _unanswerable(message: str) -> bool:
-    raise UnknownQueryError(message)
-
-
-@dataclass(frozen=True)
-class ExpertAnswer:
-    """One expert verdict."""
-
-    label: bool
-    """True when the expert answers the query affirmatively (the condition SUCCEEDS)."""
-    raw: str = ""
-    """The expert's raw response (a VLM's text), stored with the label; empty for the oracle."""
-
-
-@runtime_checkable
-class Expert(Protocol):
-    """Answers condition queries. Labels are bought through a :class:`LabelingSession`."""
-
-    name: str
-    """Identifies the expert in the store: labels are deduplicated and budgeted per name."""
-
-    def answer(self, requests: Sequence[LabelRequest]) -> list[ExpertAnswer]:
-        """One answer per request, in order.
-
-        An expert that cannot answer raises :class:`~cerl_deploy.errors.ExpertUnavailable`; its
-        ``answers`` may hold the answers it did get (``None`` elsewhere), which the session keeps.
-        """
-        ...
-
-
-@runtime_checkable
-class StreamingExpert(Expert, Protocol):
-    """An expert that can hand over answers as they arrive (a VLM answering concurrently): the
-    session commits each one before waiting for the next, so a crash mid-batch loses none."""
-
-    def answer_stream(self, requests: Sequence[LabelRequest]) -> Iterator[tuple[int, ExpertAnswer]]:
-        """``(index into requests, answer)`` pairs, each index once, in any order; raises
-        :class:`~cerl_deploy.errors.ExpertUnavailable` (after the answers it has) when it cannot
-        answer them all."""
-        ...
-
-
-class OracleExpert:
-    """The ground-truth expert: answers ``request.oracle()``, flipped with probability ``noise``.
-
-    ``noise`` is a rate or a :class:`~cerl_deploy.noise.LabelNoise`; ``per_query`` overrides the
-    rate for the queries it names. Flips come from a ``numpy`` generator seeded with ``seed``, one
-    draw per answered request, so the same sequence of purchases gets the same flips. A flipped
-    answer's ``raw`` is ``"noise-flipped"``. Noisy labels are a different expert: the default name
-    carries the noise level, so they never dedupe against (or spend the budget of) clean oracle
-    labels.
-    """
-
-    def __init__(self, noise: float | LabelNoise = 0.0, seed: int | None = None, name: str | None = None,
-                 per_query: Mapping[str, float] | None = None):
-        if isinstance(noise, LabelNoise):
-            if per_query:
-                noise = LabelNoise(noise.rate, {**noise.per_query, **per_query})
-        else:
-            if not 0.0 <= noise <= 1.0:
-                raise ValueError(f"noise must be a probability in [0, 1], got {noise}")
-            try:
-                noise = LabelNoise(noise, per_query or {})
-            except CerlError as exc:
-                raise ValueError(str(exc)) from None
-        self.label_noise = noise
-        self.noise = noise.rate
-        self.name = name or f"oracle{noise.tag()}"
-        self._rng = np.random.default_rng(seed)
-
-    def answer(self, requests: Sequence[LabelRequest]) -> list[ExpertAnswer]:
-        truths = [self._truth(r) for r in requests]
-        flips = self.label_noise.flips(self._rng, [r.query for r in requests])
-        return [ExpertAnswer(t != bool(f), "noise-flipped" if f else "") for t, f in zip(truths, flips)]
-
-    @staticmethod
-    def _truth(request: LabelRequest) -> bool:
-        if request.oracle is None:
-            raise ValueError(
-                f"OracleExpert needs ground truth for {request.query!r}: build requests with "
-                "LabelRequest.from_env or pass oracle="
-            )
-        return bool(request.oracle())
 
 
 class LabelingSession:

@@ -21,11 +21,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from cerl_deploy.envs import make_env
-from cerl_deploy.episodes import EVAL_SEED_BASE
+from cerl_deploy.tasks import make_env
+from cerl_deploy.tasks.episodes import EVAL_SEED_BASE
 from cerl_deploy.executor import Executor
 from cerl_deploy.tree import TreeSpec
-from training.experts import BudgetExhausted, LabelingSession, LabelRequest
+from cerl_deploy.experts.base import LabelRequest
+from training.experts import BudgetExhausted, LabelingSession
 from training.label_store import LabelStore
 from training.model import ConditionClassifier
 from training.precision import inference_threads
@@ -290,7 +291,7 @@ def _dagger_episode(env, executor, action_index, labeler: _EpisodeLabeler, model
             if rng.random() < beta:  # the expert's answers drive this tick
                 result = executor.tick(lambda q, obs=obs, step=step: labeler.label(obs, q, step))
             else:  # the learner drives; the expert labels every query it visited
-                result = executor.tick(_learner_decisions(model, obs).__getitem__)
+                result = executor.tick_row(_learner_decisions(model, obs))
                 for v in result.visits:
                     labeler.label(obs, v.query_id, step)
             obs, _, terminated, truncated, _ = env.step(action_index[result.action])

@@ -39,9 +39,10 @@ from typing import TYPE_CHECKING, Iterator, Sequence
 import numpy as np
 
 from cerl_deploy.errors import CerlError
+from cerl_deploy.experts.base import check_image
 
 if TYPE_CHECKING:  # experts.py imports this module; the types only flow the other way at runtime
-    from training.experts import ExpertAnswer, LabelRequest
+    from cerl_deploy.experts.base import ExpertAnswer, LabelRequest
 
 FORMAT = "cerl-labels"
 FORMAT_VERSION = 1
@@ -91,14 +92,6 @@ class LabelRow:
     episode: int
     step: int
     created: float
-
-
-def check_image(image: np.ndarray) -> np.ndarray:
-    """``image`` as a C-contiguous uint8 HxWx3 array; a :class:`LabelStoreError` otherwise."""
-    if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-        got = f"{image.dtype} {image.shape}" if isinstance(image, np.ndarray) else type(image).__name__
-        raise LabelStoreError(f"a label image must be a uint8 HxWx3 array, got {got}")
-    return np.ascontiguousarray(image)
 
 
 class LabelStore:

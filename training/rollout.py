@@ -1,7 +1,7 @@
 """Rollouts of the tree policy on a vector of envs: one batched model call per vector step.
 
-Rollouts run in fp32: at these batch sizes (one observation per env) bf16 autocast measured
-slower than fp32 here; it pays off only in the large-batch gradient steps.
+Rollouts run in fp32; bf16 autocast is kept for the large-batch gradient steps (measurements:
+docs/results.md).
 
 At each step the classifier gives p(true) for every vocabulary query of every env in one forward
 pass; all decisions are sampled up front and each env's executor reads only the ones its
@@ -10,9 +10,7 @@ independent given the state (the paper's Eq. 4), and it keeps model calls out of
 
 With ``normalize_rewards`` the buffers get rewards divided by the running std of the discounted
 return (gymnasium's ``NormalizeReward``, done here so that the episode statistics stay in the
-env's own units). It is off by default: on EZPoints it kept CERL's seed 1 at 100% (0% without),
-but on BlackJack it scaled the +-1 rewards up and cost CERL 16 points of decision accuracy; the
-CPU profile's Huber value loss (``training.ppo``) fixes EZPoints without that.
+env's own units). It is off by default (why: docs/results.md).
 """
 
 from __future__ import annotations
@@ -25,7 +23,7 @@ from gymnasium.wrappers.utils import RunningMeanStd
 import numpy as np
 import torch
 
-from cerl_deploy.envs import make_env
+from cerl_deploy.tasks import make_env
 from cerl_deploy.executor import Executor, TickResult
 from cerl_deploy.tree import TreeSpec
 from training.buffers import DecisionBuffer, FactorizedBuffer
@@ -52,7 +50,7 @@ class TreeDriver:
 
     def tick_all(self, decisions: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[TickResult]]:
         """``decisions [N, V] bool`` -> actions ``[N]``, visited mask ``[N, V]`` and the tick results."""
-        results = [ex.tick(row.__getitem__) for ex, row in zip(self.executors, decisions)]
+        results = [ex.tick_row(row) for ex, row in zip(self.executors, decisions)]
         visited = np.zeros(decisions.shape, dtype=bool)
         for i, result in enumerate(results):
             for v in result.visits:

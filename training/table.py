@@ -15,8 +15,9 @@ from pathlib import Path
 
 import click
 
-from cerl_deploy.cli import reports_errors, write_json
-from cerl_deploy.envs import TASKS
+from cerl_deploy.cli import reports_errors
+from cerl_deploy.jsonio import write_json
+from cerl_deploy.tasks import TASKS
 from cerl_deploy.errors import CerlError
 from cerl_deploy.tree import TreeSpec
 from training import options

@@ -63,15 +63,17 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from cerl_deploy.cli import write_json
-from cerl_deploy.envs import get_task
-from cerl_deploy.episodes import EVAL_SEED_BASE
+from cerl_deploy.jsonio import write_json
+from cerl_deploy.tasks import get_task, vlm_template
+from cerl_deploy.tasks.episodes import EVAL_SEED_BASE
 from cerl_deploy.errors import CerlError, ExpertUnavailable
 from cerl_deploy.tree import TreeSpec
 from training.checkpoint import Checkpoint
 from training.config import ResolvedArgs, TrainArgs
 from training.evaluate import EvalResult, evaluate
-from training.experts import Expert, LabelingSession, OracleExpert
+from cerl_deploy import experts
+from cerl_deploy.experts import Expert
+from training.experts import LabelingSession
 from training.imitation import collect_expert_episodes, run_dagger
 from training.label_store import LabelStore
 from training.model import ClassifierConfig, ConditionClassifier, parameter_count
@@ -81,11 +83,9 @@ from training.rollout import RolloutRunner, make_vector_env
 from training.run_files import MetricsLog, read_json
 from training.supervised import LabeledPairs, fit_supervised
 
-TREES_DIR = Path(__file__).resolve().parents[1] / "examples" / "trees"
-
-
 def default_tree(task: str) -> Path:
-    return TREES_DIR / get_task(task).tree
+    """The paper's tree for a task: package data of its task folder (works from any install)."""
+    return get_task(task).tree_file
 
 
 # Settings a resumed run may change: where things are and how hard to push the server, not what
@@ -140,7 +140,7 @@ def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool =
     cfg = args.resolved()
     out = Path(cfg.out)
     spec = TreeSpec.load(tree_path or default_tree(cfg.task))
-    expert = make_expert(cfg, spec)  # checks the noise queries and the prompt before anything is written
+    expert = run_expert(cfg, spec)  # checks the noise queries and the prompt before anything is written
     with contextlib.ExitStack() as resources:  # closed in reverse order, whatever fails
         client = getattr(expert, "client", None)
         if client is not None:
@@ -193,16 +193,12 @@ def rl_env_seed(seed: int, iteration: int, num_envs: int) -> int:
     return base
 
 
-def make_expert(cfg: ResolvedArgs, spec: TreeSpec) -> Expert:
+def run_expert(cfg: ResolvedArgs, spec: TreeSpec) -> Expert:
     """The run's expert: the (optionally noisy) oracle, or the VLM behind ``cfg.vlm``."""
-    if cfg.expert == "vlm":
-        from cerl_deploy.vlm.client import VLMClient
-        from training.vlm_expert import VLMExpert
-
-        return VLMExpert(VLMClient(cfg.vlm, seed=cfg.seed), cfg.task)
-    noise = cfg.label_noise
-    noise.check_queries(spec.vocabulary, spec.source)
-    return OracleExpert(noise, seed=cfg.seed)
+    template = vlm_template(cfg.task, cfg.vlm) if cfg.expert == "vlm" else None
+    if cfg.expert == "oracle":
+        cfg.label_noise.check_queries(spec.vocabulary, spec.source)
+    return experts.make_expert(cfg.expert, noise=cfg.label_noise, seed=cfg.seed, vlm=cfg.vlm, template=template)
 
 
 class _ExpertUsage:

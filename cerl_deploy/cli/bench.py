@@ -8,14 +8,15 @@ needs torch); the tree overhead per tick; cold start and resident memory (fresh 
 
 from __future__ import annotations
 
-import importlib.util
+import importlib
 
 from pathlib import Path
 
 import click
 import numpy as np
 
-from cerl_deploy.cli import reports_errors, write_json
+from cerl_deploy.cli import reports_errors
+from cerl_deploy.jsonio import write_json
 from cerl_deploy.errors import CerlError
 
 
@@ -58,10 +59,10 @@ def _batch_sizes(ctx, param, value: str) -> tuple[int, ...]:
 def main(bundle_path, tree_path, model_path, int8_path, checkpoint, obs_path, env_name, frames, save_obs,
          threads, all_threads, batch_sizes, rounds, round_time, cold_start, json_path) -> None:
     """Benchmark a model and tree on recorded or generated observations."""
-    from cerl_deploy.benchmark import (format_benchmark, generate_observations, load_observations,
-                                       measure_cold_start, run_benchmark)
+    from cerl_deploy.benchmark import (format_benchmark, load_observations, measure_cold_start, random_observations,
+                                       run_benchmark)
     from cerl_deploy.condition_model import ConditionModel, SessionSettings
-    from cerl_deploy.envs import get_task
+    from cerl_deploy.tasks.registry import get_task
     from cerl_deploy.runtime import Runtime
 
     if bundle_path is None and (tree_path is None or model_path is None):
@@ -86,18 +87,19 @@ def main(bundle_path, tree_path, model_path, int8_path, checkpoint, obs_path, en
         int8 = ConditionModel.load(int8_path, settings=settings)
         if int8.vocabulary != runtime.model.vocabulary or int8.image_size != runtime.model.image_size:
             raise CerlError(f"{int8_path}: not the same model as {runtime.model.source} (vocabulary or image size differ)")
-    if checkpoint:
-        if importlib.util.find_spec("torch") is None:
-            raise CerlError("--checkpoint compares against torch eager, but torch is not installed "
-                            "(pip install 'cerl-deploy[train]')")
+    extra_variants = _torch_eager(checkpoint) if checkpoint else None
 
     if obs_path:
         obs, what = load_observations(obs_path, runtime.model), f"{obs_path}"
         obs_desc = f"{obs.shape[0]} recorded observations from {what}"
     else:
         task = env_name or runtime.model.metadata.task
-        name = get_task(task).name if task else None
-        obs, obs_desc = generate_observations(runtime, name, frames)
+        generated = None
+        if task:
+            from cerl_deploy.tasks.episodes import oracle_observations
+
+            generated = oracle_observations(runtime.tree, get_task(task).name, frames, runtime.model.image_size)
+        obs, obs_desc = generated or random_observations(runtime, frames)
     if save_obs:
         Path(save_obs).parent.mkdir(parents=True, exist_ok=True)
         np.save(save_obs, obs)
@@ -108,7 +110,7 @@ def main(bundle_path, tree_path, model_path, int8_path, checkpoint, obs_path, en
                + (f", {meta.parameter_count:,} parameters" if meta.parameter_count else "") + ")")
     click.echo(f"observations: {obs_desc} | session: threads={threads}, spinning off, optimization all")
     cold = measure_cold_start(load_args, threads) if cold_start else None
-    result = run_benchmark(runtime, obs, int8=int8, checkpoint=checkpoint, batch_sizes=batch_sizes,
+    result = run_benchmark(runtime, obs, int8=int8, extra_variants=extra_variants, batch_sizes=batch_sizes,
                            rounds=rounds, round_time=round_time, cold_start=cold, all_threads=all_threads,
                            open_model=open_model)
     result["observations_source"] = obs_desc
@@ -116,6 +118,16 @@ def main(bundle_path, tree_path, model_path, int8_path, checkpoint, obs_path, en
     if json_path:
         write_json(json_path, result)
         click.echo(f"wrote {json_path}")
+
+
+def _torch_eager(checkpoint: str):
+    """The torch-eager variants of ``checkpoint``: a plug-in from the exporters (the [train] extra),
+    looked up by name so that the runtime package never imports torch or exporters."""
+    from cerl_deploy.extras import require
+
+    require("train", "cerl-bench --checkpoint (torch eager)")
+    torch_variants = getattr(importlib.import_module("exporters.torch_eager"), "torch_variants")
+    return lambda runtime, threads, obs: torch_variants(runtime, checkpoint, threads, obs)
 
 
 if __name__ == "__main__":

@@ -5,11 +5,11 @@ from __future__ import annotations
 import sys
 
 import click
-from gymnasium.envs.registration import load_env_creator
 
 from cerl_deploy.checker import check_tree, format_counterexample
 from cerl_deploy.cli import reports_errors
-from cerl_deploy.envs import TASKS, get_task
+from cerl_deploy.extras import require
+from cerl_deploy.tasks.registry import TASKS, get_task
 from cerl_deploy.tree import TreeSpec
 
 
@@ -24,6 +24,8 @@ def main(trees: tuple[str, ...], env_name: str | None) -> None:
     Exit codes: 0 all good, 1 a tree can tick into a dead end or two actions (a counterexample is
     printed) or does not fit --env, 2 a file that is not a valid tree.
     """
+    if env_name is not None:
+        require("tasks", f"cerl-check --env {env_name}")  # before any report: the env's classes need it
     failed = False
     for path in trees:
         failed |= not _check_one(TreeSpec.load(path), env_name)
@@ -50,6 +52,8 @@ def _check_one(spec: TreeSpec, env_name: str | None) -> bool:
 
 
 def _fits_env(spec: TreeSpec, env_name: str) -> bool:
+    from gymnasium.envs.registration import load_env_creator
+
     env_cls = load_env_creator(get_task(env_name).entry_point)
     ok = True
     for node in spec.action_nodes:

@@ -15,20 +15,16 @@ from contextlib import ExitStack
 import click
 
 from cerl_deploy.checker import check_tree
-from cerl_deploy.cli import reports_errors, write_json
-from cerl_deploy.envs import TASKS, get_task, make_env
-from cerl_deploy.episodes import (
-    EVAL_SEED_BASE,
-    AnswererStepper,
-    NoisyOracleAnswerer,
-    OracleAnswerer,
-    RunReport,
-    run_episodes,
-)
+from cerl_deploy.cli import reports_errors
+from cerl_deploy.tasks import TASKS, get_task, make_env, vlm_template
+from cerl_deploy.tasks.episodes import EVAL_SEED_BASE, AnswererStepper, RunReport, run_episodes
 from cerl_deploy.errors import CerlError, ExpertUnavailable, TreeCheckError
+from cerl_deploy.jsonio import write_json
 from cerl_deploy.profiling import PERCENTILES, format_latency_table
 from cerl_deploy.tree import TreeSpec
-from cerl_deploy.vlm.options import EXPERTS, noise_from_options, noise_options, pop_vlm_config, vlm_options
+from cerl_deploy.experts import EXPERTS, make_expert
+from cerl_deploy.experts.answerer import ExpertAnswerer
+from cerl_deploy.experts.vlm.options import noise_from_options, noise_options, pop_vlm_config, vlm_options
 
 DEFAULT_IMAGE_SIZE = 128
 
@@ -118,24 +114,18 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
         if unanswerable and not use_model and expert == "oracle":
             raise CerlError(f"{spec.source}: {env_name}'s oracle cannot answer {unanswerable[0]!r}")
         client = None
-        if decider is None and expert == "vlm":
-            from cerl_deploy.vlm.answerer import VLMAnswerer
-            from cerl_deploy.vlm.client import VLMClient
-            from cerl_deploy.vlm.prompts import load_template, task_template
-
-            template = load_template(vlm_config.prompt_file) if vlm_config.prompt_file else task_template(env_name)
-            client = VLMClient(vlm_config, seed=expert_seed)
-            stack.callback(client.close)
-            answerer = VLMAnswerer(client, env, spec, template)
-            who = f"expert {answerer.name} at {vlm_config.base_url}"
-        elif decider is None and not noise.is_clean:
-            noise.check_queries(spec.vocabulary, spec.source)
-            answerer = NoisyOracleAnswerer(env, spec, noise, seed=expert_seed)
-            who = f"expert {answerer.name} (seed {expert_seed})"
-        elif decider is None:
-            answerer = OracleAnswerer(env, spec)
         if decider is None:
-            decider = AnswererStepper(spec, answerer, profile_nodes=node_profile)
+            if not noise.is_clean:
+                noise.check_queries(spec.vocabulary, spec.source)
+            template = vlm_template(env_name, vlm_config) if expert == "vlm" else None
+            chosen = make_expert(expert, noise=noise, seed=expert_seed, vlm=vlm_config, template=template)
+            client = getattr(chosen, "client", None)
+            if client is not None:
+                stack.callback(client.close)
+                who = f"expert {chosen.name} at {vlm_config.base_url}"
+            elif not noise.is_clean:
+                who = f"expert {chosen.name} (seed {expert_seed})"
+            decider = AnswererStepper(spec, ExpertAnswerer(chosen, env, spec), profile_nodes=node_profile)
         graded = use_model or expert == "vlm" or not noise.is_clean  # a decider that can disagree with the oracle
 
         hooks = []
@@ -181,7 +171,7 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
         click.echo(f"wrote {rerun_path}")
     if json_path:
         data = {"env": env_name, "tree": spec.source, "tree_sha256": spec.sha256, "node_profile": node_profile,
-                "expert": None if use_model else answerer.name, "seed_base": seed_base, "image_size": image_size}
+                "expert": None if use_model else decider.answerer.name, "seed_base": seed_base, "image_size": image_size}
         if not use_model and not noise.is_clean:
             data.update(expert_noise=noise.to_dict(), expert_seed=expert_seed)
         if client is not None:

@@ -13,7 +13,7 @@ import pytest
 from minigrid.core.actions import Actions
 from minigrid.minigrid_env import MiniGridEnv
 
-from cerl_deploy.envs.babyai import (
+from cerl_deploy.tasks.babyai.env import (
     EXPLORE_FORWARD,
     EXPLORE_LEFT,
     EXPLORE_RIGHT,

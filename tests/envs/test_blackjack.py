@@ -7,8 +7,8 @@ oracle-driven tree's win rate) run over every task in test_registry.py.
 import numpy as np
 import pytest
 
-from cerl_deploy.envs.blackjack import BlackjackEnv
-from cerl_deploy.envs.cards import Card
+from cerl_deploy.tasks.blackjack.env import BlackjackEnv
+from cerl_deploy.tasks.cards import Card
 
 
 def hand(*values):

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cerl_deploy.envs.cards import Card
-from cerl_deploy.envs.ezpoints import EZPointsEnv
+from cerl_deploy.tasks.cards import Card
+from cerl_deploy.tasks.ezpoints.env import EZPointsEnv
 from cerl_deploy.tree import TreeSpec
 
 TREE = Path(__file__).resolve().parents[2] / "examples" / "trees" / "ezpoints.json"

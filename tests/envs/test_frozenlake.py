@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from gymnasium.envs.toy_text.frozen_lake import FrozenLakeEnv
 
-from cerl_deploy.envs.base import resize_frame
-from cerl_deploy.envs.frozenlake import DOWN, LEFT, RIGHT, UP, RandomFrozenLakeEnv, valid_path_query
+from cerl_deploy.tasks.base import resize_frame
+from cerl_deploy.tasks.frozenlake.env import DOWN, LEFT, RIGHT, UP, RandomFrozenLakeEnv, valid_path_query
 from cerl_deploy.errors import CerlError
 from cerl_deploy.tree import TreeSpec
 

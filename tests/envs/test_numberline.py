@@ -6,7 +6,7 @@ oracle-driven tree's success rate) run over every task in test_registry.py.
 
 import numpy as np
 
-from cerl_deploy.envs.numberline import NumberLineEnv
+from cerl_deploy.tasks.numberline.env import NumberLineEnv
 
 
 def test_start_differs_from_target_and_stays_on_the_line():

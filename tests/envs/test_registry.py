@@ -1,6 +1,6 @@
 """The generic checks, run over every task in the registry (as gymnasium and minigrid test theirs).
 
-For each entry of ``cerl_deploy.envs.TASKS``: gymnasium's env checker passes without warnings,
+For each entry of ``cerl_deploy.tasks.TASKS``: gymnasium's env checker passes without warnings,
 the same seed gives the same trajectory, the task's tree only asks queries the oracle answers and
 only emits actions the env has, observations are ``uint8`` frames of the requested size, the id is
 registered, and the tree with its conditions answered by the oracle reaches the expected success
@@ -18,11 +18,12 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from cerl_deploy.envs import TASKS, CerlEnv, Task, make_env
+import cerl_deploy.tasks.make  # noqa: F401  (registers the gymnasium ids)
+from cerl_deploy.tasks import TASKS, CerlEnv, Task, make_env
 from cerl_deploy.executor import Executor
 from cerl_deploy.tree import TreeSpec
 
-TREES = Path(__file__).resolve().parents[2] / "examples" / "trees"
+EXAMPLE_TREES = Path(__file__).resolve().parents[2] / "examples" / "trees"
 NAMES = list(TASKS)
 
 # The fixed evaluation episodes: seeds 1_000_000 + i for i < EPISODES.
@@ -53,7 +54,7 @@ def env_class(task: Task) -> type[CerlEnv]:
 
 
 def tree(name: str) -> TreeSpec:
-    return TreeSpec.load(TREES / TASKS[name].tree)
+    return TreeSpec.load(TASKS[name].tree_file)
 
 
 def assert_same(a: tuple, b: tuple) -> None:
@@ -155,8 +156,30 @@ def test_registered_and_made_by_name(name):
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW_ROLLOUTS else n
                                   for n in NAMES])
 def test_oracle_driven_tree_success_rate(name):
-    lowest, highest = SUCCESS_RATE[name]
+    lowest, highest = SUCCESS_RATE.get(name, (0.01, 1.0))  # a new task: its tree wins at least once
     spec, env = tree(name), make_env(name)
     executor = Executor(spec)
     wins = sum(play_tree(env, spec, executor, EVAL_SEED + i)["success"] for i in range(EPISODES))
     assert lowest <= wins / EPISODES <= highest
+
+
+def example_copy(task: Task) -> Path:
+    """``examples/trees/<folder>.json``, or ``<folder>_<tree>`` for a folder with several trees."""
+    return EXAMPLE_TREES / (f"{task.folder}.json" if task.tree == "tree.json" else f"{task.folder}_{task.tree}")
+
+
+def test_the_example_trees_are_byte_identical_copies_of_the_task_trees():
+    """``examples/trees/`` holds copies for users to edit (of the seven paper tasks; a new task
+    needs none); commands read the package's."""
+    copies = {example_copy(t): t.tree_file for t in TASKS.values() if example_copy(t).exists()}
+    assert set(copies) == set(EXAMPLE_TREES.glob("*.json")) and len(copies) == 6  # FrozenLake shares one
+    for copy, original in copies.items():
+        assert copy.read_bytes() == original.read_bytes(), f"{copy} differs from {original}"
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_every_task_folder_has_its_files(name):
+    task = TASKS[name]
+    assert task.tree_file.is_file() and task.file(task.prompt).is_file() and task.file("task.json").is_file()
+    assert "{condition}" in task.prompt_template()
+    assert env_class(task).__module__ == f"cerl_deploy.tasks.{task.folder}.env"

@@ -8,7 +8,7 @@ import sys
 import zipfile
 
 import pytest
-from export_fixtures import FROZENLAKE_TREE, zip_members, zip_with
+from tests.helpers.export_fixtures import FROZENLAKE_TREE, zip_members, zip_with
 
 from cerl_deploy import bundle as bundle_mod
 from cerl_deploy.bundle import BundleError, extract_bundle, read_bundle, sha256_hex, write_bundle

@@ -10,7 +10,7 @@ import zipfile
 import pytest
 import torch
 from click.testing import CliRunner
-from export_fixtures import checkpoint_file, shared_export, zip_members, zip_with  # noqa: F401  (fixture)
+from tests.helpers.export_fixtures import checkpoint_file, shared_export, zip_members, zip_with  # noqa: F401  (fixture)
 
 from cerl_deploy.bundle import read_bundle, write_bundle
 from exporters.cli import int8_path_for, main
@@ -183,7 +183,7 @@ def test_corrupt_label_store_falls_back_to_rollouts(checkpoint_file, tmp_path): 
 
 
 def test_label_store_is_used_when_present(checkpoint_file, tmp_path):  # noqa: F811
-    from export_fixtures import real_images
+    from tests.helpers.export_fixtures import real_images
 
     from exporters.observations import gather_observations
     from training.checkpoint import Checkpoint
@@ -205,7 +205,7 @@ def test_label_store_is_used_when_present(checkpoint_file, tmp_path):  # noqa: F
 
 def _fill_store(LabelStore, path, images, vocabulary):
     """One label (query 0) per image, through the store's own API."""
-    from training.experts import ExpertAnswer, LabelRequest
+    from cerl_deploy.experts.base import ExpertAnswer, LabelRequest
 
     with LabelStore.open(path, synchronous="NORMAL") as store:
         store.add_many([LabelRequest(image=im, query=vocabulary[0]) for im in images],
@@ -231,7 +231,7 @@ def test_bundle_members_are_flat(exported_bundle):
 
 def test_runtime_loads_the_bundle(small_bundle):
     from cerl_deploy.runtime import Runtime
-    from export_fixtures import real_images
+    from tests.helpers.export_fixtures import real_images
 
     rt = Runtime.load(small_bundle)
     assert rt.tree_matches_model

@@ -8,7 +8,7 @@ import numpy as np
 import onnx
 import pytest
 from click.testing import CliRunner
-from export_fixtures import IMAGE_SIZE, checkpoint_file, real_images, shared_export  # noqa: F401  (fixture)
+from tests.helpers.export_fixtures import IMAGE_SIZE, checkpoint_file, real_images, shared_export  # noqa: F401  (fixture)
 
 from exporters.onnx_export import check_onnx, read_metadata
 from exporters.parity import onnx_probs, session

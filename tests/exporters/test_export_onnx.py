@@ -9,7 +9,7 @@ import onnx
 import onnxruntime as ort
 import pytest
 import torch
-from export_fixtures import IMAGE_SIZE, TASK, make_checkpoint, real_images, shared_export
+from tests.helpers.export_fixtures import IMAGE_SIZE, TASK, make_checkpoint, real_images, shared_export
 
 import cerl_deploy
 from exporters.onnx_export import (METADATA_KEYS, ExportError, check_onnx, exported_parameter_count, load_onnx,

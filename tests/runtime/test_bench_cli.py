@@ -10,8 +10,8 @@ from click.testing import CliRunner
 
 from cerl_deploy.cli.bench import main
 from cerl_deploy.tree import TreeSpec
-from conftest import ROOT, TREES
-from toy_onnx import write_toy_model
+from tests.helpers.trees import ROOT, TREES
+from tests.helpers.toy_onnx import write_toy_model
 
 SIDE = 16
 FAST = ["--rounds", "1", "--round-time", "0.01", "--frames", "24", "--batch-sizes", "1,4"]
@@ -134,12 +134,10 @@ def test_cold_start_failures_are_reported_not_raised(monkeypatch, outcome, error
 
 
 def test_generated_observations_close_their_env(track_envs, tmp_path):
-    from cerl_deploy import envs
-    from cerl_deploy.benchmark import generate_observations
-    from cerl_deploy.runtime import Runtime
+    from cerl_deploy import tasks
+    from cerl_deploy.tasks.episodes import oracle_observations
 
-    made = track_envs(envs)  # generate_observations imports make_env when called
+    made = track_envs(tasks)  # oracle_observations imports make_env when called
     spec = TreeSpec.load(TREES / "frozenlake.json")
-    rt = Runtime.from_files(tree=spec, model=write_toy_model(tmp_path / "m.onnx", spec.vocabulary, SIDE))
-    obs, _ = generate_observations(rt, "frozenlake-4x4", 5)
+    obs, _ = oracle_observations(spec, "frozenlake-4x4", 5, SIDE)
     assert obs.shape == (5, SIDE, SIDE, 3) and [env.closed for env in made] == [True]

@@ -12,8 +12,8 @@ from cerl_deploy.cli.run import main
 from cerl_deploy.condition_model import ModelError
 from cerl_deploy.runtime import Runtime
 from cerl_deploy.tree import TreeSpec
-from conftest import TREES
-from toy_onnx import toy_model
+from tests.helpers.trees import TREES
+from tests.helpers.toy_onnx import toy_model
 
 SIDE = 32
 NUMBERLINE = TREES / "numberline.json"

@@ -9,12 +9,12 @@ import pytest
 from click.testing import CliRunner
 
 from cerl_deploy.cli.run import main
-from cerl_deploy.envs import make_env
-from cerl_deploy.episodes import EVAL_SEED_BASE, run_episodes
+from cerl_deploy.tasks import make_env
+from cerl_deploy.tasks.episodes import EVAL_SEED_BASE, run_episodes
 from cerl_deploy.runtime import Runtime
 from cerl_deploy.tree import TreeSpec
-from conftest import TREES
-from toy_onnx import toy_model, write_toy_model
+from tests.helpers.trees import TREES
+from tests.helpers.toy_onnx import toy_model, write_toy_model
 
 SIDE = 32
 NUMBERLINE = TREES / "numberline.json"
@@ -249,7 +249,7 @@ def test_the_env_is_closed_after_a_run_and_after_an_error(tmp_path, track_envs):
 
 def test_the_vlm_client_is_closed_when_setting_up_the_expert_fails(monkeypatch, track_envs):
     from cerl_deploy.errors import CerlError
-    from cerl_deploy.vlm import answerer, client
+    from cerl_deploy.experts.vlm import client, expert
 
     import cerl_deploy.cli.run as run_module
 
@@ -260,7 +260,7 @@ def test_the_vlm_client_is_closed_when_setting_up_the_expert_fails(monkeypatch, 
     def refuse(self, *args, **kwargs):
         raise CerlError("no answerer today")
 
-    monkeypatch.setattr(answerer.VLMAnswerer, "__init__", refuse)
+    monkeypatch.setattr(expert.VLMExpert, "__init__", refuse)
     result = run("--tree", NUMBERLINE, "--env", "numberline", "--image-size", SIDE, "--expert", "vlm",
                  "--vlm-base-url", "http://127.0.0.1:9", "--vlm-model", "m")
     assert_one_line_exit_2(result, "no answerer today")

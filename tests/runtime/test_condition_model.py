@@ -8,7 +8,7 @@ import pytest
 from onnx import TensorProto, helper
 
 from cerl_deploy.condition_model import ConditionModel, ModelError, ModelMetadata
-from toy_onnx import metadata_for, toy_model, toy_probs, toy_weights, write_toy_model
+from tests.helpers.toy_onnx import metadata_for, toy_model, toy_probs, toy_weights, write_toy_model
 
 VOCAB = ["Is it red?", "Is it dark?", "Is there a square?"]
 

@@ -11,13 +11,13 @@ from click.testing import CliRunner
 os.environ["RERUN_ANALYTICS"] = "false"
 
 from cerl_deploy.cli.run import main  # noqa: E402
-from cerl_deploy.envs import make_env  # noqa: E402
-from cerl_deploy.episodes import run_episodes  # noqa: E402
+from cerl_deploy.tasks import make_env  # noqa: E402
+from cerl_deploy.tasks.episodes import run_episodes  # noqa: E402
 from cerl_deploy.rerun_log import RerunLogger, read_trace, tree_layout  # noqa: E402
 from cerl_deploy.runtime import Runtime  # noqa: E402
 from cerl_deploy.tree import TreeSpec  # noqa: E402
-from conftest import TREES  # noqa: E402
-from toy_onnx import write_toy_model  # noqa: E402
+from tests.helpers.trees import TREES  # noqa: E402
+from tests.helpers.toy_onnx import write_toy_model  # noqa: E402
 
 SIDE = 32
 

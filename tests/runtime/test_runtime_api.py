@@ -7,9 +7,9 @@ from cerl_deploy.condition_model import ConditionModel, ImageError, SessionSetti
 from cerl_deploy.errors import CerlError, UnknownQueryError
 from cerl_deploy.runtime import Runtime
 from cerl_deploy.tree import TreeSpec
-from conftest import TREE_FILES, TREES
-from toy_onnx import toy_probs, toy_weights, write_toy_model
-from trees import act, cond, node
+from tests.helpers.trees import TREE_FILES, TREES
+from tests.helpers.toy_onnx import toy_probs, toy_weights, write_toy_model
+from tests.helpers.trees import act, cond, node
 
 SIDE = 16
 

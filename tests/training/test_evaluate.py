@@ -1,11 +1,11 @@
 import numpy as np
 import torch
 
-from cerl_deploy.envs import make_env
-from cerl_deploy.episodes import EVAL_SEED_BASE
+from cerl_deploy.tasks import make_env
+from cerl_deploy.tasks.episodes import EVAL_SEED_BASE
 from cerl_deploy.executor import Executor
 from cerl_deploy.tree import TreeSpec
-from conftest import TREES
+from tests.helpers.trees import TREES
 from training.evaluate import evaluate
 from training.label_store import LabelStore
 

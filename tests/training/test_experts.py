@@ -3,16 +3,11 @@
 import numpy as np
 import pytest
 
-from cerl_deploy.envs import make_env
+from cerl_deploy.tasks import make_env
 from cerl_deploy.errors import CerlError, UnknownQueryError
-from training.experts import (
-    BudgetExhausted,
-    Expert,
-    ExpertAnswer,
-    LabelingSession,
-    LabelRequest,
-    OracleExpert,
-)
+from cerl_deploy.experts.base import Expert, ExpertAnswer, LabelRequest
+from cerl_deploy.experts.oracle import OracleExpert
+from training.experts import BudgetExhausted, LabelingSession
 from training.label_store import LabelStore
 
 LESS = "Is current position less than target?"

@@ -3,8 +3,9 @@ import pytest
 import torch
 
 from cerl_deploy.tree import TreeSpec
-from conftest import TREES
-from training.experts import LabelingSession, OracleExpert
+from tests.helpers.trees import TREES
+from cerl_deploy.experts.oracle import OracleExpert
+from training.experts import LabelingSession
 from training.imitation import DaggerConfig, collect_expert_episodes, dagger_beta, run_dagger
 from training.label_store import LabelStore
 from training.model import ClassifierConfig, ConditionClassifier

@@ -11,9 +11,9 @@ import time
 import numpy as np
 import pytest
 
-from cerl_deploy.envs import make_env
+from cerl_deploy.tasks import make_env
 from cerl_deploy.errors import CerlError
-from training.experts import ExpertAnswer, LabelRequest
+from cerl_deploy.experts.base import ExpertAnswer, LabelRequest
 from training.label_store import LabelStore, LabelStoreError
 
 QUERIES = ("Is current position less than target?", "Is current position greater than target?")
@@ -128,7 +128,7 @@ WRITER = textwrap.dedent(
     """
     import sys
     import numpy as np
-    from training.experts import ExpertAnswer, LabelRequest
+    from cerl_deploy.experts.base import ExpertAnswer, LabelRequest
     from training.label_store import LabelStore
 
     store = LabelStore.open(sys.argv[1])

@@ -45,7 +45,7 @@ def test_reward_scale_state_round_trips_for_resume():
 
 
 def test_rl_env_seeds_never_reach_the_evaluation_episodes():
-    from cerl_deploy.episodes import EVAL_SEED_BASE
+    from cerl_deploy.tasks.episodes import EVAL_SEED_BASE
     from training.train import rl_env_seed
 
     eval_seeds = range(EVAL_SEED_BASE, EVAL_SEED_BASE + 10**6)

@@ -8,12 +8,15 @@ import pytest
 from click.testing import CliRunner
 
 from cerl_deploy.cli.run import main as run_main
-from cerl_deploy.envs import make_env
-from cerl_deploy.episodes import AnswererStepper, NoisyOracleAnswerer, OracleAnswerer, run_episodes
+from cerl_deploy.tasks import make_env
+from cerl_deploy.experts import make_expert
+from cerl_deploy.experts.answerer import ExpertAnswerer
+from cerl_deploy.tasks.episodes import AnswererStepper, run_episodes
 from cerl_deploy.errors import CerlError
-from cerl_deploy.noise import LabelNoise, parse_query_rate
+from cerl_deploy.experts.noise import LabelNoise, parse_query_rate
 from cerl_deploy.tree import TreeSpec
-from training.experts import LabelRequest, OracleExpert
+from cerl_deploy.experts.base import LabelRequest
+from cerl_deploy.experts.oracle import OracleExpert
 
 TREE = Path(__file__).resolve().parents[2] / "examples" / "trees" / "frozenlake.json"
 RIGHT = "Does moving RIGHT lead to a non-hole tile?"
@@ -45,18 +48,23 @@ def test_per_query_rates_flip_only_their_query():
     assert np.array_equal([not a.label for a in uniform.answer(requests)], legacy)
 
 
+def oracle(env, spec, noise, seed=0):
+    """The oracle expert of ``cerl-run --expert oracle --expert-noise``, answering tick by tick."""
+    return ExpertAnswerer(make_expert("oracle", noise=noise, seed=seed), env, spec)
+
+
 def test_noisy_oracle_answerer_in_episodes():
     env = make_env("frozenlake-4x4", image_size=16)
     spec = TreeSpec.load(TREE)
-    clean = run_episodes(env, spec, OracleAnswerer(env, spec), 10, check_oracle=True)
-    same = run_episodes(env, spec, NoisyOracleAnswerer(env, spec, LabelNoise(0.0), seed=1), 10, check_oracle=True)
+    clean = run_episodes(env, spec, oracle(env, spec, LabelNoise()), 10, check_oracle=True)
+    same = run_episodes(env, spec, oracle(env, spec, LabelNoise(0.0), seed=1), 10, check_oracle=True)
     assert same.success_rate == clean.success_rate == 1.0 and same.decision_accuracy == 1.0
-    noisy = run_episodes(env, spec, AnswererStepper(spec, NoisyOracleAnswerer(env, spec, LabelNoise(0.3), seed=1)),
+    noisy = run_episodes(env, spec, AnswererStepper(spec, oracle(env, spec, LabelNoise(0.3), seed=1)),
                          10, check_oracle=True)
     assert 0.5 < noisy.decision_accuracy < 0.9
-    always = NoisyOracleAnswerer(env, spec, LabelNoise(0.0, {RIGHT: 1.0}), seed=0)
-    env.reset(seed=0)
-    decide = always.begin_tick(None)
+    always = oracle(env, spec, LabelNoise(0.0, {RIGHT: 1.0}))
+    obs, _ = env.reset(seed=0)
+    decide = always.begin_tick(obs)
     assert decide(spec.query_id(RIGHT)) != env.answer(RIGHT)
     other = spec.vocabulary[0] if spec.vocabulary[0] != RIGHT else spec.vocabulary[1]
     assert decide(spec.query_id(other)) == env.answer(other)

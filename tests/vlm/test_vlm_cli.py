@@ -14,10 +14,10 @@ import numpy as np
 from click.testing import CliRunner
 
 from cerl_deploy.cli.run import main as run_main
-from cerl_deploy.envs.frozenlake import RandomFrozenLakeEnv
+from cerl_deploy.tasks.frozenlake.env import RandomFrozenLakeEnv
 from training.cli import main as train_main
 from training.label_store import LabelStore
-from vlm_fixtures import make_client, server  # noqa: F401  (fixtures)
+from tests.helpers.vlm_fixtures import make_client, server  # noqa: F401  (fixtures)
 
 ROOT = Path(__file__).resolve().parents[2]
 SECRET = "sk-never-print-me-123"

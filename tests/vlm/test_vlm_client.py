@@ -8,16 +8,17 @@ from datetime import datetime, timedelta, timezone
 import numpy as np
 import pytest
 
-from cerl_deploy.envs import make_env
-from cerl_deploy.vlm.client import (
+from cerl_deploy.tasks import make_env
+from cerl_deploy.experts.vlm.client import (
     REPAIR_MESSAGE,
     ServerUnavailable,
     UnreadableAnswers,
     VLMConfig,
     parse_retry_after,
 )
-from cerl_deploy.vlm.prompts import build_prompt, task_template
-from vlm_fixtures import make_client, server  # noqa: F401  (fixtures)
+from cerl_deploy.experts.vlm.prompts import build_prompt
+from cerl_deploy.tasks import get_task
+from tests.helpers.vlm_fixtures import make_client, server  # noqa: F401  (fixtures)
 
 SECRET = "sk-test-9f8e7d6c5b4a"
 
@@ -30,7 +31,7 @@ def frozenlake():
 
 
 def prompt_for(env, query, context):
-    return build_prompt(task_template("frozenlake-4x4"), query, context)
+    return build_prompt(get_task("frozenlake-4x4").prompt_template(), query, context)
 
 
 def test_a_correct_exchange_carries_the_prompt_and_the_image(server, make_client, frozenlake, monkeypatch):

@@ -6,12 +6,14 @@ import json
 import numpy as np
 import pytest
 
-from cerl_deploy.envs import make_env
+from cerl_deploy.tasks import make_env
 from cerl_deploy.errors import ExpertUnavailable
-from training.experts import BudgetExhausted, Expert, ExpertAnswer, LabelingSession, LabelRequest, StreamingExpert
+from cerl_deploy.experts.base import Expert, ExpertAnswer, LabelRequest, StreamingExpert
+from cerl_deploy.tasks import get_task
+from training.experts import BudgetExhausted, LabelingSession
 from training.label_store import LabelStore
-from training.vlm_expert import VLMExpert
-from vlm_fixtures import make_client, server  # noqa: F401  (fixtures)
+from cerl_deploy.experts.vlm.expert import VLMExpert
+from tests.helpers.vlm_fixtures import make_client, server  # noqa: F401  (fixtures)
 
 
 @pytest.fixture
@@ -34,14 +36,14 @@ def frozenlake_requests(n_states=3, seed=0):
 
 
 def test_the_expert_satisfies_the_protocols(make_client):
-    expert = VLMExpert(make_client(), "frozenlake-4x4")
+    expert = VLMExpert(make_client(), get_task("frozenlake-4x4").prompt_template())
     assert isinstance(expert, Expert) and isinstance(expert, StreamingExpert) and expert.name == "vlm:oracle-echo"
 
 
 def test_budget_is_never_exceeded_with_concurrent_requests(server, make_client, store):
     server.delay_s = 0.05
     client = make_client(concurrency=4)
-    session = LabelingSession(VLMExpert(client, "frozenlake-4x4"), store, budget=10)
+    session = LabelingSession(VLMExpert(client, get_task("frozenlake-4x4").prompt_template()), store, budget=10)
     requests = frozenlake_requests(3)  # 24 distinct pairs
     got = session.try_label(requests)
     assert sum(g is not None for g in got) == 10 and got[10:] == [None] * 14
@@ -56,12 +58,12 @@ def test_budget_is_never_exceeded_with_concurrent_requests(server, make_client, 
 def test_cache_hits_cost_nothing(server, make_client, store):
     requests = frozenlake_requests(2)
     client = make_client()
-    session = LabelingSession(VLMExpert(client, "frozenlake-4x4"), store, budget=100)
+    session = LabelingSession(VLMExpert(client, get_task("frozenlake-4x4").prompt_template()), store, budget=100)
     first = session.label(requests)
     assert len(server.exchanges) == 16 and client.usage.answers == 16
     tokens = client.usage.prompt_tokens
     assert session.label(requests) == first and session.label(requests[::-1]) == first[::-1]
-    again = LabelingSession(VLMExpert(make_client(), "frozenlake-4x4"), store, budget=100)  # a new process
+    again = LabelingSession(VLMExpert(make_client(), get_task("frozenlake-4x4").prompt_template()), store, budget=100)  # a new process
     assert again.label(requests) == first
     assert len(server.exchanges) == 16 and client.usage.prompt_tokens == tokens and again.spent == 16
     rows = list(store.iter_rows())
@@ -73,7 +75,7 @@ def test_a_server_dying_mid_batch_keeps_every_answer_bought(server, make_client,
     server.faults.extend([None] * 5)  # five answers, then down
     server.default_fault = "500"
     client = make_client(concurrency=3, max_attempts=2)
-    session = LabelingSession(VLMExpert(client, "frozenlake-4x4"), store, budget=50)
+    session = LabelingSession(VLMExpert(client, get_task("frozenlake-4x4").prompt_template()), store, budget=50)
     requests = frozenlake_requests(2)
     with pytest.raises(ExpertUnavailable, match="not answering"):
         session.label(requests)
@@ -88,7 +90,7 @@ def test_a_server_dying_mid_batch_keeps_every_answer_bought(server, make_client,
 
 def test_unreadable_answers_are_not_stored(server, make_client, store):
     server.faults.extend(["malformed"] * 2)
-    session = LabelingSession(VLMExpert(make_client(parse_attempts=2), "frozenlake-4x4"), store, budget=5)
+    session = LabelingSession(VLMExpert(make_client(parse_attempts=2), get_task("frozenlake-4x4").prompt_template()), store, budget=5)
     request = frozenlake_requests(1)[0]
     with pytest.raises(ExpertUnavailable, match="none could be read"):
         session.label([request])
@@ -99,7 +101,7 @@ def test_unreadable_answers_are_not_stored(server, make_client, store):
 def test_plain_answer_returns_partial_answers_on_failure(server, make_client):
     server.faults.extend([None, None])
     server.default_fault = "503"
-    expert = VLMExpert(make_client(concurrency=1, max_attempts=1), "frozenlake-4x4")
+    expert = VLMExpert(make_client(concurrency=1, max_attempts=1), get_task("frozenlake-4x4").prompt_template())
     with pytest.raises(ExpertUnavailable) as exc:
         expert.answer(frozenlake_requests(1)[:4])
     assert [a is not None for a in exc.value.answers] == [True, True, False, False]
@@ -125,7 +127,7 @@ def test_previous_reasoning_follows_the_episode(server, make_client, store):
     server.answer = lambda ex: json.dumps({"thought": next(thoughts), "action": "True"})
     env = make_env("numberline", image_size=16)
     obs, _ = env.reset(seed=0)
-    expert = VLMExpert(make_client(), "numberline")
+    expert = VLMExpert(make_client(), get_task("numberline").prompt_template())
     session = LabelingSession(expert, store, budget=10)
     less, greater = env.ORACLE
     session.label([LabelRequest.from_env(env, obs, less, episode=0, step=0)])
@@ -149,5 +151,5 @@ def _query(prompt):
 
 def test_images_of_requests_reach_the_server_unchanged(server, make_client, store):
     requests = frozenlake_requests(1)[:2]
-    LabelingSession(VLMExpert(make_client(), "frozenlake-4x4"), store, budget=5).label(requests)
+    LabelingSession(VLMExpert(make_client(), get_task("frozenlake-4x4").prompt_template()), store, budget=5).label(requests)
     assert all(np.array_equal(e.image, requests[0].image) for e in server.exchanges)

@@ -15,8 +15,8 @@ class BlockTorch:
             raise ImportError("torch is blocked in this test")
 
 sys.meta_path.insert(0, BlockTorch())
-import cerl_deploy.vlm, cerl_deploy.vlm.answerer, cerl_deploy.vlm.options, cerl_deploy.noise
-from cerl_deploy.vlm.fake_server import FakeVLMServer
+import cerl_deploy.experts, cerl_deploy.experts.answerer, cerl_deploy.experts.vlm.expert, cerl_deploy.experts.vlm.options
+from tests.helpers.fake_vlm_server import FakeVLMServer
 from cerl_deploy.cli.run import main
 
 with FakeVLMServer() as server:

@@ -2,7 +2,7 @@
 
 import pytest
 
-from cerl_deploy.vlm.parse import UnparseableAnswer, parse_verdict
+from cerl_deploy.experts.vlm.parse import UnparseableAnswer, parse_verdict
 
 
 @pytest.mark.parametrize("text, label", [

@@ -1,0 +1,1 @@
+"""The blackjack task: env.py, its tree, its VLM prompt and task.json (see cerl_deploy.tasks.registry)."""
