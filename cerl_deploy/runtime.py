@@ -217,7 +217,7 @@ class Runtime:
             if result is None:
                 result = self._remember(key, row)
         else:
-            result = self._executor.tick(row.__getitem__)
+            result = self._executor.tick_row(row)
         t4 = perf_counter()
         self._check_nan(p, result)
         latency = TickLatency(t0, t4 - t0, t2 - t1, t4 - t3, (t1 - t0) + (t3 - t2), 1, 1)
@@ -246,7 +246,7 @@ class Runtime:
             self.nan_ticks += 1
 
     def _remember(self, key: tuple[bool, ...], row: list[bool]) -> TickResult:
-        result = self._executor.tick(row.__getitem__)
+        result = self._executor.tick_row(row)
         if len(self._cache) < CACHE_LIMIT:
             self._cache[key] = result
         return result

@@ -1,6 +1,6 @@
 """The exact win rate of a BlackJack tree's policy under the env's rules, and of the best policies.
 
-The env (``cerl_deploy.envs.blackjack``) plays gymnasium's Blackjack with ``natural=False,
+The env (``cerl_deploy.tasks.blackjack.env``) plays gymnasium's Blackjack with ``natural=False,
 sab=False`` from an infinite deck (1 = Ace and 2..9 each 1/13, ten-valued 4/13; the dealer stands
 on 17, soft 17 included). With an infinite deck the dealer's final score depends only on the
 face-up card, and the player's decision only on their hand value and that card, so the win rate is
@@ -27,8 +27,8 @@ from typing import Callable, NamedTuple
 import numpy as np
 from gymnasium.envs.toy_text.blackjack import draw_card, sum_hand
 
-from cerl_deploy.envs.blackjack import BlackjackEnv
-from cerl_deploy.envs.cards import Card
+from cerl_deploy.tasks.blackjack.env import BlackjackEnv
+from cerl_deploy.tasks.cards import Card
 from cerl_deploy.executor import Executor
 from cerl_deploy.tree import TreeSpec
 

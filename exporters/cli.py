@@ -40,9 +40,10 @@ from pathlib import Path
 import click
 
 from cerl_deploy.bundle import read_bundle, write_bundle
-from cerl_deploy.cli import Command, check_output_path, reports_errors, write_json
+from cerl_deploy.cli import Command, check_output_path, reports_errors
 from cerl_deploy.cpu import describe_cpu
 from cerl_deploy.errors import CerlError
+from cerl_deploy.jsonio import write_json
 from cerl_deploy.model_card import card_text
 from cerl_deploy.probe import ProbeSet
 
@@ -158,7 +159,7 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
     size = ck.model.config.image_size
     task = env_name or ck.task
     if env_name:
-        from cerl_deploy.envs import get_task
+        from cerl_deploy.tasks import get_task
 
         get_task(env_name)  # fail now on an unknown name, listing the built-in ones
     evaluation, calibration, notes = gather_observations(

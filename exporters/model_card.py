@@ -15,7 +15,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from cerl_deploy.episodes import EVAL_SEED_BASE
+from cerl_deploy.tasks.episodes import EVAL_SEED_BASE
 from cerl_deploy.errors import CerlError
 from cerl_deploy.model_card import (CARD_VERSION, LICENSE, OUT_OF_SCOPE, PARAMETER_DEFINITION, RESIZE_POLICY,
                                     intended_use)

@@ -18,8 +18,9 @@ from pathlib import Path
 
 import click
 
-from cerl_deploy.cli import reports_errors, write_json
+from cerl_deploy.cli import reports_errors
 from cerl_deploy.cpu import cpu_info, describe_cpu
+from cerl_deploy.jsonio import write_json
 
 VARIANTS = {
     "conv+gemm, 7-bit (default)": dict(),

@@ -15,7 +15,7 @@ from cerl_deploy.cli.bench import main as bench_main
 from cerl_deploy.cli.check import main as check_main
 from cerl_deploy.cli.run import main as run_main
 from cerl_deploy.errors import CerlError
-from conftest import TREES
+from tests.helpers.trees import TREES
 
 NUMBERLINE = str(TREES / "numberline.json")
 ORACLE = ["--tree", NUMBERLINE, "--env", "numberline", "--image-size", "16"]

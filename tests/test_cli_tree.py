@@ -14,7 +14,7 @@ from cerl_deploy import __version__
 from cerl_deploy.cli.tree import main
 from cerl_deploy.tree import TreeSpec
 from cerl_deploy.tree_schema import tree_schema
-from conftest import TREE_FILES, TREES
+from tests.helpers.trees import TREE_FILES, TREES
 
 NUMBERLINE = TREES / "numberline.json"
 LESS, GREATER = "Is current position less than target?", "Is current position greater than target?"
@@ -137,7 +137,7 @@ def test_schema_prints_the_packaged_schema():
 
 
 def test_cerl_tree_never_imports_torch(tmp_path):
-    from test_no_torch import BLOCK_TORCH
+    from tests.test_no_torch import BLOCK_TORCH
 
     script = BLOCK_TORCH + f"""
 from cerl_deploy.cli.tree import main

@@ -23,8 +23,8 @@ from hypothesis import HealthCheck, given, settings
 from cerl_deploy.checker import check_tree
 from cerl_deploy.tree import TreeSpec
 from cerl_deploy.tree_xml import ACTION_ID, CONDITION_ID, to_xml
-from conftest import TREE_FILES
-from tree_strategies import decision_paths, trees
+from tests.helpers.trees import TREE_FILES
+from tests.helpers.tree_strategies import decision_paths, trees
 
 btcpp = pytest.importorskip("behaviortreepy")
 

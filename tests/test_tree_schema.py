@@ -8,10 +8,10 @@ import pytest
 from hypothesis import given, settings
 
 from cerl_deploy.tree_schema import tree_schema
-from conftest import TREE_FILES
-from test_tree import BAD
-from tree_strategies import tree_dicts
-from trees import act, cond, node
+from tests.helpers.trees import TREE_FILES
+from tests.test_tree import BAD
+from tests.helpers.tree_strategies import tree_dicts
+from tests.helpers.trees import act, cond, node
 
 jsonschema = pytest.importorskip("jsonschema")
 VALIDATOR = jsonschema.Draft202012Validator(tree_schema())

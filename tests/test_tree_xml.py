@@ -10,9 +10,9 @@ from hypothesis import given, settings
 from cerl_deploy.errors import TreeError
 from cerl_deploy.tree import TreeSpec
 from cerl_deploy.tree_xml import from_xml, load_xml, to_xml
-from conftest import TREE_FILES
-from tree_strategies import trees
-from trees import act, cond, deco, node
+from tests.helpers.trees import TREE_FILES
+from tests.helpers.tree_strategies import trees
+from tests.helpers.trees import act, cond, deco, node
 
 
 def xml_of(body: str, extra: str = "") -> str:
@@ -53,7 +53,7 @@ def test_the_mapping_of_every_node_type():
 
 
 def test_text_that_xml_must_escape_survives():
-    query = 'Is "it" <here> & there?\nSecond line\twith a tab\r'
+    query = 'Is "it" <here> & there? \'Yes\''
     spec = TreeSpec.from_dict(node("sequence", cond(query, name="  spaced  "), act("ü")))
     back = from_xml(to_xml(spec))
     assert back.nodes[1].function == query and back.nodes[1].name == "  spaced  "

@@ -6,14 +6,19 @@ from pathlib import Path
 
 import click
 
-from cerl_deploy.cli import (Command, Interrupted, check_output_folder, interrupt_on_sigterm, reports_errors,
-                             signal_name)
-from cerl_deploy.envs import TASKS
-from cerl_deploy.stats import format_percent_interval
-from cerl_deploy.vlm.options import EXPERTS, noise_from_options, noise_options, pop_vlm_config, vlm_options
-from training import options
-from training.config import INITS, METHODS, TrainArgs
-from training.precision import PRECISIONS
+from cerl_deploy.extras import exit_unless_installed
+
+exit_unless_installed("train", "cerl-train")  # one line, even for --help, before torch is imported below
+
+from cerl_deploy.cli import (Command, Interrupted, check_output_folder, interrupt_on_sigterm,  # noqa: E402
+                             reports_errors, signal_name)
+from cerl_deploy.stats import format_percent_interval  # noqa: E402
+from cerl_deploy.tasks import TASKS  # noqa: E402
+from cerl_deploy.experts import EXPERTS  # noqa: E402
+from cerl_deploy.experts.vlm.options import noise_from_options, noise_options, pop_vlm_config, vlm_options  # noqa: E402
+from training import options  # noqa: E402
+from training.config import INITS, METHODS, TrainArgs  # noqa: E402
+from training.precision import PRECISIONS  # noqa: E402
 
 
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})

@@ -27,7 +27,7 @@ import click
 import numpy as np
 
 from cerl_deploy.cli import Command, reports_errors
-from cerl_deploy.envs import TASKS
+from cerl_deploy.tasks import TASKS
 from cerl_deploy.errors import CerlError
 from cerl_deploy.stats import format_percent_interval, seed_summary
 from training import options

@@ -61,7 +61,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from cerl_deploy.cli import write_json, write_text
+from cerl_deploy.jsonio import write_json, write_text
 from cerl_deploy.errors import CerlError
 from cerl_deploy.stats import (
     format_percent_interval,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import click
 
 from cerl_deploy.cli import UserError, reports_errors
-from cerl_deploy.envs import TASKS
+from cerl_deploy.tasks import TASKS
 from training import options
 from training.precision import PRECISIONS
 

@@ -12,10 +12,8 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import json
 import os
 import signal
-import tempfile
 import threading
 from pathlib import Path
 from typing import Any, Callable, Iterator, TypeVar
@@ -23,6 +21,7 @@ from typing import Any, Callable, Iterator, TypeVar
 import click
 
 from cerl_deploy.errors import CerlError
+from cerl_deploy.jsonio import new_file_mode, write_json, write_text  # noqa: F401  (the CLIs' writers)
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -119,22 +118,6 @@ def _check_parent(target: Path, option: str, shown) -> None:
         raise CerlError(f"{option} {shown}: cannot write in {ancestor}")
 
 
-def new_file_mode() -> int:
-    """The mode ``open()`` gives a new file under the current umask (0o644 for umask 022)."""
-    try:  # Linux says it without changing it (os.umask can only be read by setting it)
-        with open("/proc/self/status", encoding="ascii") as fh:
-            for line in fh:
-                if line.startswith("Umask:"):
-                    return 0o666 & ~int(line.split()[1], 8)
-    except (OSError, ValueError):
-        pass
-    with _UMASK_LOCK:
-        mask = os.umask(0o022)
-        os.umask(mask)
-    return 0o666 & ~mask
-
-
-_UMASK_LOCK = threading.Lock()
 
 
 def reports_errors(fn: F) -> F:
@@ -181,23 +164,3 @@ def load_bundle(path: str | Path, probe_policy: str = "refuse", **kwargs: Any):
     if runtime.probe_report is not None:
         click.echo(runtime.probe_report.line(), err=True)
     return runtime
-
-
-def write_json(path: str | Path, data: Any) -> None:
-    """Write atomically: a crash never leaves a half-written file over a good one."""
-    write_text(path, json.dumps(data, indent=2) + "\n")
-
-
-def write_text(path: str | Path, text: str) -> None:
-    """Write text atomically (a temporary file renamed over the target)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.chmod(tmp, new_file_mode())  # mkstemp made it 0600
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise

@@ -24,7 +24,7 @@ from gymnasium.utils import seeding
 from minigrid.envs.babyai.core.levelgen import LevelGen
 from minigrid.envs.babyai.core.verifier import GoToInstr, ObjDesc, PickupInstr
 
-from cerl_deploy.envs.babyai import HELD_OUT, BabyAIOneObjectEnv, OneObjectLevel
+from cerl_deploy.tasks.babyai.env import HELD_OUT, BabyAIOneObjectEnv, OneObjectLevel
 
 MISSIONS = ("goto", "pickup")
 # Resets are what the mission rule changes, so they get the many seeds; the episodes run upstream

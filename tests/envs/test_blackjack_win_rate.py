@@ -6,8 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from cerl_deploy.envs import make_env
-from cerl_deploy.episodes import EVAL_SEED_BASE, AnswererStepper, OracleAnswerer, run_episodes
+from cerl_deploy.tasks import make_env
+from cerl_deploy.experts.answerer import ExpertAnswerer
+from cerl_deploy.experts.oracle import OracleExpert
+from cerl_deploy.tasks.episodes import EVAL_SEED_BASE, AnswererStepper, run_episodes
 from cerl_deploy.stats import wilson_interval
 from cerl_deploy.tree import TreeSpec
 
@@ -49,7 +51,7 @@ def test_exact_rate_agrees_with_dealt_hands_and_with_the_env(bj):
     # the env itself, ticked by the executor with its oracle, on the first 100 evaluation episodes
     spec = TreeSpec.load(bj.TREE)
     env = make_env("blackjack", image_size=16)
-    report = run_episodes(env, spec, AnswererStepper(spec, OracleAnswerer(env, spec), profile_nodes=False), 100,
+    report = run_episodes(env, spec, AnswererStepper(spec, ExpertAnswerer(OracleExpert(), env, spec), profile_nodes=False), 100,
                           EVAL_SEED_BASE)
     wins = sum(e.success for e in report.episodes)
     low, high = wilson_interval(wins, 100, 0.999)

@@ -15,8 +15,8 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from cerl_deploy.envs import make_env
-from cerl_deploy.envs.ezpoints import EZPointsEnv
+from cerl_deploy.tasks import make_env
+from cerl_deploy.tasks.ezpoints.env import EZPointsEnv
 
 NUMBER_ACTIONS_TEN = list(range(1, 11))
 OPERATOR_ACTIONS = ["+", "*", "="]

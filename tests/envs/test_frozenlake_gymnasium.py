@@ -14,8 +14,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from cerl_deploy.envs import make_env
-from cerl_deploy.envs.frozenlake import DOWN, RIGHT, RandomFrozenLakeEnv
+from cerl_deploy.tasks import make_env
+from cerl_deploy.tasks.frozenlake.env import DOWN, RIGHT, RandomFrozenLakeEnv
 
 GYM_IDS = {4: "FrozenLake-v1", 8: "FrozenLake8x8-v1"}
 # An episode costs 3 ms (4x4) to 6 ms (8x8): a new map, and two FrozenLakeEnvs built on it.

@@ -6,7 +6,7 @@ import json
 import zipfile
 
 import pytest
-from export_fixtures import FROZENLAKE_TREE, zip_members, zip_with
+from tests.helpers.export_fixtures import FROZENLAKE_TREE, zip_members, zip_with
 
 from cerl_deploy.bundle import MAX_CARD_DEPTH, MAX_MEMBER_BYTES, BundleError, extract_bundle, read_bundle, sha256_hex, write_bundle
 from cerl_deploy.tree import TreeSpec

@@ -15,7 +15,7 @@ import numpy as np
 import onnx
 import pytest
 from click.testing import CliRunner
-from export_fixtures import IMAGE_SIZE, checkpoint_file, real_images, shared_export  # noqa: F401  (fixture)
+from tests.helpers.export_fixtures import IMAGE_SIZE, checkpoint_file, real_images, shared_export  # noqa: F401  (fixture)
 
 from cerl_deploy.cpu import cpu_info, describe_cpu, has_int8_dot
 from exporters.onnx_export import check_onnx, read_metadata

@@ -7,7 +7,7 @@ from types import SimpleNamespace
 
 import pytest
 from click.testing import CliRunner
-from export_fixtures import checkpoint_file, make_checkpoint, shared_export  # noqa: F401  (fixture)
+from tests.helpers.export_fixtures import checkpoint_file, make_checkpoint, shared_export  # noqa: F401  (fixture)
 
 from cerl_deploy.bundle import read_bundle, write_bundle
 from cerl_deploy.cli import write_json

@@ -12,8 +12,8 @@ from cerl_deploy.condition_model import ConditionModel
 from cerl_deploy.errors import CerlError
 from cerl_deploy.runtime import NaNProbability, Runtime
 from cerl_deploy.tree import TreeSpec
-from conftest import TREES
-from toy_onnx import toy_model, write_toy_model
+from tests.helpers.trees import TREES
+from tests.helpers.toy_onnx import toy_model, write_toy_model
 
 SIDE = 16
 TREE = TreeSpec.from_json(json.dumps({"type": "selector", "name": "Root", "children": [

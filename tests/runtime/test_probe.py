@@ -15,8 +15,8 @@ from cerl_deploy.cpu import cpu_info, describe_cpu, has_int8_dot
 from cerl_deploy.probe import ProbeError, ProbeSet, ProbeWarning
 from cerl_deploy.runtime import Runtime
 from cerl_deploy.tree import TreeSpec
-from conftest import TREES
-from toy_onnx import toy_model, toy_probs, toy_weights
+from tests.helpers.trees import TREES
+from tests.helpers.toy_onnx import toy_model, toy_probs, toy_weights
 
 SIDE = 32
 SPEC = TreeSpec.load(TREES / "numberline.json")

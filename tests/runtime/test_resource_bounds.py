@@ -13,11 +13,11 @@ from cerl_deploy import MAX_IMAGE_SIZE
 from cerl_deploy.bundle import BundleError, read_bundle, sha256_hex, write_bundle
 from cerl_deploy.cli.run import main as run_main
 from cerl_deploy.condition_model import ConditionModel, ModelError
-from cerl_deploy.envs import make_env
+from cerl_deploy.tasks import make_env
 from cerl_deploy.errors import CerlError
 from cerl_deploy.tree import TreeSpec
-from conftest import TREES
-from toy_onnx import metadata_for, toy_model
+from tests.helpers.trees import TREES
+from tests.helpers.toy_onnx import metadata_for, toy_model
 
 VOCAB = ["Is it red?", "Is it dark?", "Is there a square?"]
 MiB = 1 << 20

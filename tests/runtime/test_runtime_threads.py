@@ -9,8 +9,8 @@ import pytest
 
 from cerl_deploy.runtime import Runtime
 from cerl_deploy.tree import TreeSpec
-from conftest import TREES
-from toy_onnx import toy_model
+from tests.helpers.trees import TREES
+from tests.helpers.toy_onnx import toy_model
 
 SIDE = 16
 CONFIGS = [dict(mode="fused"), dict(mode="fused", cache=False), dict(mode="fused", profile_nodes=True),

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from cerl_deploy.errors import CerlError
-from cerl_deploy.vlm.client import ServerUnavailable, UnreadableAnswers, VLMClient, VLMConfig
-from cerl_deploy.vlm.parse import UnparseableAnswer, parse_verdict
-from vlm_fixtures import make_client, server  # noqa: F401  (fixtures)
+from cerl_deploy.experts.vlm.client import ServerUnavailable, UnreadableAnswers, VLMClient, VLMConfig
+from cerl_deploy.experts.vlm.parse import UnparseableAnswer, parse_verdict
+from tests.helpers.vlm_fixtures import make_client, server  # noqa: F401  (fixtures)
 
 SECRET = "sk-hostile-echo-0123456789"
 IMAGE = np.zeros((8, 8, 3), np.uint8)
@@ -87,7 +87,7 @@ def test_token_counts_that_are_no_counts_are_refused(server, make_client):
     with pytest.raises(ServerUnavailable):
         make_client(max_attempts=1).ask("q", IMAGE)
     # 40 digits parse, but are no token count (the cost would overflow a float at 10**309)
-    from cerl_deploy.vlm.client import _tokens, _UnusableResponse
+    from cerl_deploy.experts.vlm.client import _tokens, _UnusableResponse
     with pytest.raises(_UnusableResponse, match="usage.prompt_tokens is not a token count"):
         _tokens(huge)
     assert _tokens({"usage": {"prompt_tokens": 12.0, "completion_tokens": None}}) == (12, 0)
