@@ -36,6 +36,7 @@ import numpy as np
 import onnxruntime as ort
 
 from cerl_deploy.errors import CerlError
+from cerl_deploy.frames import resize_frames
 
 FORMAT_VERSION = "1"
 META_PREFIX = "cerl."
@@ -200,6 +201,9 @@ class ConditionModel:
         self.input_name, self.output_name = _check_signature(session, metadata, source)
         self._outputs = [self.output_name]
         self._run = session.run
+        self.resize = "none"
+        """How :meth:`check_images` treats frames of another size: ``none`` (an :class:`ImageError`) or
+        ``area`` (resized by :func:`cerl_deploy.frames.resize_image`, as in training)."""
 
     # --- construction --------------------------------------------------------------------------
     @classmethod
@@ -266,6 +270,9 @@ class ConditionModel:
                 raise ImageError(f"expected a numpy uint8 image of shape {self.image_shape}, "
                                  f"got {type(images).__name__}")
         shape = images.shape
+        if self.resize != "none" and shape[-3:] != self.image_shape and images.dtype == np.uint8:
+            images = resize_frames(images, self.image_size, self.resize)  # any HxW frame (cerl_deploy.frames)
+            shape = images.shape
         if images.dtype != np.uint8 or not (
                 (images.ndim == 3 and shape == self.image_shape)
                 or (images.ndim == 4 and shape[1:] == self.image_shape and shape[0] > 0)):

@@ -54,6 +54,7 @@ from cerl_deploy.cpu import describe_cpu
 from cerl_deploy.decision import Decision, TickLatency
 from cerl_deploy.errors import CerlError, UnknownQueryError
 from cerl_deploy.executor import Executor, TickResult
+from cerl_deploy.frames import check_resize
 from cerl_deploy.probe import ProbeReport, ProbeSet, check_policy, check_probe, enforce, min_agreement_of
 from cerl_deploy.tree import TreeSpec
 
@@ -68,7 +69,7 @@ class Runtime:
 
     def __init__(self, tree: TreeSpec, model: ConditionModel, *, mode: str = "fused",
                  threshold: float = DEFAULT_THRESHOLD, thresholds: Mapping[str, float] | None = None,
-                 profile_nodes: bool = False, cache: bool = True):
+                 profile_nodes: bool = False, cache: bool = True, resize: str | None = None):
         if mode not in MODES:
             raise CerlError(f"unknown runtime mode {mode!r}; expected one of {', '.join(MODES)}")
         self.tree = tree
@@ -85,6 +86,8 @@ class Runtime:
         self._columns_list = self.columns.tolist()
         self._thresholds_list = self.thresholds.tolist()
         self._run = model.run
+        if resize is not None:  # frames of another size: "area" resizes them as training did
+            model.resize = check_resize(resize)
         self._check = model.check_images
         self._nan_row = np.full(len(tree.vocabulary), np.nan, dtype=np.float32)
         self.probe_report: ProbeReport | None = None
@@ -106,6 +109,7 @@ class Runtime:
         source = b.source
         if tuple(b.vocabulary) != model.vocabulary:
             raise ModelError(f"{source}: the bundle's vocabulary differs from its model's cerl.vocabulary")
+        kwargs.setdefault("resize", b.info.get("resize", "none"))  # what cerl-export recorded
         runtime = cls(tree, model, **kwargs)
         if b.probe_npz is not None and probe != "off":
             runtime.probe_report = _check_bundle_probe(b, model, probe, probe_min_agreement)
@@ -123,7 +127,7 @@ class Runtime:
         """Another runtime on the same session (for another thread, or another mode)."""
         threshold, thresholds = self._threshold_arg
         kwargs = dict(mode=self.mode, threshold=threshold, thresholds=thresholds, profile_nodes=self.profile_nodes,
-                      cache=self.cache)
+                      cache=self.cache, resize=self.model.resize)
         kwargs.update(changes)
         runtime = Runtime(self.tree, self.model, **kwargs)
         runtime.probe_report = self.probe_report

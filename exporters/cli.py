@@ -41,6 +41,7 @@ from cerl_deploy.bundle import read_bundle, write_bundle
 from cerl_deploy.cli import reports_errors, write_json
 from cerl_deploy.cpu import describe_cpu
 from cerl_deploy.errors import CerlError
+from cerl_deploy.frames import RESIZE
 from cerl_deploy.probe import ProbeSet
 
 
@@ -224,7 +225,8 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
         model_meta = read_metadata(bundle_model)
         info = {"precision": bundle_precision, "task": ck.task, "method": ck.method, "image_size": size,
                 "tree_sha256": ck.tree.sha256, "package_version": model_meta.get("cerl.package_version", ""),
-                "export_time": model_meta.get("cerl.export_time", ""), "checkpoint": ckpt_path.name}
+                "export_time": model_meta.get("cerl.export_time", ""), "checkpoint": ckpt_path.name,
+                "resize": RESIZE}  # Runtime.load resizes frames of another size this way (cerl_deploy.frames)
         if quantize:
             info["quantization"] = quantization
         probe_npz = None

@@ -5,6 +5,7 @@ from __future__ import annotations
 import click
 
 from cerl_deploy.cli import reports_errors
+from cerl_deploy.custom_env import env_options, pop_options, resolve_task
 from cerl_deploy.envs import TASKS
 from cerl_deploy.vlm.options import EXPERTS, noise_from_options, noise_options, pop_vlm_config, vlm_options
 from training import options
@@ -13,7 +14,11 @@ from training.precision import PRECISIONS
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
-@click.option("--task", required=True, type=click.Choice(list(TASKS)), help="Built-in task.")
+@click.option("--task", default=None, type=click.Choice(list(TASKS)), help="Built-in task.")
+@click.option("--env", default=None, help="An own env instead of --task: a gymnasium id or module:Class (needs --tree).")
+@env_options
+@click.option("--frames", "frames_dir", type=click.Path(file_okay=False), default=None,
+              help="Train BC on the labelled frames of a cerl-label --out folder instead of an env.")
 @click.option("--method", type=click.Choice(METHODS), default="cerl", show_default=True,
               help="cerl = rl_f with --init bc and --er-coef 0.1.")
 @click.option("--init", type=click.Choice(INITS), default=None, help="Initialisation before RL (default: none; cerl: bc).")
@@ -47,8 +52,13 @@ from training.precision import PRECISIONS
 @click.option("--resume", is_flag=True, help="Continue the run in --out without buying labels again.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @reports_errors
-def main(tree_path, quiet, **settings) -> None:
+def main(tree_path, quiet, env, frames_dir, **settings) -> None:
     """Buy expert labels, train, evaluate on the fixed evaluation episodes, write model.pt."""
+    settings["task"] = resolve_task(settings["task"], env, pop_options(settings), tree_path, frames_dir)
+    if frames_dir is not None:
+        from training.frames import main_frames  # recorded frames: BC on cerl-label's labels, no env
+
+        return main_frames(frames_dir, tree_path, quiet, settings)
     from training.train import train  # torch loads here, after the arguments are checked
 
     settings["vlm"] = pop_vlm_config(settings["expert"], settings)

@@ -64,6 +64,7 @@ import torch
 from tqdm import tqdm
 
 from cerl_deploy.cli import write_json
+from cerl_deploy.custom_env import env_config
 from cerl_deploy.envs import get_task
 from cerl_deploy.episodes import EVAL_SEED_BASE
 from cerl_deploy.errors import CerlError, ExpertUnavailable
@@ -121,7 +122,7 @@ def _differs(before: dict, now: dict, key: str) -> bool:
 
 def run_config(cfg: ResolvedArgs, tree: TreeSpec) -> dict:
     """What ``config.json`` holds: every resolved setting and the tree's hash."""
-    return {**cfg.to_dict(), "tree_sha256": tree.sha256}
+    return {**cfg.to_dict(), "tree_sha256": tree.sha256, **env_config(cfg.task)}
 
 
 def _write_config(cfg: ResolvedArgs, tree: TreeSpec, out: Path, resume: bool) -> None:

@@ -9,21 +9,25 @@ from gymnasium.envs.registration import load_env_creator
 
 from cerl_deploy.checker import check_tree, format_counterexample
 from cerl_deploy.cli import reports_errors
-from cerl_deploy.envs import TASKS, get_task
+from cerl_deploy.custom_env import check_env_fits, env_options, pop_options, resolve_env
+from cerl_deploy.envs import TASKS, get_task, is_builtin
 from cerl_deploy.tree import TreeSpec
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("trees", nargs=-1, required=True, type=click.Path(dir_okay=False))
-@click.option("--env", "env_name", type=click.Choice(list(TASKS)), default=None,
-              help="Also require that the env has every action label and its oracle every query.")
+@click.option("--env", "env_name", default=None, metavar="NAME",
+              help=f"Also require that the env ({', '.join(TASKS)}, a gymnasium id or module:Class) has every "
+                   "action label and its oracle every query.")
+@env_options
 @reports_errors
-def main(trees: tuple[str, ...], env_name: str | None) -> None:
+def main(trees: tuple[str, ...], env_name: str | None, **own_env) -> None:
     """Check behavior-tree JSON files.
 
     Exit codes: 0 all good, 1 a tree can tick into a dead end or two actions (a counterexample is
     printed) or does not fit --env, 2 a file that is not a valid tree.
     """
+    env_name = resolve_env(env_name, pop_options(own_env))
     failed = False
     for path in trees:
         failed |= not _check_one(TreeSpec.load(path), env_name)
@@ -50,6 +54,11 @@ def _check_one(spec: TreeSpec, env_name: str | None) -> bool:
 
 
 def _fits_env(spec: TreeSpec, env_name: str) -> bool:
+    if not is_builtin(env_name):  # an own env: made, reset, and its mapping and oracle tried
+        problems = check_env_fits(spec, env_name)
+        for line in problems:
+            click.echo(f"  FAIL: {line}")
+        return not problems
     env_cls = load_env_creator(get_task(env_name).entry_point)
     ok = True
     for node in spec.action_nodes:

@@ -16,7 +16,8 @@ import click
 
 from cerl_deploy.checker import check_tree
 from cerl_deploy.cli import load_bundle, probe_option, reports_errors, write_json
-from cerl_deploy.envs import TASKS, get_task, make_env
+from cerl_deploy.custom_env import env_options, pop_options, resolve_env
+from cerl_deploy.envs import TASKS, make_env
 from cerl_deploy.episodes import (
     EVAL_SEED_BASE,
     AnswererStepper,
@@ -38,8 +39,10 @@ DEFAULT_IMAGE_SIZE = 128
 @click.option("--model", "model_path", type=click.Path(dir_okay=False), help="Exported ONNX condition model.")
 @click.option("--bundle", "bundle_path", type=click.Path(dir_okay=False), help="A .cerl bundle (tree + model).")
 @probe_option
-@click.option("--env", "env_name", type=click.Choice(list(TASKS)),
-              help="Built-in environment (default with a model: the model's cerl.task).")
+@click.option("--env", "env_name", metavar="NAME",
+              help=f"Environment: a built-in one ({', '.join(TASKS)}), a gymnasium id or module:Class "
+                   "(default with a model: the model's cerl.task).")
+@env_options
 @click.option("--expert", type=click.Choice(EXPERTS), default=None,
               help="Answer the conditions with the env's ground-truth oracle (the default without "
                    "--model/--bundle) or a VLM (--vlm-base-url, --vlm-model) instead of a model.")
@@ -82,6 +85,7 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
     episode, as cerl-check finds it), 2 bad input or an expert that could not answer.
     """
     use_model = model_path is not None or bundle_path is not None
+    own_env = pop_options(vlm_settings)
     vlm_config = pop_vlm_config(expert or "", vlm_settings)
     noise = noise_from_options(expert or "oracle", expert_noise, expert_noise_query)
     if use_model and (expert is not None or not noise.is_clean):
@@ -107,6 +111,7 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
         spec = TreeSpec.load(tree_path)
         image_size = image_size or DEFAULT_IMAGE_SIZE
         runtime, decider, who = None, None, f"expert {expert}"
+    env_name = resolve_env(env_name, own_env)  # a built-in name, or an own env with its options
 
     if not no_check:
         _check_tree(spec)  # a tree that can dead-end fails here, not with a TickError mid-run
@@ -226,7 +231,7 @@ def _load_model(tree_path, model_path, bundle_path, probe_policy, env_name, imag
     if env_name is None:
         if not meta.task:
             raise CerlError(f"{runtime.model.source}: the model's metadata names no task (cerl.task); pass --env")
-        env_name = get_task(meta.task).name
+        env_name = meta.task
     if image_size is not None and image_size != meta.image_size:
         raise CerlError(f"--image-size {image_size} does not match the model, which takes "
                         f"{meta.image_size}x{meta.image_size} images")

@@ -60,10 +60,20 @@ def get_task(name_or_id: str) -> Task:
     raise CerlError(f"unknown environment {name_or_id!r}; built-in ones are {', '.join(TASKS)}")
 
 
+def is_builtin(name_or_id: str) -> bool:
+    """Whether ``name_or_id`` is a built-in task's CLI name or gymnasium id."""
+    return any(name_or_id in (task.name, task.env_id) for task in TASKS.values())
+
+
 def make_env(name_or_id: str, **kwargs: Any) -> CerlEnv:
-    """Make a built-in env (unwrapped: the oracle and ``action_names`` are on it directly)."""
+    """Make a built-in env (unwrapped: the oracle and ``action_names`` are on it directly), or an
+    own env (a gymnasium id or ``module:Class``) through :mod:`cerl_deploy.custom_env`."""
+    if not is_builtin(name_or_id):
+        from cerl_deploy.custom_env import make_custom_env
+
+        return make_custom_env(name_or_id, **kwargs)  # type: ignore[return-value]
     env = gym.make(get_task(name_or_id).env_id, disable_env_checker=True, **kwargs)
     return env.unwrapped  # type: ignore[return-value]
 
 
-__all__ = ["CerlEnv", "TASKS", "Task", "get_task", "make_env", "oracle_query"]
+__all__ = ["CerlEnv", "TASKS", "Task", "get_task", "is_builtin", "make_env", "oracle_query"]

@@ -177,6 +177,19 @@ PROMPTS: dict[str, str] = {
 }
 """The seven task prompts, keyed by the task's CLI name."""
 
+GENERIC = f"""You are the expert of an agent that acts in an environment from camera images.
+
+Observation:
+- The image shows the current state of the environment.
+
+Context:
+{{context}}
+
+{_CONDITION} based on the image and the context.
+
+{_JSON_REASONING}"""
+"""The prompt of an own task (not one of the seven) that has no ``--vlm-prompt`` of its own."""
+
 _PLACEHOLDER = re.compile(r"\{(" + "|".join(PLACEHOLDERS) + r")\}")
 
 
@@ -185,8 +198,12 @@ def uses_previous_thought(template: str) -> bool:
 
 
 def task_template(task: str) -> str:
-    """The paper's prompt for a built-in task (CLI name or gymnasium id)."""
-    from cerl_deploy.envs import get_task  # the envs pull in gymnasium; only when asked
+    """The paper's prompt for a built-in task (CLI name or gymnasium id); :data:`GENERIC` for an own
+    task (any other name: a gymnasium id, an entry point, recorded frames)."""
+    from cerl_deploy.envs import get_task, is_builtin  # the envs pull in gymnasium; only when asked
+
+    if not is_builtin(task):
+        return GENERIC
 
     name = get_task(task).name
     return PROMPTS[name]
