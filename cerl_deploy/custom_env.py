@@ -221,7 +221,9 @@ class CustomEnv(gym.Env):
     def _remember(self, obs: Any, info: Any) -> None:
         self.last_obs, self.last_info = obs, dict(info) if isinstance(info, dict) else {}
         raw = self.inner.render() if self.settings.image_from == "render" else obs
-        self._frame = resize_image(self._extract_image(raw), self.image_size)
+        self.camera_frame = self._extract_image(raw)
+        """The image at the env's own size, before the resize (what a recorder saves)."""
+        self._frame = resize_image(self.camera_frame, self.image_size)
 
     def _extract_image(self, raw: Any) -> np.ndarray:
         key = self.settings.obs_key

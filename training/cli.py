@@ -55,15 +55,15 @@ from training.precision import PRECISIONS
 def main(tree_path, quiet, env, frames_dir, **settings) -> None:
     """Buy expert labels, train, evaluate on the fixed evaluation episodes, write model.pt."""
     settings["task"] = resolve_task(settings["task"], env, pop_options(settings), tree_path, frames_dir)
+    settings["vlm"] = pop_vlm_config(settings["expert"], settings)
+    noise = noise_from_options(settings["expert"], settings["expert_noise"], settings.pop("expert_noise_query"))
+    settings["expert_noise_query"] = tuple(noise.per_query.items())
     if frames_dir is not None:
         from training.frames import main_frames  # recorded frames: BC on cerl-label's labels, no env
 
         return main_frames(frames_dir, tree_path, quiet, settings)
     from training.train import train  # torch loads here, after the arguments are checked
 
-    settings["vlm"] = pop_vlm_config(settings["expert"], settings)
-    noise = noise_from_options(settings["expert"], settings["expert_noise"], settings.pop("expert_noise_query"))
-    settings["expert_noise_query"] = tuple(noise.per_query.items())
     try:
         args = TrainArgs(**settings)
         args.resolved()

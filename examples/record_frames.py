@@ -1,0 +1,75 @@
+"""Record frames from expert episodes of an env, as a camera log for ``cerl-label`` would be.
+
+Plays the tree with the env's oracle answering (the expert's episodes), and writes under ``--out``
+one PNG per step (the env's own frame size for an own env, ``--image-size`` for a built-in one),
+``frames.jsonl`` (file, text: the env's ``info["text"]``, a VLM's context) and, with ``--labels
+all``, ``labels.csv`` (frame, query, answer for every query: what human annotators would hand in).
+
+    python examples/record_frames.py --env frozenlake-4x4 --tree examples/trees/frozenlake.json \\
+        --episodes 40 --out frames/frozenlake
+    cd examples/custom_task && python ../record_frames.py --env courier:CourierEnv --obs-key camera \\
+        --action-map action_map.json --oracle courier:truth --tree tree.json --episodes 30 --labels all --out frames
+
+Episode ``i`` is reset with seed ``--seed-base + i`` (default 0: never an evaluation episode).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import click
+from PIL import Image
+
+from cerl_deploy.cli import reports_errors
+from cerl_deploy.custom_env import env_options, pop_options, resolve_env
+from cerl_deploy.envs import make_env
+from cerl_deploy.executor import Executor
+from cerl_deploy.tree import TreeSpec
+
+
+@click.command()
+@click.option("--env", "env_name", required=True)
+@env_options
+@click.option("--tree", "tree_path", required=True, type=click.Path(dir_okay=False))
+@click.option("--episodes", type=click.IntRange(min=1), default=20, show_default=True)
+@click.option("--seed-base", type=int, default=0, show_default=True)
+@click.option("--image-size", type=click.IntRange(min=8), default=128, show_default=True,
+              help="Frame size of a built-in env (an own env's frames keep their size).")
+@click.option("--labels", type=click.Choice(["none", "all"]), default="none", show_default=True)
+@click.option("--out", required=True, type=click.Path(file_okay=False))
+@reports_errors
+def main(env_name, tree_path, episodes, seed_base, image_size, labels, out, **options) -> None:
+    name = resolve_env(env_name, pop_options(options))
+    spec = TreeSpec.load(tree_path)
+    env = make_env(name, image_size=image_size)
+    executor = Executor(spec)
+    action_index = {label: env.action_index(label) for label in spec.actions}
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    contexts, rows, n = [], [], 0
+    for episode in range(episodes):
+        obs, info = env.reset(seed=seed_base + episode)
+        done = False
+        while not done:
+            file = f"{episode:04d}_{n:06d}.png"
+            Image.fromarray(getattr(env, "camera_frame", obs)).save(out_dir / file)
+            contexts.append({"file": file, "text": info.get("text", "")})
+            if labels == "all":
+                rows += [(file, q, env.answer(q)) for q in spec.vocabulary]
+            action = executor.tick(lambda qid: env.answer(spec.vocabulary[qid])).action
+            obs, _, terminated, truncated, info = env.step(action_index[action])
+            done, n = terminated or truncated, n + 1
+    env.close()
+    (out_dir / "frames.jsonl").write_text("".join(json.dumps(c) + "\n" for c in contexts), encoding="utf-8")
+    if labels == "all":
+        with (out_dir / "labels.csv").open("w", newline="", encoding="utf-8") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(["frame", "query", "answer"])
+            writer.writerows((f, q, "true" if a else "false") for f, q, a in rows)
+    click.echo(f"wrote {n} frames from {episodes} episodes to {out_dir}" + (f" ({len(rows)} labels in labels.csv)" if rows else ""))
+
+
+if __name__ == "__main__":
+    main()
