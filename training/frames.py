@@ -7,7 +7,8 @@ only ``--method bc`` is possible: RL (``rl_f``, ``rl_b``, ``cerl``) needs episod
 DAgger needs the learner's own states to be labelled.
 
 Run folder: ``config.json``, ``metrics.jsonl`` (the ``bc`` rows of ``cerl-train``), ``model.pt``
-(task ``""``: ``cerl-run`` needs ``--env``) and ``report.json`` (``test_accuracy``,
+(task ``""``: ``cerl-run`` needs ``--env``), ``labels.sqlite`` (a copy of the labels trained on,
+where ``cerl-export`` finds its parity images) and ``report.json`` (``test_accuracy``,
 ``test_accuracy_per_query``, ``split``, ``labels``).
 """
 
@@ -125,8 +126,21 @@ def train_on_frames(frames_dir: Path, spec: TreeSpec, settings: dict, progress: 
               "test_pairs_per_query": {q: int((pairs.query_ids[test_idx] == i).sum()) for i, q in enumerate(spec.vocabulary)},
               "parameter_count": parameter_count(model), "wall_time_s": round(time.time() - t0, 3)}
     Checkpoint(model, spec.vocabulary, spec, "", "bc", {"test_accuracy": result.test_accuracy}).save(out / "model.pt")
+    _copy_store(frames_dir / STORE, out / STORE)  # cerl-export takes its parity images from it
     write_json(out / "report.json", report)
     return report
+
+
+def _copy_store(source: Path, target: Path) -> None:
+    """A consistent copy of a label store (SQLite's online backup: the WAL is folded in)."""
+    import sqlite3
+
+    src, dst = sqlite3.connect(source), sqlite3.connect(target)
+    try:
+        src.backup(dst)
+    finally:
+        src.close()
+        dst.close()
 
 
 def format_report(report: dict) -> str:

@@ -1,0 +1,104 @@
+"""Recorded frames against the simulator: does BC on labelled camera frames match BC in the env?
+
+For each seed, at the same label budget:
+
+1. ``cerl-train --task frozenlake-4x4 --method bc --budget B`` (labels bought in the env);
+2. frames recorded from FrozenLake 4x4 expert episodes (``examples/record_frames.py``), labelled by
+   ``cerl-label --expert vlm`` against ``examples/oracle_vlm_server.py`` (started here), and
+   ``cerl-train --frames``; the model is then graded on the same fixed evaluation episodes.
+
+    python examples/frames_vs_env.py --budget 300 --seeds 0 1 2 --image-size 32 --sup-epochs 30 --out runs/frames_vs_env
+
+Prints a table of decision accuracy (and success) per seed and the means; writes OUT/summary.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+def run(*args: str) -> None:
+    subprocess.run([sys.executable, *args], check=True)
+
+
+def evaluate_frames_model(model_path: Path, tree: Path, image_size: int, episodes: int) -> dict:
+    from cerl_deploy.tree import TreeSpec
+    from training.checkpoint import Checkpoint
+    from training.evaluate import evaluate
+
+    model = Checkpoint.load(model_path).model
+    return evaluate(model, TreeSpec.load(tree), "frozenlake-4x4", image_size, episodes, pool=1).metrics("")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--budget", type=int, default=300)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--image-size", type=int, default=32)
+    parser.add_argument("--sup-epochs", type=int, default=30)
+    parser.add_argument("--episodes", type=int, default=200, help="expert episodes recorded (enough for the budget)")
+    parser.add_argument("--eval-episodes", type=int, default=100)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", type=Path, default=Path("runs/frames_vs_env"))
+    args = parser.parse_args()
+    tree = HERE / "trees" / "frozenlake.json"
+    common = ["--image-size", str(args.image_size), "--sup-epochs", str(args.sup_epochs), "--threads", str(args.threads),
+              "--quiet"]
+    frames = args.out / "frames"
+    if not frames.exists():
+        run(str(HERE / "record_frames.py"), "--env", "frozenlake-4x4", "--tree", str(tree), "--episodes",
+            str(args.episodes), "--image-size", str(args.image_size), "--out", str(frames))
+    server = subprocess.Popen([sys.executable, str(HERE / "oracle_vlm_server.py"), "--port", "0"],
+                              stdout=subprocess.PIPE, text=True)
+    url = server.stdout.readline().split(" at ")[1].split(" ")[0]
+    rows = []
+    try:
+        t0 = time.time()
+        labelled = args.out / "labelled"
+        run("-m", "training.label", str(frames), "--tree", str(tree), "--expert", "vlm", "--vlm-base-url", url,
+            "--vlm-model", "oracle-echo", "--budget", str(args.budget), "--image-size", str(args.image_size),
+            "--out", str(labelled), "--quiet")
+        label_s = time.time() - t0
+        for seed in args.seeds:
+            env_run, frames_run = args.out / f"env_bc_seed{seed}", args.out / f"frames_bc_seed{seed}"
+            t0 = time.time()
+            if not (env_run / "report.json").exists():
+                run("-m", "training.cli", "--task", "frozenlake-4x4", "--method", "bc", "--budget", str(args.budget),
+                    "--seed", str(seed), "--eval-episodes", str(args.eval_episodes), "--out", str(env_run), *common)
+            env_s = time.time() - t0
+            t0 = time.time()
+            if not (frames_run / "report.json").exists():
+                run("-m", "training.cli", "--frames", str(labelled), "--tree", str(tree), "--method", "bc",
+                    "--seed", str(seed), "--out", str(frames_run), *common)
+            graded = evaluate_frames_model(frames_run / "model.pt", tree, args.image_size, args.eval_episodes)
+            frames_s = time.time() - t0
+            env_report = json.loads((env_run / "report.json").read_text())
+            rows.append({"seed": seed, "env_decision_accuracy": env_report["decision_accuracy"],
+                         "env_success_rate": env_report["success_rate"], "env_labels": env_report["labels_spent"],
+                         "frames_decision_accuracy": graded["decision_accuracy"], "frames_success_rate": graded["success_rate"],
+                         "frames_test_accuracy": json.loads((frames_run / "report.json").read_text())["test_accuracy"],
+                         "env_wall_s": round(env_s, 1), "frames_wall_s": round(frames_s, 1)})
+            print(json.dumps(rows[-1]), flush=True)
+    finally:
+        server.terminate()
+        server.wait()
+    mean = {k: sum(r[k] for r in rows) / len(rows) for k in rows[0] if k != "seed"}
+    label_report = json.loads((args.out / "labelled" / "label_report.json").read_text())
+    summary = {"budget": args.budget, "image_size": args.image_size, "sup_epochs": args.sup_epochs, "rows": rows,
+               "mean": mean, "labels_bought": label_report["labels_spent"], "label_wall_s": round(label_s, 1),
+               "gap_points": 100 * (mean["frames_decision_accuracy"] - mean["env_decision_accuracy"])}
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"decision accuracy, mean of {len(rows)} seeds: env BC {100 * mean['env_decision_accuracy']:.2f} %, "
+          f"frames BC {100 * mean['frames_decision_accuracy']:.2f} % (gap {summary['gap_points']:+.2f} points)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
