@@ -1,10 +1,11 @@
 """Courier: an own task built outside the package (see README.md in this folder).
 
 A courier (blue) on a 5x5 street grid must reach the parcel's address (a green square); grey
-blocks are parked cars it drives around on the roads' markings (they do not block it). The
-camera frame is 80x80 pixels (16 per cell); CERL trains at another size and resizes it.
+blocks are parked cars (they do not block it). The camera rides on the courier: the frame shows
+the 9x9 cells around it (the courier in the middle, the city's edge dark beyond it), 8 pixels per
+cell, 72x72 pixels; CERL trains at another size and resizes it.
 
-- observation: ``{"camera": uint8 [80, 80, 3], "position": int64 [2]}`` (``--obs-key camera``);
+- observation: ``{"camera": uint8 [72, 72, 3], "position": int64 [2]}`` (``--obs-key camera``);
 - actions: ``Discrete(4)``: 0 north, 1 south, 2 west, 3 east; the env has no ``action_names``,
   the tree's labels are mapped by ``action_map.json``;
 - reward 1 and ``info["success"] = True`` on the parcel, ``terminated``; 30 steps at most;
@@ -18,7 +19,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-SIZE, CELL, MAX_STEPS = 5, 16, 30
+SIZE, CELL, MAX_STEPS = 5, 8, 30
 MOVES = {0: (-1, 0), 1: (1, 0), 2: (0, -1), 3: (0, 1)}  # north, south, west, east
 
 
@@ -27,7 +28,8 @@ class CourierEnv(gym.Env):
 
     def __init__(self, size: int = SIZE, cars: int = 3, render_mode: str | None = None):
         self.size, self.cars, self.render_mode = int(size), int(cars), render_mode
-        side = self.size * CELL
+        self.view = 2 * self.size - 1  # cells across the camera: the whole city from any corner
+        side = self.view * CELL
         self.observation_space = spaces.Dict({
             "camera": spaces.Box(0, 255, (side, side, 3), np.uint8),
             "position": spaces.Box(0, self.size - 1, (2,), np.int64),
@@ -54,13 +56,15 @@ class CourierEnv(gym.Env):
         return self._draw()
 
     def _draw(self) -> np.ndarray:
-        side = self.size * CELL
-        frame = np.full((side, side, 3), 40, np.uint8)
-        frame[CELL // 2::CELL, :, :] = 90  # road markings
-        frame[:, CELL // 2::CELL, :] = 90
-        for (r, c), color, pad in [*[(p, (150, 150, 150), 4) for p in self.parked],
-                                   (self.goal, (40, 200, 60), 2), (self.agent, (50, 110, 240), 3)]:
-            frame[r * CELL + pad:(r + 1) * CELL - pad, c * CELL + pad:(c + 1) * CELL - pad] = color
+        """The camera frame: the cells around the courier, the courier in the middle."""
+        side = self.view * CELL
+        frame = np.full((side, side, 3), 15, np.uint8)  # beyond the city's edge
+        top, left = self.size - 1 - self.agent[0], self.size - 1 - self.agent[1]  # city cell (0, 0) in view cells
+        frame[top * CELL:(top + self.size) * CELL, left * CELL:(left + self.size) * CELL] = 60  # the streets
+        for (r, c), color, pad in [*[(p, (150, 150, 150), 2) for p in self.parked],
+                                   (self.goal, (40, 200, 60), 1), (self.agent, (50, 110, 240), 2)]:
+            y, x = (top + r) * CELL, (left + c) * CELL
+            frame[y + pad:y + CELL - pad, x + pad:x + CELL - pad] = color
         return frame
 
     def _obs(self):
