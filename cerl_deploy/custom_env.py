@@ -27,82 +27,23 @@ unchanged:
 - **Time limit**: ``--max-steps`` truncates; without it, an env with no time limit of its own
   (no ``spec.max_episode_steps``) stops after 100 steps, as the built-in ones do.
 
-The options of a run are held in a process-wide registry under the ``--env`` string
-(:func:`register`), so the name alone flows through training as its ``task`` and
-:func:`cerl_deploy.envs.make_env` makes the same env anywhere in the process.
+The options are parsed and held by :mod:`cerl_deploy.env_spec` (gymnasium-free).
 """
 
 from __future__ import annotations
 
 import inspect
 import json
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any, Callable
 
-import click
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from cerl_deploy.env_spec import DEFAULT_MAX_STEPS, EnvSpec, spec_of
 from cerl_deploy.errors import CerlError, UnknownQueryError
 from cerl_deploy.frames import resize_image
 from cerl_deploy.oracle_plugin import AnyQuery, UserOracle, import_object, load_oracle
-
-DEFAULT_MAX_STEPS = 100
-IMAGE_SOURCES = ("obs", "render")
-
-
-@dataclass(frozen=True)
-class EnvSpec:
-    """How to make and read one own env (the ``--env`` options)."""
-
-    env: str
-    """A registered gymnasium id or an entry point ``module:attr``."""
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
-    """Keyword arguments for ``gymnasium.make`` or the entry point."""
-    obs_key: str | None = None
-    """The ``Dict`` observation entry that holds the image."""
-    image_from: str = "obs"
-    """``obs`` (the observation) or ``render`` (``env.render()``)."""
-    action_map: dict[str, int] | None = None
-    """Tree action label -> env action; ``None``: the env's own ``action_names``."""
-    success_key: str = "success"
-    """The info key that says the episode succeeded."""
-    oracle: str | None = None
-    """``module:function`` of the user's ground truth."""
-    max_steps: int | None = None
-    """Truncate episodes after this many steps (``None``: the env's limit, else 100)."""
-
-    def __post_init__(self) -> None:
-        if self.image_from not in IMAGE_SOURCES:
-            raise CerlError(f"--image-from must be one of {', '.join(IMAGE_SOURCES)}, got {self.image_from!r}")
-        if self.max_steps is not None and self.max_steps < 1:
-            raise CerlError(f"--max-steps must be at least 1, got {self.max_steps}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-
-_REGISTRY: dict[str, EnvSpec] = {}
-
-
-def register(spec: EnvSpec) -> str:
-    """Hold ``spec`` under its ``env`` string (replacing an earlier one) and return that name."""
-    _REGISTRY[spec.env] = spec
-    return spec.env
-
-
-def spec_of(name: str) -> EnvSpec:
-    """The registered spec of ``name``, or the default options for it."""
-    return _REGISTRY.get(name) or EnvSpec(env=name)
-
-
-def describe(name: str) -> dict[str, Any] | None:
-    """The options of an own env (for ``config.json``); ``None`` for a built-in task."""
-    from cerl_deploy.envs import is_builtin
-
-    return None if is_builtin(name) else spec_of(name).to_dict()
 
 
 def make_custom_env(name: str, image_size: int = 128, render_mode: str | None = "rgb_array", **kwargs: Any) -> "CustomEnv":
@@ -113,6 +54,8 @@ def make_custom_env(name: str, image_size: int = 128, render_mode: str | None = 
 
 
 # --- the adapter ---------------------------------------------------------------------------------
+
+
 class CustomEnv(gym.Env):
     """A user's env seen as a CERL task (the contract is in the module docstring)."""
 
@@ -310,146 +253,3 @@ def _accepts(creator: Any, parameter: str) -> bool:
 
 
 # --- options of the CLIs ---------------------------------------------------------------------------
-OPTION_KEYS = ("env_kwargs", "obs_key", "image_from", "action_map", "success_key", "oracle", "max_steps")
-
-
-def env_options(fn: Callable) -> Callable:
-    """The own-env options (``--env-kwargs`` ... ``--max-steps``) of cerl-train, cerl-run, cerl-check."""
-    for option in reversed([
-        click.option("--env-kwargs", default=None, metavar="JSON", help="Keyword arguments for an own env (a JSON object)."),
-        click.option("--obs-key", default=None, help="The Dict observation entry that holds the image."),
-        click.option("--image-from", type=click.Choice(IMAGE_SOURCES), default=None,
-                     help="Image from the observation (default) or from render()."),
-        click.option("--action-map", default=None, metavar="MAP",
-                     help="Tree action labels -> env actions: left=0,right=1 or a JSON file (default: the env's action_names)."),
-        click.option("--success-key", default=None, help="Info key of success (default: success, else a positive final reward)."),
-        click.option("--oracle", default=None, metavar="MODULE:FUNCTION",
-                     help="Ground truth (env, obs, info, query) -> bool for an own env."),
-        click.option("--max-steps", type=click.IntRange(min=1), default=None,
-                     help="Truncate an own env's episodes (default: its limit, else 100)."),
-    ]):
-        fn = option(fn)
-    return fn
-
-
-def pop_options(options: dict[str, Any]) -> dict[str, Any]:
-    """Remove the own-env option values from a click ``options`` dict and return them."""
-    return {k: options.pop(k, None) for k in OPTION_KEYS}
-
-
-def resolve_env(name: str | None, values: dict[str, Any]) -> str | None:
-    """The task name for ``--env NAME`` and the own-env options: a built-in task's CLI name, or
-    ``NAME`` registered with its options. Own-env options with a built-in task are an error."""
-    given = [k for k in OPTION_KEYS if values.get(k) is not None]
-    if name is None:
-        if given:
-            raise CerlError(f"--{given[0].replace('_', '-')} needs --env")
-        return None
-    from cerl_deploy.envs import get_task, is_builtin
-
-    if is_builtin(name):
-        if given:
-            raise CerlError(f"--{given[0].replace('_', '-')} is for own envs; {name!r} is a built-in task")
-        return get_task(name).name
-    spec = EnvSpec(env=name, env_kwargs=_parse_kwargs(values.get("env_kwargs")), obs_key=values.get("obs_key"),
-                   image_from=values.get("image_from") or "obs", action_map=parse_action_map(values.get("action_map")),
-                   success_key=values.get("success_key") or "success", oracle=values.get("oracle"),
-                   max_steps=values.get("max_steps"))
-    return register(spec)
-
-
-def _parse_kwargs(text: str | None) -> dict[str, Any]:
-    if not text:
-        return {}
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise CerlError(f"--env-kwargs: not JSON ({exc.msg} at column {exc.colno})") from None
-    if not isinstance(value, dict):
-        raise CerlError(f"--env-kwargs: expected a JSON object, got {type(value).__name__}")
-    return value
-
-
-def parse_action_map(text: str | None) -> dict[str, int] | None:
-    """``left=0,right=1`` or the path of a JSON object ``{"left": 0, ...}``."""
-    if not text:
-        return None
-    if "=" not in text:
-        path = Path(text)
-        try:
-            value = json.loads(path.read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise CerlError(f"--action-map {text}: not label=index pairs and not a readable file ({exc.strerror})") from None
-        except json.JSONDecodeError as exc:
-            raise CerlError(f"{path}: not JSON ({exc.msg} at line {exc.lineno})") from None
-        if not isinstance(value, dict):
-            raise CerlError(f"{path}: $: expected an object of label: action index")
-        for label, action in value.items():
-            if isinstance(action, bool) or not isinstance(action, int):
-                raise CerlError(f"{path}: $.{label}: expected an integer action, got {action!r}")
-        return {str(k): v for k, v in value.items()}
-    mapping: dict[str, int] = {}
-    for item in text.split(","):
-        label, sep, action = item.partition("=")
-        label, action = label.strip(), action.strip()
-        try:
-            mapping[label] = int(action)
-        except ValueError:
-            raise CerlError(f"--action-map: {item!r} is not label=integer") from None
-        if not sep or not label:
-            raise CerlError(f"--action-map: {item!r} is not label=integer")
-    return mapping
-
-
-def check_env_fits(spec, name: str, seed: int = 0) -> list[str]:
-    """What ``cerl-check --env`` finds wrong between a tree and an own env: one line per problem
-    (every action label mapped; the oracle answers every query with a bool at a reset state)."""
-    from cerl_deploy.envs import make_env
-
-    env = make_env(name, image_size=8)
-    problems = []
-    try:
-        env.reset(seed=seed)
-        for node in spec.action_nodes:
-            try:
-                env.action_index(node.function)
-            except CerlError as exc:
-                problems.append(f"{node.path}.function: {exc}")
-        for query in spec.vocabulary:
-            try:
-                env.answer(query)
-            except CerlError as exc:
-                problems.append(f"query {query!r}: {exc}")
-    finally:
-        env.close()
-    return problems
-
-
-def resolve_task(task: str | None, env: str | None, values: dict[str, Any], tree: str | None,
-                 frames: str | None = None) -> str:
-    """``cerl-train``'s task name from ``--task`` / ``--env`` / ``--frames`` and the own-env options."""
-    chosen = [flag for flag, value in (("--task", task), ("--env", env), ("--frames", frames)) if value is not None]
-    if len(chosen) != 1:
-        raise CerlError("give one of --task (a built-in task), --env (an own env) or --frames (recorded frames)"
-                        + (f", not {' and '.join(chosen)}" if chosen else ""))
-    if frames is not None:
-        resolve_env(None, values)  # own-env options without an env are an error
-        return FRAMES_TASK
-    if task is not None:
-        return resolve_env(task, values)  # type: ignore[return-value]
-    name = resolve_env(env, values)
-    from cerl_deploy.envs import is_builtin
-
-    if tree is None and not is_builtin(name):  # type: ignore[arg-type]
-        raise CerlError(f"--env {env}: an own env needs its tree (--tree T.json)")
-    return name  # type: ignore[return-value]
-
-
-FRAMES_TASK = ""
-"""The task name of a model trained on recorded frames (no env: ``cerl-run`` needs ``--env``)."""
-
-
-def env_config(name: str) -> dict[str, Any]:
-    """``{"env": options}`` of an own env for a run's ``config.json``; ``{}`` for a built-in task."""
-    options = describe(name) if name else None
-    return {} if options is None else {"env": options}

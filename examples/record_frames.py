@@ -23,7 +23,7 @@ import click
 from PIL import Image
 
 from cerl_deploy.cli import reports_errors
-from cerl_deploy.custom_env import env_options, pop_options, resolve_env
+from cerl_deploy.env_spec import env_options, pop_options, resolve_env
 from cerl_deploy.envs import make_env
 from cerl_deploy.executor import Executor
 from cerl_deploy.tree import TreeSpec

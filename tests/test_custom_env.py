@@ -8,7 +8,8 @@ from click.testing import CliRunner
 
 from cerl_deploy.cli.check import main as check_main
 from cerl_deploy.cli.run import main as run_main
-from cerl_deploy.custom_env import CustomEnv, EnvSpec, parse_action_map, resolve_env
+from cerl_deploy.custom_env import CustomEnv
+from cerl_deploy.env_spec import EnvSpec, parse_action_map, resolve_env
 from cerl_deploy.envs import make_env
 from cerl_deploy.errors import CerlError, UnknownQueryError
 from cerl_deploy.frames import resize_image

@@ -5,7 +5,7 @@ from __future__ import annotations
 import click
 
 from cerl_deploy.cli import reports_errors
-from cerl_deploy.custom_env import env_options, pop_options, resolve_task
+from cerl_deploy.env_spec import env_options, pop_options, resolve_task
 from cerl_deploy.envs import TASKS
 from cerl_deploy.vlm.options import EXPERTS, noise_from_options, noise_options, pop_vlm_config, vlm_options
 from training import options

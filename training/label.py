@@ -35,7 +35,6 @@ import time
 from pathlib import Path
 
 import click
-import numpy as np
 
 from cerl_deploy.cli import reports_errors, write_json
 from cerl_deploy.errors import CerlError, ExpertUnavailable

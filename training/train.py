@@ -64,7 +64,7 @@ import torch
 from tqdm import tqdm
 
 from cerl_deploy.cli import write_json
-from cerl_deploy.custom_env import env_config
+from cerl_deploy.env_spec import env_config
 from cerl_deploy.envs import get_task
 from cerl_deploy.episodes import EVAL_SEED_BASE
 from cerl_deploy.errors import CerlError, ExpertUnavailable

@@ -9,7 +9,7 @@ from gymnasium.envs.registration import load_env_creator
 
 from cerl_deploy.checker import check_tree, format_counterexample
 from cerl_deploy.cli import reports_errors
-from cerl_deploy.custom_env import check_env_fits, env_options, pop_options, resolve_env
+from cerl_deploy.env_spec import check_env_fits, env_options, pop_options, resolve_env
 from cerl_deploy.envs import TASKS, get_task, is_builtin
 from cerl_deploy.tree import TreeSpec
 

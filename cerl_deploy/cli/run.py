@@ -16,7 +16,7 @@ import click
 
 from cerl_deploy.checker import check_tree
 from cerl_deploy.cli import load_bundle, probe_option, reports_errors, write_json
-from cerl_deploy.custom_env import env_options, pop_options, resolve_env
+from cerl_deploy.env_spec import env_options, pop_options, resolve_env
 from cerl_deploy.envs import TASKS, make_env
 from cerl_deploy.episodes import (
     EVAL_SEED_BASE,
