@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass, replace
 
 from cerl_deploy.experts import EXPERTS
 from cerl_deploy.experts.noise import LabelNoise
-from cerl_deploy.tasks.registry import get_task
+from cerl_deploy.tasks.registry import task_values
 from cerl_deploy.experts.vlm.config import VLMConfig
 from training.imitation import DaggerConfig
 from training.ppo import PPOConfig
@@ -68,13 +68,13 @@ class Profile:
     """Divide PPO rewards by the running std of the discounted return (gymnasium's NormalizeReward)."""
 
     def budget(self, task: str) -> int:
-        return get_task(task).values(self.name).budget
+        return task_values(task, self.name).budget
 
     def dagger(self, task: str) -> DaggerConfig:
-        return DaggerConfig(quota=get_task(task).values(self.name).dagger_quota)
+        return DaggerConfig(quota=task_values(task, self.name).dagger_quota)
 
     def rl_iterations(self, task: str) -> int:
-        return get_task(task).values(self.name).rl_iterations
+        return task_values(task, self.name).rl_iterations
 
 
 PROFILES = {

@@ -74,6 +74,7 @@ from tqdm import tqdm
 from cerl_deploy.jsonio import write_json
 from cerl_deploy.tasks import get_task, vlm_template
 from cerl_deploy.tasks.episodes import EVAL_SEED_BASE
+from cerl_deploy.tasks.env_spec import env_config
 from cerl_deploy.errors import CerlError, ExpertUnavailable
 from cerl_deploy.tree import TreeSpec
 from training.checkpoint import Checkpoint
@@ -130,7 +131,7 @@ def _differs(before: dict, now: dict, key: str) -> bool:
 
 def run_config(cfg: ResolvedArgs, tree: TreeSpec) -> dict:
     """What ``config.json`` holds: every resolved setting and the tree's hash."""
-    return {**cfg.to_dict(), "tree_sha256": tree.sha256}
+    return {**cfg.to_dict(), "tree_sha256": tree.sha256, **env_config(cfg.task)}
 
 
 def _write_config(cfg: ResolvedArgs, tree: TreeSpec, out: Path, resume: bool) -> None:

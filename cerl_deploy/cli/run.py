@@ -18,7 +18,8 @@ from cerl_deploy import MAX_IMAGE_SIZE
 from cerl_deploy.checker import check_tree
 from cerl_deploy.cli import (Command, Interrupted, check_output_path, interrupt_on_sigterm, load_bundle, probe_option,
                              reports_errors, signal_name)
-from cerl_deploy.tasks import TASKS, get_task, make_env, vlm_template
+from cerl_deploy.tasks import TASKS, make_env, vlm_template
+from cerl_deploy.tasks.env_spec import env_options, pop_options, resolve_env
 from cerl_deploy.tasks.episodes import EVAL_SEED_BASE, AnswererStepper, RunReport, run_episodes
 from cerl_deploy.errors import CerlError, ExpertUnavailable, TreeCheckError
 from cerl_deploy.jsonio import write_json
@@ -38,8 +39,10 @@ DEFAULT_IMAGE_SIZE = 128
 @click.option("--bundle", "bundle_path", type=click.Path(dir_okay=False), help="A .cerl bundle (tree + model).")
 @click.option("--info", is_flag=True, help="With --bundle: print the bundle's model card (Markdown) and exit.")
 @probe_option
-@click.option("--env", "env_name", type=click.Choice(list(TASKS)),
-              help="Built-in environment (default with a model: the model's cerl.task).")
+@click.option("--env", "env_name", metavar="NAME",
+              help=f"Environment: a built-in one ({', '.join(TASKS)}), a gymnasium id or module:Class "
+                   "(default with a model: the model's cerl.task).")
+@env_options
 @click.option("--expert", type=click.Choice(EXPERTS), default=None,
               help="Answer the conditions with the env's ground-truth oracle (the default without "
                    "--model/--bundle) or a VLM (--vlm-base-url, --vlm-model) instead of a model.")
@@ -90,6 +93,7 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
     for path, option in ((json_path, "--json"), (trace_path, "--trace"), (rerun_path, "--rerun")):
         check_output_path(path, option)  # before any episode: not after they ran
     use_model = model_path is not None or bundle_path is not None
+    own_env = pop_options(vlm_settings)
     vlm_config = pop_vlm_config(expert or "", vlm_settings)
     noise = noise_from_options(expert or "oracle", expert_noise, expert_noise_query)
     if use_model and (expert is not None or not noise.is_clean):
@@ -116,6 +120,7 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
         spec = TreeSpec.load(tree_path)
         image_size = image_size or DEFAULT_IMAGE_SIZE
         runtime, decider, who = None, None, f"expert {expert}"
+    env_name = resolve_env(env_name, own_env)  # a built-in name, or an own env with its options
 
     if not no_check:
         _check_tree(spec)  # a tree that can dead-end fails here, not with a TickError mid-run
@@ -251,7 +256,7 @@ def _load_model(tree_path, model_path, bundle_path, probe_policy, env_name, imag
     if env_name is None:
         if not meta.task:
             raise CerlError(f"{runtime.model.source}: the model's metadata names no task (cerl.task); pass --env")
-        env_name = get_task(meta.task).name
+        env_name = meta.task
     if image_size is not None and image_size != meta.image_size:
         raise CerlError(f"--image-size {image_size} does not match the model, which takes "
                         f"{meta.image_size}x{meta.image_size} images")

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from cerl_deploy.tasks.registry import TASKS, Task, TaskValues, get_task
+from cerl_deploy.tasks.registry import TASKS, Task, TaskValues, get_task, is_builtin
 
 
 def make_env(name_or_id: str, **kwargs: Any):
@@ -26,11 +26,16 @@ def make_env(name_or_id: str, **kwargs: Any):
 
 def vlm_template(task: str, vlm: Any = None) -> str:
     """The VLM prompt for ``task``: the template file of the VLM settings (``--vlm-prompt``) when
-    they name one, else the task's own (its folder's prompt file)."""
+    they name one, else the task's own (its folder's prompt file), else (an own env, recorded
+    frames) the generic prompt."""
     if vlm is not None and getattr(vlm, "prompt_file", None):
         from cerl_deploy.experts.vlm.prompts import load_template
 
         return load_template(vlm.prompt_file)
+    if not is_builtin(task):
+        from cerl_deploy.experts.vlm.prompts import GENERIC
+
+        return GENERIC
     return get_task(task).prompt_template()
 
 
@@ -42,4 +47,4 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module 'cerl_deploy.tasks' has no attribute {name!r}")
 
 
-__all__ = ["CerlEnv", "TASKS", "Task", "TaskValues", "get_task", "make_env", "oracle_query", "vlm_template"]
+__all__ = ["CerlEnv", "TASKS", "Task", "TaskValues", "get_task", "is_builtin", "make_env", "oracle_query", "vlm_template"]

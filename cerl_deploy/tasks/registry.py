@@ -106,3 +106,24 @@ def get_task(name_or_id: str) -> Task:
         if name_or_id in (task.name, task.env_id):
             return task
     raise CerlError(f"unknown environment {name_or_id!r}; built-in ones are {', '.join(TASKS)}")
+
+
+OWN_TASK_VALUES = {"cpu": TaskValues(budget=3000, dagger_quota=300, rl_iterations=80),
+                   "paper": TaskValues(budget=10000, dagger_quota=1000, rl_iterations=500)}
+"""The values of an own task (an env that is not built in, or recorded frames): those of the
+paper's larger tasks (Table 5), per profile; every one can be set on the command line."""
+
+
+def task_values(name_or_id: str, profile: str) -> TaskValues:
+    """A task's per-profile training values: its ``task.json``, or :data:`OWN_TASK_VALUES`."""
+    if is_builtin(name_or_id):
+        return get_task(name_or_id).values(profile)
+    try:
+        return OWN_TASK_VALUES[profile]
+    except KeyError:
+        raise CerlError(f"unknown profile {profile!r}; expected one of {', '.join(OWN_TASK_VALUES)}") from None
+
+
+def is_builtin(name_or_id: str) -> bool:
+    """Whether ``name_or_id`` is a built-in task's CLI name or gymnasium id (else an own env)."""
+    return any(name_or_id in (task.name, task.env_id) for task in TASKS.values())

@@ -27,6 +27,25 @@ from cerl_deploy.errors import CerlError
 PLACEHOLDERS = ("condition", "context", "previous_thought")
 NO_PREVIOUS_THOUGHT = "none"
 
+GENERIC = """You are the expert of an agent that acts in an environment from camera images.
+
+Observation:
+- The image shows the current state of the environment.
+
+Context:
+{context}
+
+Question: Based on the image and the context, is the condition '{condition}' true?
+
+Respond ONLY in the following JSON format:
+```
+{
+  "thought": "<Step-by-step justification based on the image and the context>",
+  "action": "<True or False>"
+}
+```"""
+"""The prompt of an own task (not a built-in one) that has no ``--vlm-prompt`` of its own."""
+
 _PLACEHOLDER = re.compile(r"\{(" + "|".join(PLACEHOLDERS) + r")\}")
 
 
