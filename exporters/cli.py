@@ -40,7 +40,7 @@ from pathlib import Path
 import click
 
 from cerl_deploy.bundle import read_bundle, write_bundle
-from cerl_deploy.cli import Command, check_output_path, reports_errors
+from cerl_deploy.cli import Command, check_output_path, reports_errors, version_option
 from cerl_deploy.cpu import describe_cpu
 from cerl_deploy.errors import CerlError
 from cerl_deploy.frames import RESIZE
@@ -82,6 +82,7 @@ def _needs_train_extra():
 
 
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
+@version_option("cerl-export")
 @click.argument("checkpoint", required=False)
 @click.option("-o", "--output", type=click.Path(dir_okay=False),
               help="fp32 ONNX path [default: model.onnx next to the checkpoint]; int8 goes to NAME.int8.onnx.")

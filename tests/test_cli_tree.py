@@ -33,7 +33,7 @@ def assert_one_line_error(result, *fragments):
 
 
 def test_version_and_examples_in_help():
-    assert run("--version").output == f"cerl-tree, version {__version__}\n"
+    assert run("--version").output == f"cerl-tree {__version__}\n"
     help_text = run("--help").output
     assert "Examples:" in help_text and "cerl-tree to-xml examples/trees/frozenlake.json" in help_text
     for command in ("render", "to-xml", "from-xml", "schema"):

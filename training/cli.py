@@ -10,8 +10,8 @@ from cerl_deploy.extras import exit_unless_installed
 
 exit_unless_installed("train", "cerl-train")  # one line, even for --help, before torch is imported below
 
-from cerl_deploy.cli import (Command, Interrupted, check_output_folder, interrupt_on_sigterm,  # noqa: E402
-                             reports_errors, signal_name)
+from cerl_deploy.cli import (Command, Interrupted, check_output_folder, interrupt_on_sigterm, reports_errors,  # noqa: E402
+                             signal_name, version_option)
 from cerl_deploy.stats import format_percent_interval  # noqa: E402
 from cerl_deploy.tasks import TASKS  # noqa: E402
 from cerl_deploy.tasks.env_spec import env_options, pop_options, resolve_task  # noqa: E402
@@ -23,6 +23,7 @@ from training.precision import PRECISIONS  # noqa: E402
 
 
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
+@version_option("cerl-train")
 @click.option("--task", default=None, type=click.Choice(list(TASKS)), help="Built-in task.")
 @click.option("--env", default=None, help="An own env instead of --task: a gymnasium id or module:Class (needs --tree).")
 @env_options

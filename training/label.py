@@ -36,7 +36,7 @@ from pathlib import Path
 
 import click
 
-from cerl_deploy.cli import Command, reports_errors
+from cerl_deploy.cli import Command, reports_errors, version_option
 from cerl_deploy.jsonio import write_json
 from cerl_deploy.errors import CerlError, ExpertUnavailable
 from cerl_deploy.executor import Executor
@@ -195,6 +195,7 @@ def _check_folder(out: Path, config: dict) -> None:
 
 
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
+@version_option("cerl-label")
 @click.argument("frames_path", metavar="FRAMES", type=click.Path())
 @click.option("--tree", "tree_path", required=True, type=click.Path(dir_okay=False), help="Behavior tree JSON.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder of the label store and reports.")

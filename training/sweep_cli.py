@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import click
 
-from cerl_deploy.cli import UserError, reports_errors
+from cerl_deploy.cli import Command, UserError, reports_errors, version_option
 from cerl_deploy.tasks import TASKS
 from training import options
 from training.precision import PRECISIONS
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
+@version_option("cerl-sweep")
 @click.option("--task", "tasks", multiple=True, required=True, type=click.Choice([*TASKS, "all"]),
               help="Built-in task (repeat it), or all.")
 @click.option("--row", "rows", multiple=True,

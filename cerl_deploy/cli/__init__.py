@@ -138,6 +138,13 @@ def reports_errors(fn: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
+def version_option(prog_name: str) -> Callable[[F], F]:
+    """``--version``: the package's version, the same for every tool."""
+    from cerl_deploy import __version__
+
+    return click.version_option(__version__, "--version", prog_name=prog_name, message="%(prog)s %(version)s")
+
+
 PROBE_POLICIES = ("refuse", "warn", "off")  # cerl_deploy.probe.POLICIES, without importing onnxruntime here
 
 

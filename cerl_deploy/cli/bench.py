@@ -15,7 +15,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from cerl_deploy.cli import Command, check_output_path, load_bundle, probe_option, reports_errors
+from cerl_deploy.cli import Command, check_output_path, load_bundle, probe_option, reports_errors, version_option
 from cerl_deploy.cpu import cpu_info, describe_cpu
 from cerl_deploy.jsonio import write_json
 from cerl_deploy.errors import CerlError
@@ -32,6 +32,7 @@ def _batch_sizes(ctx, param, value: str) -> tuple[int, ...]:
 
 
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
+@version_option("cerl-bench")
 @click.option("--bundle", "bundle_path", type=click.Path(dir_okay=False), help="A .cerl bundle (tree + model).")
 @click.option("--tree", "tree_path", type=click.Path(dir_okay=False), help="Behavior tree JSON (with --model).")
 @click.option("--model", "model_path", type=click.Path(dir_okay=False), help="Exported ONNX model (with --tree).")

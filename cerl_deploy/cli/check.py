@@ -7,7 +7,7 @@ import sys
 import click
 
 from cerl_deploy.checker import check_tree, format_counterexample
-from cerl_deploy.cli import Command, reports_errors
+from cerl_deploy.cli import Command, reports_errors, version_option
 from cerl_deploy.extras import require
 from cerl_deploy.tasks.env_spec import check_env_fits, env_options, pop_options, resolve_env
 from cerl_deploy.tasks.registry import TASKS, get_task, is_builtin
@@ -15,6 +15,7 @@ from cerl_deploy.tree import TreeSpec
 
 
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
+@version_option("cerl-check")
 @click.argument("trees", nargs=-1, required=True, type=click.Path(dir_okay=False))
 @click.option("--env", "env_name", default=None, metavar="NAME",
               help=f"Also require that the env ({', '.join(TASKS)}, a gymnasium id or module:Class) has every "

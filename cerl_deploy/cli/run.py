@@ -17,7 +17,7 @@ import click
 from cerl_deploy import MAX_IMAGE_SIZE
 from cerl_deploy.checker import check_tree
 from cerl_deploy.cli import (Command, Interrupted, check_output_path, interrupt_on_sigterm, load_bundle, probe_option,
-                             reports_errors, signal_name)
+                             reports_errors, signal_name, version_option)
 from cerl_deploy.tasks import TASKS, make_env, vlm_template
 from cerl_deploy.tasks.env_spec import env_options, pop_options, resolve_env
 from cerl_deploy.tasks.episodes import EVAL_SEED_BASE, AnswererStepper, RunReport, run_episodes
@@ -34,6 +34,7 @@ DEFAULT_IMAGE_SIZE = 128
 
 
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
+@version_option("cerl-run")
 @click.option("--tree", "tree_path", type=click.Path(dir_okay=False), help="Behavior tree JSON.")
 @click.option("--model", "model_path", type=click.Path(dir_okay=False), help="Exported ONNX condition model.")
 @click.option("--bundle", "bundle_path", type=click.Path(dir_okay=False), help="A .cerl bundle (tree + model).")

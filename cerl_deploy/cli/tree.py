@@ -8,8 +8,7 @@ from pathlib import Path
 
 import click
 
-from cerl_deploy import __version__
-from cerl_deploy.cli import reports_errors, write_text
+from cerl_deploy.cli import reports_errors, version_option, write_text
 from cerl_deploy.tree import TreeSpec
 from cerl_deploy.tree_render import FORMATS, parse_answers, render, tick_path
 from cerl_deploy.tree_schema import tree_schema_text
@@ -19,7 +18,7 @@ CONTEXT = {"help_option_names": ["-h", "--help"]}
 
 
 @click.group(context_settings=CONTEXT)
-@click.version_option(__version__, "--version", prog_name="cerl-tree")
+@version_option("cerl-tree")
 def main() -> None:
     """Render behavior trees and exchange them with BehaviorTree.CPP v4 / Groot2.
 
