@@ -391,22 +391,23 @@ def _parse_json(raw: bytes, where: str) -> Any:
         raise BundleError(f"{where}: not valid UTF-8 JSON ({_first_line(exc)})") from None
 
 
-def check_vocabulary(vocabulary: Any, where: str) -> None:
-    """What a deployable vocabulary is: a non-empty list of distinct, non-empty query strings of
-    printable text (no lone surrogate, control character or terminal escape: see
-    :func:`cerl_deploy.safe_json.text_problem`)."""
+def check_vocabulary(vocabulary: Any, where: str, error: type[CerlError] = BundleError) -> None:
+    """What a deployable vocabulary is: a non-empty list of at most :data:`MAX_VOCABULARY` distinct,
+    non-empty query strings of printable text (no lone surrogate, control character or terminal
+    escape: see :func:`cerl_deploy.safe_json.text_problem`). The one check for ``vocab.json``, a
+    model's ``cerl.vocabulary`` and a checkpoint's vocabulary; ``error`` is the class raised."""
     if (not isinstance(vocabulary, (list, tuple)) or not vocabulary
             or not all(isinstance(q, str) and q for q in vocabulary)):
-        raise BundleError(f"{where}: the vocabulary must be a non-empty list of query strings")
+        raise error(f"{where}: the vocabulary must be a non-empty list of query strings")
     if len(vocabulary) > MAX_VOCABULARY:
-        raise BundleError(f"{where}: the vocabulary lists {len(vocabulary):,} queries; at most {MAX_VOCABULARY:,}")
+        raise error(f"{where}: the vocabulary lists {len(vocabulary):,} queries; at most {MAX_VOCABULARY:,}")
     for i, query in enumerate(vocabulary):
         problem = safe_json.text_problem(query)
         if problem:
-            raise BundleError(f"{where}: $[{i}]: the query {problem}")
+            raise error(f"{where}: $[{i}]: the query {problem}")
     if len(set(vocabulary)) != len(vocabulary):
         dup = next(q for i, q in enumerate(vocabulary) if q in vocabulary[:i])
-        raise BundleError(f"{where}: the vocabulary lists the query {dup[:80]!r} twice")
+        raise error(f"{where}: the vocabulary lists the query {dup[:80]!r} twice")
 
 
 def check_card(card: Any, where: str) -> None:

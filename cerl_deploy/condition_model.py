@@ -36,6 +36,7 @@ import numpy as np
 import onnxruntime as ort
 
 from cerl_deploy import MAX_IMAGE_SIZE, safe_json
+from cerl_deploy.bundle import check_vocabulary
 from cerl_deploy.errors import CerlError
 from cerl_deploy.frames import resize_frames
 
@@ -44,8 +45,6 @@ META_PREFIX = "cerl."
 REQUIRED_METADATA = ("format_version", "vocabulary", "image_size")
 INPUT_NAME = "images"
 OUTPUT_NAME = "probs"
-MAX_VOCABULARY = 65_536
-"""Queries of a vocabulary at most (a tree has tens)."""
 SPILL_BYTES = 1 << 20
 """Models from bytes at least this large are loaded through a temporary file (less resident memory)."""
 
@@ -161,18 +160,7 @@ class ModelMetadata:
             vocabulary = safe_json.loads(get("vocabulary"))
         except json.JSONDecodeError as exc:
             raise ModelError(f"{source}: cerl.vocabulary is not valid JSON ({exc.msg})") from None
-        if (not isinstance(vocabulary, list) or not vocabulary
-                or not all(isinstance(q, str) and q for q in vocabulary)):
-            raise ModelError(f"{source}: cerl.vocabulary must be a non-empty JSON list of query strings")
-        if len(vocabulary) > MAX_VOCABULARY:
-            raise ModelError(f"{source}: cerl.vocabulary lists {len(vocabulary):,} queries; at most {MAX_VOCABULARY:,}")
-        for i, query in enumerate(vocabulary):
-            problem = safe_json.text_problem(query)
-            if problem:
-                raise ModelError(f"{source}: cerl.vocabulary: $[{i}]: the query {problem}")
-        if len(set(vocabulary)) != len(vocabulary):
-            dup = next(q for i, q in enumerate(vocabulary) if q in vocabulary[:i])
-            raise ModelError(f"{source}: cerl.vocabulary lists the query {dup[:80]!r} twice")
+        check_vocabulary(vocabulary, f"{source}: cerl.vocabulary", ModelError)
         image_size = _bounded_int(get("image_size"), 1, MAX_IMAGE_SIZE)
         if image_size is None:
             raise ModelError(f"{source}: cerl.image_size must be an integer from 1 to {MAX_IMAGE_SIZE}, "

@@ -275,13 +275,10 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
 def _check_vocabulary(ck, path: Path) -> None:
     """What the runtime will require of the exported vocabulary, before anything is written
     (Checkpoint.load only compares its length with the model's)."""
-    from cerl_deploy.bundle import BundleError, check_vocabulary
+    from cerl_deploy.bundle import check_vocabulary
     from training.checkpoint import CheckpointError
 
-    try:
-        check_vocabulary(list(ck.vocabulary), str(path))
-    except BundleError as exc:
-        raise CheckpointError(str(exc)) from None
+    check_vocabulary(list(ck.vocabulary), str(path), CheckpointError)
     known = set(ck.vocabulary)
     missing = [q for q in ck.tree.vocabulary if q not in known]
     if missing:

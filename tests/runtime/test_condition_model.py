@@ -96,7 +96,7 @@ def test_no_metadata(tmp_path):
 @pytest.mark.parametrize("change,expected", [
     ({"cerl.format_version": "2"}, "cerl.format_version is '2', this runtime reads '1'"),
     ({"cerl.vocabulary": "[not json"}, "cerl.vocabulary is not valid JSON"),
-    ({"cerl.vocabulary": json.dumps({"a": 1})}, "must be a non-empty JSON list"),
+    ({"cerl.vocabulary": json.dumps({"a": 1})}, "cerl.vocabulary: the vocabulary must be a non-empty list"),
     ({"cerl.vocabulary": json.dumps(["a", "a", "b"])}, "lists the query 'a' twice"),
     ({"cerl.image_size": "big"}, "cerl.image_size must be an integer from 1 to 2048"),
     ({"cerl.image_size": "20"}, "has shape ['batch', 16, 16, 3] but cerl.image_size is 20"),
