@@ -147,14 +147,7 @@ def plot_curves(task: str, rows: dict[str, SeedCurves], path: Path) -> None:
 @click.option("--out", type=click.Path(file_okay=False), default="runs/compare", show_default=True)
 @options.profile
 @options.threads
-@options.iterations
-@options.image_size
-@options.num_envs
-@options.minibatch_size
-@options.minibatches
-@options.eval_interval
-@options.value_loss
-@options.normalize_rewards
+@options.rl_settings
 @reports_errors
 def main(task, rows, seeds, out, profile, threads, **settings) -> None:
     """Run every (row, seed), then write OUT/TASK/curves.md and OUT/TASK/curves.png."""

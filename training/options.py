@@ -39,3 +39,11 @@ tensorboard = click.option(
     "--tensorboard/--no-tensorboard", default=True, show_default=True,
     help="Also write TensorBoard event files to OUT/tensorboard (needs the tensorboard package: "
          "pip install 'cerl-deploy[tensorboard]'; metrics.jsonl and metrics.csv are always written).")
+
+
+def rl_settings(fn):
+    """The RL settings a multi-run driver (training.compare, cerl-sweep) passes to every run."""
+    for option in reversed((iterations, image_size, num_envs, minibatch_size, minibatches, eval_interval, value_loss,
+                            normalize_rewards)):
+        fn = option(fn)
+    return fn

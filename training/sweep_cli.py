@@ -28,14 +28,7 @@ from training.precision import PRECISIONS
 @click.option("--gpus-per-trial", type=click.FloatRange(min=0), default=0.0, show_default=True,
               help="GPUs each trial reserves.")
 @options.profile
-@options.iterations
-@options.image_size
-@options.num_envs
-@options.minibatch_size
-@options.minibatches
-@options.eval_interval
-@options.value_loss
-@options.normalize_rewards
+@options.rl_settings
 @click.option("--budget", type=click.IntRange(min=0), default=None, help="Expert labels per run (default: the profile's).")
 @click.option("--rollout-steps", type=click.IntRange(min=1), default=None, help="Env steps per PPO iteration.")
 @click.option("--eval-episodes", type=click.IntRange(min=1), default=None,
