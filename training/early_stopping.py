@@ -1,4 +1,5 @@
-"""Early stopping on validation scores: which epoch's weights to keep, and when to stop.
+"""Early stopping: on BC's validation scores (:class:`EarlyStopping`) and on PPO's evaluations
+(:class:`EvaluationStopping`, which reuses the first for its "best model" and patience).
 
 The two questions get different answers on purpose. The kept weights are those of the best
 epoch by the full score (with ``select="accuracy"``: the highest accuracy, ties broken by the
@@ -69,3 +70,78 @@ class EarlyStopping:
         if self.select == "loss":
             return loss < self._bar - self.min_delta
         return accuracy > self._bar + ACCURACY_TOLERANCE
+
+
+STOP_REASONS = ("success_threshold", "no_improvement")
+"""Why :class:`EvaluationStopping` ended an RL phase (the ``stop/reason`` metric, ``report.json``'s ``stop_reason``)."""
+
+
+@dataclass
+class EvaluationStopping:
+    """When to end PPO early, from its greedy evaluations: SB3's two stopping callbacks in one.
+
+    - ``success_threshold`` (a fraction, like SB3's ``StopTrainingOnRewardThreshold``): stop once
+      ``consecutive`` evaluations in a row reach it. One evaluation of 100 episodes can touch a
+      threshold by luck; asking for several in a row trades env steps for a steadier policy.
+    - ``patience`` (SB3's ``StopTrainingOnNoModelImprovement``): stop after this many evaluations
+      without a new best. "Best" is :class:`EarlyStopping`'s rule with the success rate as the
+      accuracy and the decision error as the loss: the best model has the highest success rate,
+      ties broken by the higher decision accuracy, and only a higher success rate resets the patience.
+
+    Feed :meth:`update` every evaluation of the RL phase, in order; ``None`` switches a rule off.
+    """
+
+    success_threshold: float | None = None
+    """Success rate in [0, 1] to reach (``None``: no threshold)."""
+    consecutive: int = 1
+    """Evaluations in a row at or above ``success_threshold`` needed to stop."""
+    patience: int | None = None
+    """Evaluations without a new best model before stopping (``None``: no patience)."""
+    reason: str | None = field(default=None, init=False)
+    """One of :data:`STOP_REASONS` once a rule fired, else ``None``."""
+    stopped_at: int | None = field(default=None, init=False)
+    """The iteration of the evaluation that stopped the run."""
+    best_iteration: int | None = field(default=None, init=False)
+    """Iteration of the best evaluation so far (the rule above)."""
+    evaluations: list[tuple[int, float, float]] = field(default_factory=list, init=False)
+    """Every ``(iteration, success_rate, decision_accuracy)`` fed so far: :meth:`replay` rebuilds from it."""
+    _streak: int = field(default=0, init=False, repr=False)
+    _best: EarlyStopping | None = field(default=None, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.success_threshold is not None and not 0.0 <= self.success_threshold <= 1.0:
+            raise ValueError(f"the success threshold must be in [0, 1], got {self.success_threshold}")
+        if self.consecutive < 1:
+            raise ValueError(f"consecutive evaluations must be >= 1, got {self.consecutive}")
+        # EarlyStopping counts "epochs": here the number of evaluations so far, so that its patience
+        # is in evaluations whatever the evaluation interval
+        self._best = EarlyStopping(self.patience if self.patience is not None else 1)
+
+    @property
+    def active(self) -> bool:
+        return self.success_threshold is not None or self.patience is not None
+
+    def update(self, iteration: int, success_rate: float, decision_accuracy: float) -> str | None:
+        """The stop reason after the evaluation at ``iteration``, or ``None`` to go on."""
+        if self.reason is not None:
+            return self.reason
+        self.evaluations.append((int(iteration), float(success_rate), float(decision_accuracy)))
+        error = 1.0 - decision_accuracy if decision_accuracy == decision_accuracy else 0.0  # NaN: ungraded
+        keep, no_progress = self._best.update(len(self.evaluations), success_rate, error)
+        if keep:
+            self.best_iteration = int(iteration)
+        reached = self.success_threshold is not None and success_rate >= self.success_threshold - ACCURACY_TOLERANCE
+        self._streak = self._streak + 1 if reached else 0
+        if self.success_threshold is not None and self._streak >= self.consecutive:
+            self.reason = "success_threshold"
+        elif self.patience is not None and no_progress:
+            self.reason = "no_improvement"
+        if self.reason is not None:
+            self.stopped_at = int(iteration)
+        return self.reason
+
+    def replay(self, evaluations) -> "EvaluationStopping":
+        """Feed saved :attr:`evaluations` again (``--resume``): the same decisions, the same state."""
+        for iteration, success_rate, decision_accuracy in evaluations:
+            self.update(iteration, success_rate, decision_accuracy)
+        return self
