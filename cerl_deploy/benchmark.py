@@ -135,7 +135,7 @@ from cerl_deploy.condition_model import SessionSettings
 t1 = time.perf_counter()
 rss0 = rss_mb()
 args = json.loads(sys.argv[1])
-settings = SessionSettings(threads=args.pop("threads"))
+settings = SessionSettings(threads=args.pop("threads"), provider=args.pop("provider", "cpu"))
 t2 = time.perf_counter()
 rt = Runtime.load(args["bundle"], settings=settings) if "bundle" in args else Runtime.from_files(tree=args["tree"], model=args["model"], settings=settings)
 image = np.zeros(rt.image_shape, np.uint8)

@@ -64,6 +64,18 @@ class ImageError(CerlError):
     """An image the model cannot take: not a uint8 array of the model's shape."""
 
 
+class ProviderError(CerlError):
+    """An onnxruntime execution provider that this install or this machine cannot run."""
+
+
+PROVIDERS = {
+    "cpu": ("CPUExecutionProvider",),
+    # nodes the CUDA provider lacks kernels for run on the CPU provider, as onnxruntime intends
+    "cuda": ("CUDAExecutionProvider", "CPUExecutionProvider"),
+}
+"""``SessionSettings.provider`` -> the onnxruntime provider list a session is created with."""
+
+
 @dataclass(frozen=True)
 class SessionSettings:
     """onnxruntime options. The defaults suit a single tick at a time on a CPU:
@@ -77,6 +89,13 @@ class SessionSettings:
     - ``optimization="all"``: every graph optimisation (constant folding, fusions, layout).
     - sequential execution (the graph is a chain, inter-op parallelism buys nothing).
 
+    - ``provider="cpu"``: onnxruntime's CPUExecutionProvider. ``"cuda"`` runs the graph with the
+      CUDAExecutionProvider (nodes it has no kernel for fall back to the CPU), which is only in the
+      separate ``onnxruntime-gpu`` wheel: ``pip uninstall onnxruntime && pip install onnxruntime-gpu``
+      (the two wheels install the same ``onnxruntime`` module, so only one of them may be present).
+      A provider that is not available is a one-line :class:`ProviderError` naming the available ones.
+      ``providers`` (an onnxruntime provider list) overrides ``provider`` when given.
+
     Override any of them, e.g. ``SessionSettings(threads=0)``, pass extra session config entries
     in ``config`` (``{"session.intra_op.allow_spinning": "1"}``), or give a ready
     ``onnxruntime.SessionOptions`` as ``options`` to take full control.
@@ -86,7 +105,8 @@ class SessionSettings:
     spinning: bool = False
     optimization: str = "all"
     inter_op_threads: int = 1
-    providers: tuple[str, ...] = ("CPUExecutionProvider",)
+    providers: tuple[str, ...] | None = None  # None: PROVIDERS[provider]
+    provider: str = "cpu"
     config: Mapping[str, str] = field(default_factory=dict)
     options: Any = None  # an onnxruntime.SessionOptions used as is (the fields above are then ignored)
     log_severity: int = 3  # onnxruntime's own logging: errors only
@@ -97,6 +117,13 @@ class SessionSettings:
                             f"expected one of {', '.join(_OPT_LEVELS)}")
         if self.threads < 0 or self.inter_op_threads < 0:
             raise CerlError(f"thread counts must be >= 0, got threads={self.threads}")
+        if self.provider not in PROVIDERS:
+            raise CerlError(f"unknown execution provider {self.provider!r}; expected one of {', '.join(PROVIDERS)}")
+
+    @property
+    def execution_providers(self) -> tuple[str, ...]:
+        """The onnxruntime provider list sessions are created with."""
+        return tuple(self.providers) if self.providers is not None else PROVIDERS[self.provider]
 
     def with_(self, **changes: Any) -> "SessionSettings":
         return replace(self, **changes)
@@ -120,7 +147,8 @@ class SessionSettings:
         if self.options is not None:
             return {"options": "custom onnxruntime.SessionOptions"}
         return {"threads": self.threads, "spinning": self.spinning, "optimization": self.optimization,
-                "inter_op_threads": self.inter_op_threads, "providers": list(self.providers), **dict(self.config)}
+                "inter_op_threads": self.inter_op_threads, "providers": list(self.execution_providers),
+                **dict(self.config)}
 
 
 @dataclass(frozen=True)
@@ -288,11 +316,34 @@ class ConditionModel:
                 f"{self.image_size}x{self.image_size}, {self.metadata.precision})")
 
 
+def check_provider(providers: Sequence[str]) -> None:
+    """A one-line :class:`ProviderError` unless this onnxruntime build has the first of ``providers``.
+
+    Without the check, onnxruntime only warns and runs on the CPU: a ``--provider cuda`` run would
+    quietly measure the CPU.
+    """
+    available = ort.get_available_providers()
+    wanted = providers[0] if providers else "CPUExecutionProvider"
+    if wanted in available:
+        return
+    hint = (" (CUDA needs the separate onnxruntime-gpu wheel instead of onnxruntime: "
+            "pip uninstall onnxruntime && pip install onnxruntime-gpu)" if wanted == "CUDAExecutionProvider" else "")
+    raise ProviderError(f"execution provider {wanted} is not available in onnxruntime {ort.__version__}{hint}; "
+                        f"available: {', '.join(available)}")
+
+
 def _session(model: str | bytes, settings: SessionSettings, source: str) -> ort.InferenceSession:
+    providers = list(settings.execution_providers)
+    check_provider(providers)
     try:
-        return ort.InferenceSession(model, sess_options=settings.session_options(), providers=list(settings.providers))
+        session = ort.InferenceSession(model, sess_options=settings.session_options(), providers=providers)
     except Exception as exc:  # onnxruntime raises its own pybind11 exception types
         raise ModelError(f"{source}: not a loadable ONNX model ({_first_line(exc)})") from None
+    if providers[0] not in session.get_providers():  # the build has it, but it failed to start here
+        raise ProviderError(f"{source}: {providers[0]} could not start on this machine (no GPU, or the CUDA and "
+                            f"cuDNN libraries onnxruntime-gpu needs are missing); the session would run on "
+                            f"{', '.join(session.get_providers())}")
+    return session
 
 
 def _session_from_bytes(data: bytes, settings: SessionSettings, source: str) -> ort.InferenceSession:

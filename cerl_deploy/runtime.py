@@ -123,13 +123,15 @@ class Runtime:
     # --- construction --------------------------------------------------------------------------
     @classmethod
     def load(cls, bundle: str | Path, *, settings: SessionSettings | None = None, probe: str = "refuse",
-             probe_min_agreement: float | None = None, **kwargs: Any) -> "Runtime":
+             probe_min_agreement: float | None = None, provider: str | None = None, **kwargs: Any) -> "Runtime":
         """Open a ``.cerl`` bundle (tree + vocabulary + ONNX, hash-checked by :mod:`cerl_deploy.bundle`)
         and check its probe set on this machine (``probe``: ``"refuse"``, ``"warn"`` or ``"off"``;
-        ``probe_min_agreement`` overrides the bundle's threshold)."""
+        ``probe_min_agreement`` overrides the bundle's threshold). ``provider`` (``"cpu"`` or
+        ``"cuda"``) picks the onnxruntime execution provider (see :class:`SessionSettings`)."""
         from cerl_deploy.bundle import read_bundle  # zipfile and hashing only when a bundle is used
 
         check_policy(probe)
+        settings = _with_provider(settings, provider)
         b = read_bundle(bundle)
         tree = TreeSpec.from_json(b.tree_json, source=f"{b.source}:tree")
         model = ConditionModel.load(b.model_onnx, settings=settings, source=f"{b.source}:model.onnx")
@@ -144,8 +146,10 @@ class Runtime:
 
     @classmethod
     def from_files(cls, *, tree: str | Path | TreeSpec, model: str | Path | bytes | ConditionModel,
-                   settings: SessionSettings | None = None, **kwargs: Any) -> "Runtime":
-        """A tree (JSON path or :class:`TreeSpec`) and a model (ONNX path, bytes or :class:`ConditionModel`)."""
+                   settings: SessionSettings | None = None, provider: str | None = None, **kwargs: Any) -> "Runtime":
+        """A tree (JSON path or :class:`TreeSpec`) and a model (ONNX path, bytes or :class:`ConditionModel`);
+        ``provider`` as in :meth:`load`."""
+        settings = _with_provider(settings, provider)
         spec = tree if isinstance(tree, TreeSpec) else TreeSpec.load(tree)
         cm = model if isinstance(model, ConditionModel) else ConditionModel.load(model, settings=settings)
         return cls(spec, cm, **kwargs)
@@ -409,6 +413,12 @@ def _check_threshold(value: float, what: str) -> float:
 
 def _one_image_error(batch: np.ndarray) -> CerlError:
     return ImageError(f"step() takes one image [H, W, 3], got a batch of {batch.shape[0]}; use step_batch/act_batch")
+
+
+def _with_provider(settings: SessionSettings | None, provider: str | None) -> SessionSettings | None:
+    if provider is None:
+        return settings
+    return (settings or SessionSettings()).with_(provider=provider, providers=None)
 
 
 def load(path: str | Path, **kwargs: Any) -> Runtime:

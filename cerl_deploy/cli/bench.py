@@ -48,6 +48,8 @@ def _batch_sizes(ctx, param, value: str) -> tuple[int, ...]:
               help="Save the observations used (.npy), to replay them later.")
 @click.option("--threads", type=click.IntRange(min=0), default=1, show_default=True,
               help="onnxruntime intra-op threads of the runtime under test (0 = one per physical core).")
+@click.option("--provider", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True,
+              help="onnxruntime execution provider; cuda needs the onnxruntime-gpu wheel instead of onnxruntime.")
 @click.option("--all-threads", type=click.IntRange(min=0), default=0, show_default=True,
               help="The thread count compared against (0 = onnxruntime's default, all physical cores).")
 @click.option("--batch-sizes", callback=_batch_sizes, default="1,8,64", show_default=True)
@@ -60,7 +62,7 @@ def _batch_sizes(ctx, param, value: str) -> tuple[int, ...]:
 @probe_option
 @reports_errors
 def main(bundle_path, tree_path, model_path, int8_path, checkpoint, obs_path, env_name, frames, save_obs,
-         threads, all_threads, batch_sizes, rounds, round_time, cold_start, json_path, probe_policy) -> None:
+         threads, provider, all_threads, batch_sizes, rounds, round_time, cold_start, json_path, probe_policy) -> None:
     """Benchmark a model and tree on recorded or generated observations."""
     from cerl_deploy.benchmark import (format_benchmark, load_observations, measure_cold_start, random_observations,
                                        run_benchmark)
@@ -74,16 +76,16 @@ def main(bundle_path, tree_path, model_path, int8_path, checkpoint, obs_path, en
         raise CerlError("give --bundle, or --tree and --model")
     if bundle_path is not None and (tree_path or model_path):
         raise CerlError("--bundle holds the tree and the model: drop --tree/--model")
-    settings = SessionSettings(threads=threads)
+    settings = SessionSettings(threads=threads, provider=provider)
     if bundle_path is not None:
         runtime = load_bundle(bundle_path, probe_policy, settings=settings)
-        load_args = {"bundle": str(bundle_path)}
+        load_args = {"bundle": str(bundle_path), "provider": provider}
 
         def open_model(s):
             return Runtime.load(bundle_path, settings=s, probe="off").model
     else:
         runtime = Runtime.from_files(tree=tree_path, model=model_path, settings=settings)
-        load_args = {"tree": str(tree_path), "model": str(model_path)}
+        load_args = {"tree": str(tree_path), "model": str(model_path), "provider": provider}
 
         def open_model(s):
             return ConditionModel.load(model_path, settings=s)
@@ -113,7 +115,8 @@ def main(bundle_path, tree_path, model_path, int8_path, checkpoint, obs_path, en
     click.echo(f"cerl-bench | tree {runtime.tree.source} ({len(runtime.tree.vocabulary)} queries) | model "
                f"{runtime.model.source} ({meta.precision}, {meta.image_size}x{meta.image_size}"
                + (f", {meta.parameter_count:,} parameters" if meta.parameter_count else "") + ")")
-    click.echo(f"observations: {obs_desc} | session: threads={threads}, spinning off, optimization all")
+    click.echo(f"observations: {obs_desc} | session: threads={threads}, spinning off, optimization all, "
+               f"provider {provider}")
     click.echo(f"cpu: {describe_cpu()}")
     cold = measure_cold_start(load_args, threads) if cold_start else None
     result = run_benchmark(runtime, obs, int8=int8, extra_variants=extra_variants, batch_sizes=batch_sizes,

@@ -59,6 +59,8 @@ DEFAULT_IMAGE_SIZE = 128
               help="fused: one model call per tick; lazy: one per visited condition.")
 @click.option("--threads", type=click.IntRange(min=0), default=None,
               help="onnxruntime intra-op threads (default 1; 0 = one per physical core).")
+@click.option("--provider", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True,
+              help="onnxruntime execution provider; cuda needs the onnxruntime-gpu wheel instead of onnxruntime.")
 @click.option("--threshold", type=click.FloatRange(0.0, 1.0), default=0.5, show_default=True,
               help="A condition is true when p(true) >= THRESHOLD.")
 @click.option("--nan-policy", type=click.Choice(["raise", "false", "true"]), default="raise", show_default=True,
@@ -80,8 +82,8 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
          env_name: str | None,
          expert: str | None, expert_noise: float, expert_noise_query: tuple[str, ...], expert_seed: int,
          episodes: int, seed_base: int, image_size: int | None, mode: str,
-         threads: int | None, threshold: float, nan_policy: str, node_profile: bool, json_path: str | None,
-         trace_path: str | None, rerun_path: str | None, rerun_spawn: bool, no_check: bool,
+         threads: int | None, provider: str, threshold: float, nan_policy: str, node_profile: bool,
+         json_path: str | None, trace_path: str | None, rerun_path: str | None, rerun_spawn: bool, no_check: bool,
          **vlm_settings) -> None:
     """Run greedy episodes and report success, decision accuracy, return, length and latency.
 
@@ -112,7 +114,7 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
     if use_model:
         runtime, spec, env_name, image_size = _load_model(tree_path, model_path, bundle_path, probe_policy, env_name,
                                                           image_size, mode, threads, threshold, node_profile,
-                                                          nan_policy)
+                                                          nan_policy, provider)
         decider, who = runtime, f"model {bundle_path or model_path} ({mode})"
     else:
         expert = expert or "oracle"
@@ -243,11 +245,11 @@ def _check_tree(spec: TreeSpec) -> None:
 
 
 def _load_model(tree_path, model_path, bundle_path, probe_policy, env_name, image_size, mode, threads, threshold,
-                node_profile, nan_policy="raise"):
+                node_profile, nan_policy="raise", provider="cpu"):
     from cerl_deploy.condition_model import SessionSettings
     from cerl_deploy.runtime import Runtime
 
-    settings = SessionSettings() if threads is None else SessionSettings(threads=threads)
+    settings = SessionSettings(provider=provider) if threads is None else SessionSettings(threads=threads, provider=provider)
     kwargs = dict(settings=settings, mode=mode, threshold=threshold, profile_nodes=node_profile, nan_policy=nan_policy)
     if bundle_path is not None:
         runtime = load_bundle(bundle_path, probe_policy, **kwargs)
