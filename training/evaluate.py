@@ -25,6 +25,7 @@ from cerl_deploy.stats import successes_of, wilson_interval
 from cerl_deploy.tasks import make_env
 from cerl_deploy.tasks.episodes import EVAL_SEED_BASE, DecisionGrader, image_digest
 from cerl_deploy.tree import TreeSpec
+from training.device import device_of
 from training.model import ConditionClassifier
 from training.precision import inference_threads
 from training.rollout import TreeDriver
@@ -85,8 +86,8 @@ def evaluate(model: ConditionClassifier, spec: TreeSpec, task: str, image_size: 
         if not active:
             break
         t0 = time.perf_counter()
-        logits = model(torch.from_numpy(np.stack([obs[s] for s in active])))
-        decisions = (logits[..., 1] >= logits[..., 0]).numpy()
+        logits = model(torch.from_numpy(np.stack([obs[s] for s in active])).to(device_of(model)))
+        decisions = (logits[..., 1] >= logits[..., 0]).cpu().numpy()
         results = [driver.executors[s].tick_row(row) for s, row in zip(active, decisions)]
         inference += time.perf_counter() - t0
         for s, result in zip(active, results):

@@ -26,6 +26,7 @@ from cerl_deploy.tasks.episodes import EVAL_SEED_BASE
 from cerl_deploy.executor import Executor
 from cerl_deploy.tree import TreeSpec
 from cerl_deploy.experts.base import LabelRequest
+from training.device import device_of
 from training.experts import BudgetExhausted, LabelingSession
 from training.label_store import LabelStore
 from training.model import ConditionClassifier
@@ -226,8 +227,8 @@ def dagger_beta(cfg: DaggerConfig, iteration: int) -> float:
 @torch.no_grad()
 def _learner_decisions(model: ConditionClassifier, obs: np.ndarray) -> np.ndarray:
     model.eval()
-    logits = model(torch.from_numpy(obs[None]))[0]
-    return (logits[:, 1] >= logits[:, 0]).numpy()
+    logits = model(torch.from_numpy(obs[None]).to(device_of(model)))[0]
+    return (logits[:, 1] >= logits[:, 0]).cpu().numpy()
 
 
 def run_dagger(model: ConditionClassifier, task: str, spec: TreeSpec, session: LabelingSession, cfg: DaggerConfig,

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from training.buffers import DecisionBatch, FactorizedBatch
+from training.device import device_of
 from training.model import ConditionClassifier
 from training.precision import autocast
 from training.supervised import LabeledPairs, pair_cross_entropy
@@ -94,7 +95,7 @@ def _value_loss(values: torch.Tensor, returns: torch.Tensor, kind: str) -> torch
 
 def _er_term(model, expert: LabeledPairs | None, cfg: PPOConfig, rng: np.random.Generator) -> torch.Tensor:
     if expert is None or cfg.er_coef == 0 or len(expert) == 0:
-        return torch.zeros(())
+        return torch.zeros((), device=device_of(model))
     index = rng.integers(0, len(expert), size=min(cfg.er_batch_size, len(expert)))
     return pair_cross_entropy(model, expert.take(index))
 
@@ -114,7 +115,7 @@ def minibatch_indices(rows: int, cfg: PPOConfig, rng: np.random.Generator) -> li
     return [order[start:start + cfg.minibatch_size] for start in range(0, rows, cfg.minibatch_size)]
 
 
-def _old_log_probs(batch, cfg: PPOConfig, precision: str, forward) -> torch.Tensor:
+def _old_log_probs(batch, cfg: PPOConfig, precision: str, forward, device: torch.device) -> torch.Tensor:
     """The rollout policy's log-probs, as the updates will compute them.
 
     The rollout samples in fp32; under bf16 autocast the same weights give log-probs that differ
@@ -122,9 +123,9 @@ def _old_log_probs(batch, cfg: PPOConfig, precision: str, forward) -> torch.Tens
     once under the update's precision makes the first minibatch's ratio 1 (approx-KL 0).
     """
     if precision == "fp32":
-        return torch.from_numpy(batch.log_probs)
+        return torch.from_numpy(batch.log_probs).to(device)
     rows = np.arange(len(batch))
-    with torch.no_grad(), autocast(precision):
+    with torch.no_grad(), autocast(precision, device.type):
         return torch.cat([forward(chunk)[0].float() for chunk in np.array_split(
             rows, max(1, -(-len(rows) // cfg.minibatch_size)))])
 
@@ -133,17 +134,18 @@ def _run_epochs(model, optimizer, batch, cfg: PPOConfig, rng: np.random.Generato
                 expert: LabeledPairs | None, forward) -> dict[str, float]:
     """The PPO epochs shared by both methods. ``forward(mb) -> (new_log_p, entropy, values)``."""
     model.train()
-    old_log_p = _old_log_probs(batch, cfg, precision, forward)
+    device = device_of(model)
+    old_log_p = _old_log_probs(batch, cfg, precision, forward, device)
     logs: dict[str, list[float]] = {k: [] for k in METRICS}
     steps, stopped = 0, False
     for _ in range(cfg.epochs):
         for mb in minibatch_indices(len(batch), cfg, rng):
-            with autocast(precision):
+            with autocast(precision, device.type):
                 new_log_p, entropy, values = forward(mb)
                 er = _er_term(model, expert, cfg, rng).float()
             pg, kl, clipfrac = clipped_surrogate(new_log_p, old_log_p[mb],
-                                                 _normalize(torch.from_numpy(batch.advantages[mb])), cfg.clip)
-            v_loss = _value_loss(values.float(), torch.from_numpy(batch.returns[mb]), cfg.value_loss)
+                                                 _normalize(torch.from_numpy(batch.advantages[mb]).to(device)), cfg.clip)
+            v_loss = _value_loss(values.float(), torch.from_numpy(batch.returns[mb]).to(device), cfg.value_loss)
             for key, value in zip(METRICS, (pg.item(), v_loss.item(), entropy.item(), er.item(), kl, clipfrac)):
                 logs[key].append(value)
             stopped = cfg.target_kl is not None and kl > 1.5 * cfg.target_kl
@@ -168,10 +170,13 @@ def update_factorized(model: ConditionClassifier, optimizer: torch.optim.Optimiz
                       expert: LabeledPairs | None = None) -> dict[str, float]:
     """RL_f: one rollout, ``cfg.epochs`` passes; the ratio is over the visited nodes of each step."""
 
+    device = device_of(model)
+    images = torch.from_numpy(batch.images).to(device)  # the rollout's images cross to the device once
+
     def forward(mb):
-        visited = torch.from_numpy(batch.visited[mb]).float()
-        logits, values = model.logits_and_value(torch.from_numpy(batch.images[mb]))
-        new_log_p = factorized_log_prob(logits, torch.from_numpy(batch.decisions[mb]), visited)
+        visited = torch.from_numpy(batch.visited[mb]).to(device).float()
+        logits, values = model.logits_and_value(images[torch.from_numpy(mb).to(device)])
+        new_log_p = factorized_log_prob(logits, torch.from_numpy(batch.decisions[mb]).to(device), visited)
         return new_log_p, node_entropy(logits, visited), values
 
     return _run_epochs(model, optimizer, batch, cfg, rng, precision, expert, forward)
@@ -182,12 +187,15 @@ def update_expanded(model: ConditionClassifier, optimizer: torch.optim.Optimizer
                     expert: LabeledPairs | None = None) -> dict[str, float]:
     """RL_b: the same loss with one row per decision and the critic V(s, q)."""
 
+    device = device_of(model)
+    images = torch.from_numpy(batch.images).to(device)  # the rollout's images cross to the device once
+
     def forward(mb):
-        logits, values = model.pair_logits_and_value(torch.from_numpy(batch.images[mb]),
-                                                     torch.from_numpy(batch.query_ids[mb]))
+        logits, values = model.pair_logits_and_value(images[torch.from_numpy(mb).to(device)],
+                                                     torch.from_numpy(batch.query_ids[mb]).to(device))
         logits = logits.unsqueeze(1)  # one "node" per row
-        decisions = torch.from_numpy(batch.decisions[mb]).unsqueeze(1)
-        ones = torch.ones(decisions.shape)
+        decisions = torch.from_numpy(batch.decisions[mb]).to(device).unsqueeze(1)
+        ones = torch.ones(decisions.shape, device=device)
         return factorized_log_prob(logits, decisions, ones), node_entropy(logits, ones), values
 
     return _run_epochs(model, optimizer, batch, cfg, rng, precision, expert, forward)

@@ -26,19 +26,22 @@ def cpu_has_native_bf16() -> bool:
     return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
-def resolve_precision(precision: str) -> str:
-    """``auto`` -> ``bf16`` where the CPU has native bf16, else ``fp32``."""
+def resolve_precision(precision: str, device: torch.device | None = None) -> str:
+    """``auto`` -> ``bf16`` where the device runs it natively (a CPU with AMX or AVX512-BF16, a CUDA
+    GPU that supports bf16), else ``fp32``."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     if precision == "auto":
+        if device is not None and device.type == "cuda":
+            return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
         return "bf16" if cpu_has_native_bf16() else "fp32"
     return precision
 
 
-def autocast(precision: str) -> contextlib.AbstractContextManager:
-    """The autocast context for a resolved precision (a no-op for fp32)."""
+def autocast(precision: str, device_type: str = "cpu") -> contextlib.AbstractContextManager:
+    """The autocast context for a resolved precision on ``device_type`` (a no-op for fp32)."""
     if precision == "bf16":
-        return torch.autocast("cpu", dtype=torch.bfloat16)
+        return torch.autocast(device_type, dtype=torch.bfloat16)
     return contextlib.nullcontext()
 
 
@@ -53,6 +56,7 @@ def inference_threads(n: int = 1):
         torch.set_num_threads(before)
 
 
-def prepare_model(model: torch.nn.Module) -> torch.nn.Module:
-    """channels_last conv weights: the layout oneDNN's fast conv kernels want."""
-    return model.to(memory_format=torch.channels_last)
+def prepare_model(model: torch.nn.Module, device: torch.device | None = None) -> torch.nn.Module:
+    """On ``device`` (default: where it is), with channels_last conv weights: the layout oneDNN's
+    (and cuDNN's) fast conv kernels want."""
+    return model.to(device, memory_format=torch.channels_last)

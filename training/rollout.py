@@ -27,6 +27,7 @@ from cerl_deploy.tasks import make_env
 from cerl_deploy.executor import Executor, TickResult
 from cerl_deploy.tree import TreeSpec
 from training.buffers import DecisionBuffer, FactorizedBuffer
+from training.device import device_of
 from training.model import ConditionClassifier
 from training.precision import inference_threads
 
@@ -97,7 +98,8 @@ class RolloutRunner:
         self._discounted = np.zeros(self.num_envs)
 
     def _sample(self, logits: torch.Tensor) -> tuple[np.ndarray, torch.Tensor]:
-        log_p = torch.log_softmax(logits.float(), dim=-1)
+        # sampled on the host with the host generator: the same draws on every device
+        log_p = torch.log_softmax(logits.float().cpu(), dim=-1)
         decisions = torch.bernoulli(log_p[..., 1].exp(), generator=self.generator).bool()
         node_log_p = log_p.gather(-1, decisions.long().unsqueeze(-1)).squeeze(-1)
         return decisions.numpy(), node_log_p
@@ -145,20 +147,21 @@ class RolloutRunner:
         """RL_f: ``steps`` vector steps -> (FactorizedBatch, EpisodeStats)."""
         buf = FactorizedBuffer(steps, self.num_envs, self.obs.shape[1:], len(self.spec.vocabulary))
         stats = EpisodeStats()
+        device = device_of(model)  # observations cross to it, decisions and values come back to numpy
         for t in range(steps):
-            logits, values = model.logits_and_value(torch.from_numpy(self.obs))
+            logits, values = model.logits_and_value(torch.from_numpy(self.obs).to(device))
             decisions, node_log_p = self._sample(logits)
             actions, visited, _ = self.driver.tick_all(decisions)
             buf.images[t], buf.decisions[t], buf.visited[t] = self.obs, decisions, visited
             buf.log_probs[t] = (node_log_p * torch.from_numpy(visited)).sum(-1).numpy()
-            buf.values[t] = values.float().numpy()
+            buf.values[t] = values.float().cpu().numpy()
             rewards, done, time_limited, final_obs = self._step_envs(actions, stats)
             if final_obs is not None:  # bootstrap time limits: the state after them still has value
-                _, final_values = model.logits_and_value(torch.from_numpy(final_obs))
-                rewards[time_limited] += self.gamma * final_values.float().numpy()
+                _, final_values = model.logits_and_value(torch.from_numpy(final_obs).to(device))
+                rewards[time_limited] += self.gamma * final_values.float().cpu().numpy()
             buf.rewards[t], buf.dones[t] = rewards, done
-        _, last_values = model.logits_and_value(torch.from_numpy(self.obs))
-        return buf.finish(last_values.float().numpy(), self.gamma, lam), stats
+        _, last_values = model.logits_and_value(torch.from_numpy(self.obs).to(device))
+        return buf.finish(last_values.float().cpu().numpy(), self.gamma, lam), stats
 
     @torch.no_grad()
     @inference_threads()
@@ -166,21 +169,22 @@ class RolloutRunner:
         """RL_b: ``steps`` vector steps expanded into one transition per decision."""
         buf = DecisionBuffer(self.num_envs)
         stats = EpisodeStats()
+        device = device_of(model)  # observations cross to it, decisions and values come back to numpy
         q_first = self.driver.first_query
         for _ in range(steps):
-            logits, values = model.logits_and_query_values(torch.from_numpy(self.obs))
+            logits, values = model.logits_and_query_values(torch.from_numpy(self.obs).to(device))
             decisions, node_log_p = self._sample(logits)
-            values = values.float().numpy()
+            values = values.float().cpu().numpy()
             actions, _, results = self.driver.tick_all(decisions)
             for i, result in enumerate(results):
                 for v in result.visits:
                     buf.add(i, self.obs[i], v.query_id, v.decision, float(node_log_p[i, v.query_id]), float(values[i, v.query_id]))
             rewards, done, time_limited, final_obs = self._step_envs(actions, stats)
             if final_obs is not None:
-                _, final_values = model.logits_and_query_values(torch.from_numpy(final_obs))
-                rewards[time_limited] += self.gamma * final_values[:, q_first].float().numpy()
+                _, final_values = model.logits_and_query_values(torch.from_numpy(final_obs).to(device))
+                rewards[time_limited] += self.gamma * final_values[:, q_first].float().cpu().numpy()
             for i in range(self.num_envs):
                 if buf.rows[i]:  # a tick that visits no condition has no decision to credit
                     buf.end_step(i, float(rewards[i]), bool(done[i]))
-        _, last_values = model.logits_and_query_values(torch.from_numpy(self.obs))
-        return buf.finish(last_values[:, q_first].float().numpy(), self.gamma, lam), stats
+        _, last_values = model.logits_and_query_values(torch.from_numpy(self.obs).to(device))
+        return buf.finish(last_values[:, q_first].float().cpu().numpy(), self.gamma, lam), stats

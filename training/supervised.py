@@ -13,6 +13,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from training.device import device_of
 from training.early_stopping import EarlyStopping
 from training.model import ConditionClassifier
 from training.precision import autocast
@@ -72,13 +73,15 @@ class SupervisedConfig:
 
 def pair_logits(model: ConditionClassifier, images: np.ndarray | torch.Tensor, query_ids: np.ndarray | torch.Tensor) -> torch.Tensor:
     """Logits ``[B, 2]`` of each image for its own query."""
-    logits, _ = model.pair_logits_and_value(torch.as_tensor(images), torch.as_tensor(query_ids))
+    device = device_of(model)
+    logits, _ = model.pair_logits_and_value(torch.as_tensor(images, device=device), torch.as_tensor(query_ids, device=device))
     return logits.float()
 
 
 def pair_cross_entropy(model: ConditionClassifier, pairs: LabeledPairs) -> torch.Tensor:
     """Mean cross-entropy against the expert labels (the L_ER term of CERL, and BC's loss)."""
-    return F.cross_entropy(pair_logits(model, pairs.images, pairs.query_ids), torch.as_tensor(pairs.labels).long())
+    labels = torch.as_tensor(pairs.labels, device=device_of(model)).long()
+    return F.cross_entropy(pair_logits(model, pairs.images, pairs.query_ids), labels)
 
 
 def split_811(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -125,9 +128,9 @@ def evaluate_pairs(model: ConditionClassifier, pairs: LabeledPairs, precision: s
     loss, correct = 0.0, 0
     for start in range(0, len(pairs), batch_size):
         part = pairs.take(np.arange(start, min(start + batch_size, len(pairs))))
-        with autocast(precision):
+        with autocast(precision, device_of(model).type):
             logits = pair_logits(model, part.images, part.query_ids)
-        labels = torch.as_tensor(part.labels).long()
+        labels = torch.as_tensor(part.labels, device=device_of(model)).long()
         loss += F.cross_entropy(logits, labels, reduction="sum").item()
         correct += int((logits.argmax(-1) == labels).sum())
     return loss / len(pairs), correct / len(pairs)
@@ -165,7 +168,7 @@ def fit_supervised(model: ConditionClassifier, pairs: LabeledPairs, cfg: Supervi
         order = rng.permutation(len(train))
         for start in range(0, len(train), cfg.batch_size):
             batch = train.take(order[start:start + cfg.batch_size])
-            with autocast(precision):
+            with autocast(precision, device_of(model).type):
                 loss = pair_cross_entropy(model, batch)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
