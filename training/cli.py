@@ -52,9 +52,18 @@ from training.precision import PRECISIONS  # noqa: E402
               help="Stop a PPO iteration's updates once approx-KL passes 1.5x this (default: never).")
 @options.eval_interval
 @click.option("--eval-episodes", type=click.IntRange(min=1), default=None)
+@click.option("--stop-at-success", type=click.FloatRange(0, 100), default=None, metavar="PCT",
+              help="RL: stop once the evaluation success rate reaches PCT percent --stop-evals times in a row "
+                   "(default: never).")
+@click.option("--stop-evals", type=click.IntRange(min=1), default=None, metavar="K",
+              help="Evaluations in a row at or above --stop-at-success needed to stop (default 1).")
+@click.option("--stop-patience", type=click.IntRange(min=1), default=None, metavar="N",
+              help="RL: stop after N evaluations without a new best model (default: never).")
 @click.option("--sup-epochs", type=click.IntRange(min=1), default=None, help="Maximum supervised epochs.")
 @click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True)
 @options.threads
+@click.option("--device", default="auto", show_default=True, metavar="auto|cpu|cuda[:N]",
+              help="torch device for training: auto = cuda when available, else cpu.")
 @click.option("--expert", type=click.Choice(EXPERTS), default="oracle", show_default=True,
               help="oracle: the env's ground truth; vlm: an OpenAI-compatible server (--vlm-base-url, --vlm-model).")
 @noise_options
@@ -105,7 +114,15 @@ def format_report(report: dict) -> str:
         f"  parameters           {report['parameter_count']:,}" + _deployed(report),
         f"  labels spent         {report['labels_spent']}",
         *_usage_lines(report),
+        *_stop_lines(report),
     ])
+
+
+def _stop_lines(report: dict) -> list[str]:
+    if not report.get("stopped_early"):
+        return []
+    return [f"  stopped early        at iteration {report['stop_iteration']} ({report['stop_env_steps']:,} env steps): "
+            f"{report['stop_reason']}"]
 
 
 def _deployed(report: dict) -> str:

@@ -66,6 +66,12 @@ class Profile:
     """GAE's lambda."""
     normalize_rewards: bool = False
     """Divide PPO rewards by the running std of the discounted return (gymnasium's NormalizeReward)."""
+    stop_at_success: float | None = None
+    """End PPO early once the evaluation success rate (percent) reaches this (None: never; off in both profiles)."""
+    stop_evals: int = 1
+    """Evaluations in a row at or above ``stop_at_success`` needed to stop."""
+    stop_patience: int | None = None
+    """End PPO after this many evaluations without a new best model (None: never; off in both profiles)."""
 
     def budget(self, task: str) -> int:
         return task_values(task, self.name).budget
@@ -156,6 +162,14 @@ class TrainArgs:
     """Continue the run in ``out`` from its last checkpoint (labels already bought are reused)."""
     tensorboard: bool = True
     """Also write TensorBoard event files (``out/tensorboard``) when the tensorboard package is installed."""
+    stop_at_success: float | None = None
+    """Stop PPO once this evaluation success rate (percent) is reached ``stop_evals`` times in a row (RL methods)."""
+    stop_evals: int | None = None
+    """Consecutive evaluations at or above ``stop_at_success`` needed to stop (default: the profile's, 1)."""
+    stop_patience: int | None = None
+    """Stop PPO after this many evaluations without a new best model (RL methods)."""
+    device: str = "auto"
+    """torch device: ``auto`` (CUDA when available, else the CPU), ``cpu``, ``cuda`` or ``cuda:N``."""
 
     def resolved(self) -> "ResolvedArgs":
         if self.method not in METHODS:
@@ -182,6 +196,14 @@ class TrainArgs:
         if self.minibatch_size is not None and self.num_minibatches is not None:
             raise ValueError("give --minibatch-size or --minibatches, not both")
         pick = lambda mine, default: default if mine is None else mine  # noqa: E731
+        stop_at_success = pick(self.stop_at_success, profile.stop_at_success)
+        stop_patience = pick(self.stop_patience, profile.stop_patience)
+        if method in ("bc", "dagger") and (stop_at_success is not None or stop_patience is not None):
+            raise ValueError(f"--stop-at-success and --stop-patience apply to RL methods, not {method}")
+        if self.stop_evals is not None and stop_at_success is None:
+            raise ValueError("--stop-evals needs --stop-at-success")
+        if stop_at_success is not None and not 0 <= stop_at_success <= 100:
+            raise ValueError(f"--stop-at-success is a percentage from 0 to 100, got {stop_at_success}")
         sup = replace(profile.supervised, epochs=pick(self.sup_epochs, profile.supervised.epochs))
         return ResolvedArgs(
             task=self.task, method=method, requested_method=self.method, init=init, er_coef=er,
@@ -200,7 +222,8 @@ class TrainArgs:
             supervised=sup, dagger=profile.dagger(self.task), precision=self.precision, threads=self.threads,
             expert=self.expert, expert_noise=self.expert_noise,
             expert_noise_query=tuple((str(q), float(r)) for q, r in self.expert_noise_query), vlm=self.vlm,
-            tensorboard=self.tensorboard,
+            tensorboard=self.tensorboard, stop_at_success=stop_at_success,
+            stop_evals=pick(self.stop_evals, profile.stop_evals), stop_patience=stop_patience, device=self.device,
         )
 
 
@@ -238,6 +261,10 @@ class ResolvedArgs:
     expert_noise_query: tuple[tuple[str, float], ...] = ()
     vlm: VLMConfig | None = None
     tensorboard: bool = True
+    stop_at_success: float | None = None
+    stop_evals: int = 1
+    stop_patience: int | None = None
+    device: str = "auto"
 
     @property
     def label_noise(self) -> LabelNoise:

@@ -75,6 +75,7 @@ def train_on_frames(frames_dir: Path, spec: TreeSpec, settings: dict, progress: 
 
     from training.checkpoint import Checkpoint
     from training.config import TrainArgs
+    from training.device import resolve_device
     from training.model import ClassifierConfig, ConditionClassifier, parameter_count
     from training.precision import prepare_model, resolve_precision
     from training.run_files import MetricsLog
@@ -89,6 +90,7 @@ def train_on_frames(frames_dir: Path, spec: TreeSpec, settings: dict, progress: 
         cfg = args.resolved()
     except ValueError as exc:
         raise CerlError(str(exc)) from None
+    device = resolve_device(cfg.device)  # before anything is written
     if pairs.images.shape[1:3] != (cfg.image_size, cfg.image_size):
         pairs.images = resize_batch(pairs.images, cfg.image_size)  # the deployment resize
     out = Path(cfg.out)
@@ -99,8 +101,9 @@ def train_on_frames(frames_dir: Path, spec: TreeSpec, settings: dict, progress: 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    precision = resolve_precision(cfg.precision)
-    model = prepare_model(ConditionClassifier(ClassifierConfig(vocab_size=len(spec.vocabulary), image_size=cfg.image_size)))
+    precision = resolve_precision(cfg.precision, device)
+    model = prepare_model(ConditionClassifier(ClassifierConfig(vocab_size=len(spec.vocabulary), image_size=cfg.image_size)),
+                          device)
     split = GrowingSplit()
     rng = np.random.default_rng([cfg.seed, 0xB0])
     log = MetricsLog(out / "metrics.jsonl", t0)

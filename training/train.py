@@ -14,7 +14,9 @@ Run folder (``--out``)::
     model.pt             the final checkpoint (training.checkpoint format)
     report.json          the final metrics (``success_ci95``: the success rate's 95% Wilson interval;
                          ``parameter_count`` counts the critic, which only training uses;
-                         ``deployed_parameter_count`` what the exported model computes);
+                         ``deployed_parameter_count`` what the exported model computes; RL runs:
+                         ``stopped_early``, and when true ``stop_reason``, ``stop_iteration``,
+                         ``stop_env_steps``, ``stop_best_iteration``);
                          learning_curve.png the evaluation curve
     expert_usage.json    with ``--expert vlm``: requests, tokens and cost, summed over resumed runs
                          (saved before each request is sent and at every answer, before its label
@@ -37,7 +39,9 @@ Metric names (fixed), by ``phase``:
   evaluation iterations (and the iteration-0 row of an initialized run) also
   ``eval/success_rate``, ``eval/decision_accuracy``, ``eval/distinct_decision_accuracy`` (over
   distinct image-query pairs), ``eval/mean_return``, ``eval/mean_length``,
-  ``eval/inference_s_per_episode``, ``eval/episodes``;
+  ``eval/inference_s_per_episode``, ``eval/episodes``; the evaluation at which ``--stop-at-success``
+  or ``--stop-patience`` ended PPO early also ``stop/reason`` (``success_threshold`` or
+  ``no_improvement``), ``stop/early`` (1) and ``stop/best_iteration``;
 - ``final``: ``labels_spent`` and the ``eval/`` names.
 
 With ``--expert vlm`` the ``final`` row (and the ``expert_failure`` row, with ``error``, when the
@@ -79,6 +83,8 @@ from cerl_deploy.errors import CerlError, ExpertUnavailable
 from cerl_deploy.tree import TreeSpec
 from training.checkpoint import Checkpoint
 from training.config import ResolvedArgs, TrainArgs
+from training.device import resolve_device
+from training.early_stopping import EvaluationStopping
 from training.evaluate import EvalResult, evaluate
 from cerl_deploy import experts
 from cerl_deploy.experts import Expert
@@ -100,7 +106,7 @@ def default_tree(task: str) -> Path:
 
 # Settings a resumed run may change: where things are and how hard to push the server, not what
 # is labelled or trained. Of the VLM settings, only the model and the prompt must stay the same.
-_RESUMABLE = ("out", "threads", "vlm", "tensorboard")
+_RESUMABLE = ("out", "threads", "vlm", "tensorboard", "device")
 _VLM_FIXED = ("model", "prompt_file")
 
 
@@ -116,7 +122,7 @@ def changed_settings(before: dict, now: dict) -> list[str]:
 
 
 # Settings added after run folders were first written, with the behaviour of the versions before.
-_BEFORE_ADDED = {"normalize_rewards": False, "value_loss": "mse"}
+_BEFORE_ADDED = {"normalize_rewards": False, "value_loss": "mse", "stop_evals": 1, "device": "auto"}
 
 
 def _differs(before: dict, now: dict, key: str) -> bool:
@@ -148,6 +154,7 @@ def _write_config(cfg: ResolvedArgs, tree: TreeSpec, out: Path, resume: bool) ->
 
 def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool = True) -> dict:
     cfg = args.resolved()
+    device = resolve_device(cfg.device)  # before anything is written: a missing GPU is a one-line error
     out = Path(cfg.out)
     spec = TreeSpec.load(tree_path or default_tree(cfg.task))
     expert = run_expert(cfg, spec)  # checks the noise queries and the prompt before anything is written
@@ -160,10 +167,10 @@ def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool =
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
-        precision = resolve_precision(cfg.precision)
+        precision = resolve_precision(cfg.precision, device)
         model = prepare_model(ConditionClassifier(ClassifierConfig(
             vocab_size=len(spec.vocabulary), image_size=cfg.image_size,
-            critic="image_query" if cfg.method == "rl_b" else "image")))
+            critic="image_query" if cfg.method == "rl_b" else "image")), device)
         tensorboard = cfg.tensorboard and tensorboard_available()
         if cfg.tensorboard and not tensorboard and progress:
             print("note: the tensorboard package is not installed, so no event files are written "
@@ -185,10 +192,11 @@ def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool =
             log.write(phase="expert_failure", labels_spent=session.spent, error=str(exc), **usage.metrics())
             raise ExpertUnavailable(f"{exc}. The {session.spent} labels bought so far are kept in "
                                     f"{store.path}; rerun with --resume to continue without paying for them again") from None
+        stop = {}
         if cfg.uses_rl:
-            _rl_phase(cfg, spec, model, expert_pairs, session, log, out, precision, progress, args.resume)
+            stop = _rl_phase(cfg, spec, model, expert_pairs, session, log, out, precision, progress, args.resume)
         result = evaluate(model, spec, cfg.task, cfg.image_size, cfg.eval_episodes, pool=1)
-        report = _final_report(cfg, model, result, session)
+        report = {**_final_report(cfg, model, result, session), **stop}
         report.update(usage.report())
         log.write(phase="final", labels_spent=session.spent, **result.metrics(), **usage.metrics())
     Checkpoint(model, spec.vocabulary, spec, cfg.task, cfg.requested_method, report).save(out / "model.pt")
@@ -400,7 +408,7 @@ def _store_pairs(session: LabelingSession, spec: TreeSpec) -> LabeledPairs | Non
 
 # --- RL: PPO over the factorized policy (rl_f) or the expanded baseline (rl_b) ----------------------
 def _rl_phase(cfg: ResolvedArgs, spec, model, expert_pairs, session, log: MetricsLog, out: Path, precision: str,
-              progress: bool, resume: bool) -> None:
+              progress: bool, resume: bool) -> dict:
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, eps=1e-5)
     start, env_steps = 0, 0
     state_path = out / "state.pt"
@@ -439,8 +447,11 @@ def _rl_phase(cfg: ResolvedArgs, spec, model, expert_pairs, session, log: Metric
     if start == 0 and cfg.init != "none":  # the starting point of the curve: the imitation policy
         log.write(phase="rl", iteration=0, env_steps=0, labels_spent=session.spent,
                   **evaluate(model, spec, cfg.task, cfg.image_size, cfg.eval_episodes).metrics())
+    stopping = _stopping(cfg).replay(state.extra.get("evaluations", []) if start else [])
     try:
         for iteration in range(start, cfg.iterations):
+            if stopping.reason is not None:  # a resumed run that had already stopped
+                break
             lr = cfg.lr * (1 - iteration / cfg.iterations) if cfg.anneal_lr else cfg.lr
             for group in optimizer.param_groups:
                 group["lr"] = lr
@@ -456,11 +467,35 @@ def _rl_phase(cfg: ResolvedArgs, spec, model, expert_pairs, session, log: Metric
                 row.update(evaluate(model, spec, cfg.task, cfg.image_size, cfg.eval_episodes).metrics())
                 bar.set_postfix(sps=f"{sps:.0f}", success=f"{row['eval/success_rate']:.2f}",
                                 acc=f"{row['eval/decision_accuracy']:.3f}")
+                reason = stopping.update(iteration + 1, row["eval/success_rate"], row["eval/decision_accuracy"])
+                if reason is not None and iteration + 1 < cfg.iterations:
+                    row.update({"stop/reason": reason, "stop/early": 1, "stop/best_iteration": stopping.best_iteration})
                 Checkpoint(model, spec.vocabulary, spec, cfg.task, cfg.requested_method,
                            extra={"optimizer": optimizer.state_dict(), "iteration": iteration + 1,
-                                  "env_steps": env_steps, **runner.state()}).save(state_path)
+                                  "env_steps": env_steps, "evaluations": [list(e) for e in stopping.evaluations],
+                                  **runner.state()}).save(state_path)
             log.write(**row)
             bar.update(1)
     finally:
         bar.close()
         vec.close()
+    return _stop_report(cfg, stopping, env_steps)
+
+
+def _stopping(cfg: ResolvedArgs) -> EvaluationStopping:
+    threshold = None if cfg.stop_at_success is None else cfg.stop_at_success / 100
+    return EvaluationStopping(threshold, cfg.stop_evals, cfg.stop_patience)
+
+
+def _stop_report(cfg: ResolvedArgs, stopping: EvaluationStopping, env_steps: int) -> dict:
+    """``report.json``'s stopping keys: whether a rule ended PPO before ``cfg.iterations``, which, and when.
+
+    The model kept is the last one, the model of the evaluation that stopped the run, not the best
+    evaluated one: the evaluation episodes are the ones the report scores, so picking the best of
+    them would select on the test set and overstate the final success rate.
+    """
+    early = stopping.stopped_at is not None and stopping.stopped_at < cfg.iterations
+    if not early:
+        return {"stopped_early": False}
+    return {"stopped_early": True, "stop_reason": stopping.reason, "stop_iteration": stopping.stopped_at,
+            "stop_env_steps": env_steps, "stop_best_iteration": stopping.best_iteration}
