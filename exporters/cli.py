@@ -105,6 +105,8 @@ def _needs_train_extra():
               help="Single-image calls per model for the int8/fp32 speed ratio (0: skip).")
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
               help="onnxruntime intra-op threads for the speed measurement.")
+@click.option("--device", default="cpu", show_default=True, metavar="auto|cpu|cuda[:N]",
+              help="torch device of the parity check's reference (auto = cuda when available).")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the report as JSON.")
 @click.option("--verify-bundle", "verify_path", type=click.Path(dir_okay=False),
               help="Only verify an existing .cerl bundle and print its manifest.")
@@ -112,7 +114,7 @@ def _needs_train_extra():
 def main(checkpoint: str | None, output: str | None, quantize: str | None, bundle_path: str | None,
          parity_samples: int, calibration_samples: int, env_name: str | None, no_label_store: bool,
          atol: float, min_agreement: float, probe_samples: int, bench_repeats: int, threads: int,
-         json_path: str | None, verify_path: str | None) -> None:
+         device: str, json_path: str | None, verify_path: str | None) -> None:
     """Export a cerl checkpoint to a verified, self-contained ONNX model."""
     if verify_path is not None:
         if checkpoint is not None:
@@ -125,14 +127,14 @@ def main(checkpoint: str | None, output: str | None, quantize: str | None, bundl
            parity_samples=parity_samples, calibration_samples=calibration_samples, env_name=env_name,
            use_label_store=not no_label_store, atol=atol, min_agreement=min_agreement,
            probe_samples=probe_samples, bench_repeats=bench_repeats, threads=threads, json_path=json_path,
-           echo=click.echo)
+           echo=click.echo, device=device)
 
 
 def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize: str | None = None,
            bundle_path: str | Path | None = None, parity_samples: int = 256, calibration_samples: int = 256,
            env_name: str | None = None, use_label_store: bool = True, atol: float = 1e-5,
            min_agreement: float = 0.99, probe_samples: int = 32, bench_repeats: int = 300, threads: int = 1,
-           json_path: str | Path | None = None, echo=print) -> dict:
+           json_path: str | Path | None = None, echo=print, device: str = "cpu") -> dict:
     """The whole of ``cerl-export`` as a function; returns the report as plain data (and writes
     it to ``json_path`` when given)."""
     # Heavy imports here, so `--help` and argument errors stay instant.
@@ -142,7 +144,9 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
         from exporters.parity import check_parity, onnx_probs, session
         from exporters.quantize import QuantConfig, evaluate_int8, op_histogram, quantize_int8, record_check
         from training.checkpoint import Checkpoint
+        from training.device import resolve_device
 
+    torch_device = resolve_device(device)  # a missing GPU is a one-line error before any work
     ckpt_path = Path(checkpoint)
     if ckpt_path.is_dir():
         raise CerlError(f"{ckpt_path}: is a directory, expected a checkpoint file (model.pt)")
@@ -181,7 +185,7 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
         t0 = time.perf_counter()
         export_onnx(ck, tmp)
         export_s = time.perf_counter() - t0
-        parity = check_parity(ck.model, tmp, evaluation.images, atol=atol)
+        parity = check_parity(ck.model, tmp, evaluation.images, atol=atol, device=torch_device)
         if not parity.passed:
             raise ExportError(f"{out}: parity check failed, model not written: {parity.line()}")
         _runtime_accepts_model(tmp, ck.tree, shown=out)

@@ -4,10 +4,17 @@ Parity (the export gate): on real observations, the largest absolute difference 
 between onnxruntime and torch must be at most ``atol`` (1e-5) and every greedy decision
 (``p >= 0.5``, the runtime's rule) must be identical. The graph is run once with a batch of one
 and then in larger batches, so the dynamic batch axis is exercised too.
+
+The torch side runs on the CPU by default; ``device`` (``cerl-export --device``) runs it on a GPU
+instead, with TF32 off (cuDNN's default TF32 convolutions differ from fp32 by about 1e-3, which is
+the GPU's rounding, not the export's). The onnxruntime side stays on the CPU provider, the one a
+bundle runs on by default.
 """
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -18,6 +25,7 @@ import onnxruntime as ort
 import torch
 
 from exporters.onnx_export import INPUT_NAME, ExportError, first_line
+from training.device import device_of
 from training.model import ConditionClassifier
 
 THRESHOLD = 0.5
@@ -67,11 +75,30 @@ def onnx_probs(sess: ort.InferenceSession, images: np.ndarray, batch_size: int =
 
 
 @torch.no_grad()
-def torch_probs(model: ConditionClassifier, images: np.ndarray, batch_size: int = 64) -> np.ndarray:
-    model.eval()
-    out = [model.probs(torch.from_numpy(np.ascontiguousarray(images[s:s + batch_size]))).float().numpy()
-           for s in range(0, len(images), batch_size)]
+def torch_probs(model: ConditionClassifier, images: np.ndarray, batch_size: int = 64,
+                device: torch.device | str = "cpu") -> np.ndarray:
+    """p(true) ``[N, V]`` from the torch model on ``device`` (a copy goes there; ``model`` stays put)."""
+    device = torch.device(device)
+    on_device = model if device == device_of(model) else copy.deepcopy(model).to(device)
+    on_device.eval()
+    with _exact_fp32(device):
+        out = [on_device.probs(torch.from_numpy(np.ascontiguousarray(images[s:s + batch_size])).to(device))
+               .float().cpu().numpy() for s in range(0, len(images), batch_size)]
     return np.concatenate(out, axis=0)
+
+
+@contextlib.contextmanager
+def _exact_fp32(device: torch.device):
+    """TF32 off on CUDA for the block: the reference must be fp32 arithmetic."""
+    if device.type != "cuda":
+        yield
+        return
+    before = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
+    try:
+        yield
+    finally:
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = before
 
 
 def agreement(reference: np.ndarray, candidate: np.ndarray, threshold: float = THRESHOLD) -> tuple[float, int, int]:
@@ -106,9 +133,12 @@ class ParityReport:
 
     near_threshold: int = 0
     """Flipped decisions whose torch p(true) lies within ``atol`` of the threshold (ties)."""
+    torch_device: str = "cpu"
+    """Where the torch reference ran."""
 
     def line(self) -> str:
-        text = (f"parity vs torch on {self.samples} observations: max |p_onnx - p_torch| {self.max_abs_diff:.2e} "
+        where = "" if self.torch_device == "cpu" else f" ({self.torch_device})"
+        text = (f"parity vs torch{where} on {self.samples} observations: max |p_onnx - p_torch| {self.max_abs_diff:.2e} "
                 f"(limit {self.atol:.0e}), greedy decisions identical {100 * self.decision_agreement:.2f}% "
                 f"({self.agreeing}/{self.pairs})")
         if self.near_threshold:
@@ -121,11 +151,11 @@ class ParityReport:
 
 
 def check_parity(model: ConditionClassifier, onnx_model: str | Path | bytes, images: np.ndarray, *,
-                 atol: float = PARITY_ATOL, batch_size: int = 64) -> ParityReport:
-    """Compare onnxruntime against torch on ``images``; the caller decides what failing means."""
+                 atol: float = PARITY_ATOL, batch_size: int = 64, device: torch.device | str = "cpu") -> ParityReport:
+    """Compare onnxruntime against torch (on ``device``) on ``images``; the caller decides what failing means."""
     if len(images) == 0:
         raise ExportError("parity needs at least one observation")
-    reference = torch_probs(model, images, batch_size)
+    reference = torch_probs(model, images, batch_size, device)
     got = onnx_probs(session(onnx_model), images, batch_size)
     if got.shape != reference.shape or got.dtype != np.float32:
         raise ExportError(f"the ONNX model returned {got.dtype}{list(got.shape)}, torch {list(reference.shape)}")
@@ -136,7 +166,7 @@ def check_parity(model: ConditionClassifier, onnx_model: str | Path | bytes, ima
     flipped = decisions(reference) != decisions(got)
     near = int((flipped & (np.abs(reference - THRESHOLD) <= atol)).sum())
     return ParityReport(samples=len(images), pairs=pairs, max_abs_diff=diff, decision_agreement=frac,
-                        agreeing=agreeing, atol=atol, near_threshold=near)
+                        agreeing=agreeing, atol=atol, near_threshold=near, torch_device=str(torch.device(device)))
 
 
 def single_image_latency(models: Sequence[str | Path | bytes], images: np.ndarray, *, threads: int = 1,
