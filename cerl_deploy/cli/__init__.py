@@ -11,12 +11,14 @@ temporary file from ``mkstemp`` would otherwise stay 0600).
 from __future__ import annotations
 
 import contextlib
+import fnmatch
 import functools
 import os
 import signal
+import sys
 import threading
 from pathlib import Path
-from typing import Any, Callable, Iterator, TypeVar
+from typing import Any, Callable, Iterator, Mapping, Sequence, TypeVar
 
 import click
 
@@ -36,9 +38,36 @@ def _one_line(text: str) -> str:
     return " ".join(text.split())
 
 
+OptionGroups = Sequence[tuple[str, Sequence[str]]]
+"""``[(heading, [patterns]), ...]``: an option belongs to the first heading with a pattern (fnmatch)
+matching its parameter name (``vlm_*``) or one of its flags (``--vlm-*``)."""
+
+GENERAL = ("General", ("help", "version", "quiet", "json", "json_path"))
+"""Appended to every command's groups: the options every tool has."""
+
+OTHER = "Other options"
+"""The heading of options no group claims: they still show, and ``tests/test_cli_conventions.py``
+lists them so that a new option gets its heading."""
+
+
 class Command(click.Command):
-    """A click command whose usage errors are one line ``Error: ...``, exit code 2 (click's own
-    print the usage and a "Try --help" hint around it). Use as ``@click.command(cls=Command)``."""
+    """A click command with the project's conventions. Use as ``@click.command(cls=Command, ...)``.
+
+    - Usage errors are one line ``Error: ...``, exit code 2 (click's own print the usage and a
+      "Try --help" hint around it).
+    - ``option_groups=[("VLM", ["vlm_*"]), ...]``: ``--help`` lists the options under these headings
+      (in this order), matched by parameter name or flag; an option no group claims is listed under
+      "Other options". A table beside the decorators, so that adding an option never needs a
+      different decorator: a new ``--vlm-x`` joins "VLM" by its name alone.
+    - ``renamed={"--task": "--env"}``: an old spelling still works for one release; using it
+      prints one line ``deprecated: --task is now --env`` on stderr.
+    """
+
+    def __init__(self, *args: Any, option_groups: OptionGroups = (), renamed: Mapping[str, str] | None = None,
+                 **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.option_groups: list[tuple[str, tuple[str, ...]]] = [(t, tuple(p)) for t, p in option_groups]
+        self.renamed: dict[str, str] = dict(renamed or {})
 
     def make_context(self, info_name, args, parent=None, **extra):
         try:
@@ -46,11 +75,117 @@ class Command(click.Command):
         except click.UsageError as exc:
             raise UserError(_one_line(exc.format_message())) from None
 
+    def parse_args(self, ctx, args):
+        return super().parse_args(ctx, rename_flags(args, self.renamed))
+
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
         except click.UsageError as exc:
             raise UserError(_one_line(exc.format_message())) from None
+
+    def group_of(self, param: click.Parameter) -> str:
+        """The heading ``param`` is listed under in ``--help``."""
+        names = [param.name or "", *getattr(param, "opts", ()), *getattr(param, "secondary_opts", ())]
+        for title, patterns in [*self.option_groups, GENERAL]:
+            if any(fnmatch.fnmatchcase(name, pattern) for pattern in patterns for name in names):
+                return title
+        return OTHER
+
+    def format_options(self, ctx, formatter):
+        sections: dict[str, list[tuple[str, str]]] = {title: [] for title, _ in [*self.option_groups, GENERAL]}
+        sections[OTHER] = []
+        for param in self.get_params(ctx):
+            record = param.get_help_record(ctx)
+            if record is not None:
+                sections[self.group_of(param)].append(record)
+        for title, records in sections.items():
+            if records:
+                with formatter.section(title):
+                    formatter.write_dl(records)
+
+
+def rename_flags(args: Sequence[str], renamed: Mapping[str, str]) -> list[str]:
+    """``args`` with each old spelling in ``renamed`` (also as ``--old=value``) replaced by the new
+    one, and one deprecation line on stderr per old spelling used; nothing after ``--`` changes."""
+    out, warned = [], set()
+    for i, arg in enumerate(args):
+        if arg == "--":
+            return out + list(args[i:])
+        flag, eq, value = arg.partition("=")
+        if flag in renamed:
+            if flag not in warned:
+                click.echo(f"deprecated: {flag} is now {renamed[flag]} ({flag} goes in the next release)", err=True)
+                warned.add(flag)
+            arg = renamed[flag] + eq + value
+        out.append(arg)
+    return out
+
+
+def ungrouped_options(command: click.Command, ctx: click.Context | None = None) -> list[str]:
+    """The flags of ``command``'s options that no heading claims (listed under "Other options")."""
+    if not isinstance(command, Command):
+        return [p.opts[0] for p in command.params if isinstance(p, click.Option)]
+    ctx = ctx or click.Context(command)
+    return [p.opts[0] for p in command.get_params(ctx) if isinstance(p, click.Option) and not p.hidden
+            and command.group_of(p) == OTHER]
+
+
+def quiet_option(fn: F) -> F:
+    """``-q/--quiet``: no progress bars and no notes on stderr (the report itself is still printed)."""
+    return click.option("-q", "--quiet", is_flag=True, help="No progress bars or notes on stderr.")(fn)
+
+
+def json_option(what: str = "the report") -> Callable[[F], F]:
+    """``--json [PATH]``: ``what`` as JSON on stdout (the text report then goes to stderr), or into
+    the file PATH. Take the value with :func:`json_to_stdout`."""
+    return click.option("--json", "json_path", is_flag=False, flag_value="-", default=None, metavar="[PATH]",
+                        type=click.Path(dir_okay=False, allow_dash=True),
+                        help=f"Print {what} as JSON on stdout (the text goes to stderr), or write it to PATH.")
+
+
+def json_to_stdout(json_path: str | None) -> bool:
+    """Whether ``--json`` asked for JSON on stdout (no PATH given)."""
+    return json_path == "-"
+
+
+def emit_json(json_path: str | None, data: Any, echo: Callable[[str], None] = click.echo) -> None:
+    """Write ``data`` where ``--json`` said: stdout (one JSON document) or the file PATH (then
+    ``echo`` says so)."""
+    import json
+
+    if json_path is None:
+        return
+    if json_to_stdout(json_path):
+        click.echo(json.dumps(data, indent=2, ensure_ascii=False, default=str))
+    else:
+        write_json(json_path, data)
+        echo(f"wrote {json_path}")
+
+
+class _NoBar:
+    """What :func:`progress_bar` gives without tqdm: the same calls, nothing drawn."""
+
+    n = 0
+
+    def update(self, k: int = 1) -> None:
+        self.n += k
+
+    def close(self) -> None:
+        pass
+
+
+def progress_bar(total: int | None, desc: str, quiet: bool = False, unit: str = "it", initial: int = 0):
+    """A tqdm bar on stderr, off when stderr is not a terminal (``disable=None``: a log file gets no
+    carriage returns) or with ``--quiet``; without tqdm (a base install), no bar."""
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        bar = _NoBar()
+        bar.n = initial
+        return bar
+    return tqdm(total=total, desc=desc, unit=unit, initial=initial, disable=True if quiet else None, leave=False,
+                file=sys.stderr)
 
 
 class Interrupted(CerlError):

@@ -16,13 +16,13 @@ import click
 
 from cerl_deploy import MAX_IMAGE_SIZE
 from cerl_deploy.checker import check_tree
-from cerl_deploy.cli import (Command, Interrupted, check_output_path, interrupt_on_sigterm, load_bundle, probe_option,
-                             reports_errors, signal_name, version_option)
+from cerl_deploy.cli import (Command, Interrupted, check_output_path, emit_json, interrupt_on_sigterm, json_option,
+                             json_to_stdout, load_bundle, probe_option, progress_bar, quiet_option, reports_errors,
+                             signal_name, version_option)
 from cerl_deploy.tasks import TASKS, make_env, vlm_template
 from cerl_deploy.tasks.env_spec import env_options, pop_options, resolve_env
 from cerl_deploy.tasks.episodes import EVAL_SEED_BASE, AnswererStepper, RunReport, run_episodes
 from cerl_deploy.errors import CerlError, ExpertUnavailable, TreeCheckError
-from cerl_deploy.jsonio import write_json
 from cerl_deploy.profiling import PERCENTILES, format_latency_table
 from cerl_deploy.stats import format_percent_interval, wilson_interval
 from cerl_deploy.tree import TreeSpec
@@ -32,8 +32,19 @@ from cerl_deploy.experts.vlm.options import noise_from_options, noise_options, p
 
 DEFAULT_IMAGE_SIZE = 128
 
+OPTION_GROUPS = [
+    ("Tree and model", ("tree_path", "model_path", "bundle_path", "info", "probe_policy")),
+    ("Task/env", ("env_name", "env_kwargs", "obs_key", "image_from", "action_map", "success_key", "oracle",
+                  "max_steps", "image_size")),
+    ("Expert", ("expert", "expert_*")),
+    ("VLM", ("vlm_*",)),
+    ("Evaluation", ("episodes", "seed_base", "no_check")),
+    ("Runtime", ("mode", "threads", "threshold", "nan_policy", "node_profile")),
+    ("Output", ("trace_path", "rerun_path", "rerun_spawn")),
+]
 
-@click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
+
+@click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]}, option_groups=OPTION_GROUPS)
 @version_option("cerl-run")
 @click.option("--tree", "tree_path", type=click.Path(dir_okay=False), help="Behavior tree JSON.")
 @click.option("--model", "model_path", type=click.Path(dir_okay=False), help="Exported ONNX condition model.")
@@ -57,41 +68,50 @@ DEFAULT_IMAGE_SIZE = 128
               help=f"Env image size (expert mode, default {DEFAULT_IMAGE_SIZE}); a model fixes its own.")
 @click.option("--mode", type=click.Choice(["fused", "lazy"]), default="fused", show_default=True,
               help="fused: one model call per tick; lazy: one per visited condition.")
-@click.option("--threads", type=click.IntRange(min=0), default=None,
-              help="onnxruntime intra-op threads (default 1; 0 = one per physical core).")
+@click.option("--threads", type=click.IntRange(min=1), default=None,
+              help="onnxruntime intra-op threads (default 1).")
 @click.option("--threshold", type=click.FloatRange(0.0, 1.0), default=0.5, show_default=True,
               help="A condition is true when p(true) >= THRESHOLD.")
 @click.option("--nan-policy", type=click.Choice(["raise", "false", "true"]), default="raise", show_default=True,
               help="When the model gives NaN for a visited condition: stop with an error, or read it as "
                    "false / true (the ticks where that happened are counted in the report).")
-@click.option("--node-profile/--no-node-profile", default=True, show_default=True,
-              help="Time every condition node (py_trees then runs every tick; without it the runtime "
-                   "reuses remembered traversals, as an embedded runtime does).")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the report as JSON.")
+@click.option("--node-profile/--no-node-profile", default=False, show_default=True,
+              help="Time every condition node (py_trees then runs every tick, which adds its cost to the "
+                   "latency); off, the runtime reuses remembered traversals, as an embedded runtime does.")
+@json_option()
 @click.option("--trace", "trace_path", type=click.Path(dir_okay=False),
-              help="Write Chrome trace events (open in Perfetto).")
+              help="Write Chrome trace events (open in Perfetto; one span per condition with --node-profile).")
 @click.option("--rerun", "rerun_path", type=click.Path(dir_okay=False), help="Log every tick to a rerun .rrd file.")
 @click.option("--rerun-spawn", is_flag=True, help="Log every tick to a live rerun viewer.")
 @click.option("--no-check", is_flag=True,
               help="Skip cerl-check's proof before the first episode (it takes the conditions as "
                    "independent; a tree whose conditions exclude each other may fail it and still run).")
+@quiet_option
 @reports_errors
 def main(tree_path: str | None, model_path: str | None, bundle_path: str | None, info: bool, probe_policy: str,
          env_name: str | None,
          expert: str | None, expert_noise: float, expert_noise_query: tuple[str, ...], expert_seed: int,
          episodes: int, seed_base: int, image_size: int | None, mode: str,
          threads: int | None, threshold: float, nan_policy: str, node_profile: bool, json_path: str | None,
-         trace_path: str | None, rerun_path: str | None, rerun_spawn: bool, no_check: bool,
+         trace_path: str | None, rerun_path: str | None, rerun_spawn: bool, no_check: bool, quiet: bool,
          **vlm_settings) -> None:
     """Run greedy episodes and report success, decision accuracy, return, length and latency.
 
     Exit codes: 0 done, 1 the tree can tick into a dead end or two actions (found before the first
     episode, as cerl-check finds it), 2 bad input or an expert that could not answer.
+
+    \b
+    Examples:
+      cerl-run --tree examples/trees/numberline.json --env numberline --episodes 20
+      cerl-run --bundle numberline.cerl --episodes 100 --json report.json
+      cerl-run --bundle numberline.cerl --node-profile          # per-node latency table
+      cerl-run --bundle numberline.cerl --info                  # the model card
     """
     if info:
         _print_card(bundle_path)
         return
-    for path, option in ((json_path, "--json"), (trace_path, "--trace"), (rerun_path, "--rerun")):
+    for path, option in ((None if json_to_stdout(json_path) else json_path, "--json"), (trace_path, "--trace"),
+                         (rerun_path, "--rerun")):
         check_output_path(path, option)  # before any episode: not after they ran
     use_model = model_path is not None or bundle_path is not None
     own_env = pop_options(vlm_settings)
@@ -162,11 +182,15 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
             logger = RerunLogger(spec, save=rerun_path, spawn=rerun_spawn)
             stack.callback(logger.close)
             hooks.append(logger)
+        bar = progress_bar(episodes, "episodes", quiet, unit="episode")
+        stack.callback(bar.close)
+        hooks.append(lambda record: bar.update(record.episode - bar.n))  # the episodes finished before this tick
         report, stopped, stop_error = RunReport(spec=spec), None, ExpertUnavailable
         try:
             with interrupt_on_sigterm():
                 run_episodes(env, spec, decider, episodes, seed_base, check_oracle=graded and not unanswerable,
                              hooks=hooks, into=report)
+                bar.update(len(report.episodes) - bar.n)
         except ExpertUnavailable as exc:
             stopped = f"{exc} (VLM usage so far: {client.usage.summary()})" if client is not None else str(exc)
             if not report.episodes:
@@ -180,26 +204,25 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
                 raise Interrupted(f"{stopped} before the first episode finished") from None
 
     played = len(report.episodes)
-    click.echo(f"{env_name} | tree {spec.source} | {who} | {played}{f' of {episodes}' if stopped else ''} episodes "
+    say = click.echo if not json_to_stdout(json_path) else _echo_err  # stdout: the JSON alone
+    say(f"{env_name} | tree {spec.source} | {who} | {played}{f' of {episodes}' if stopped else ''} episodes "
                f"(seeds {seed_base}..{seed_base + played - 1}) | image {image_size}x{image_size}")
     if graded and unanswerable:
-        click.echo(f"note: {env_name}'s oracle cannot answer {unanswerable[0]!r}: no decision accuracy")
+        say(f"note: {env_name}'s oracle cannot answer {unanswerable[0]!r}: no decision accuracy")
     if runtime is not None and runtime.nan_ticks:
-        click.echo(f"note: in {runtime.nan_ticks} ticks the model gave NaN for a visited condition, read as "
+        say(f"note: in {runtime.nan_ticks} ticks the model gave NaN for a visited condition, read as "
                    f"{nan_policy} (--nan-policy)")
     if runtime is not None and not runtime.tree_matches_model:
-        click.echo("note: the tree differs from the one the model was exported with (matched by query text)")
-    click.echo(format_report(report, oracle_mode=not use_model and expert != "vlm"))
+        say("note: the tree differs from the one the model was exported with (matched by query text)")
+    say(format_report(report, oracle_mode=not use_model and expert != "vlm",
+                      measured=latency_mode(use_model, mode, node_profile)))
     if client is not None:
-        click.echo(f"VLM usage: {client.usage.summary()}")
-    if use_model and mode == "fused":
-        click.echo("(node profiling: py_trees runs every tick; --no-node-profile times the traversal cache)"
-                   if node_profile else "(traversal cache on: py_trees runs once per distinct row of answers)")
+        say(f"VLM usage: {client.usage.summary()}")
     if trace_path:
         tracer.write(trace_path)
-        click.echo(f"wrote {trace_path}")
+        say(f"wrote {trace_path}")
     if rerun_path:
-        click.echo(f"wrote {rerun_path}")
+        say(f"wrote {rerun_path}")
     if json_path:
         data = {"env": env_name, "tree": spec.source, "tree_sha256": spec.sha256, "node_profile": node_profile,
                 "expert": None if use_model else decider.answerer.name, "seed_base": seed_base, "image_size": image_size}
@@ -216,11 +239,14 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
         data["success_ci95"] = list(success_interval(report))
         if stopped:
             data.update(episodes_requested=episodes, stopped=stopped)
-        write_json(json_path, data)
-        click.echo(f"wrote {json_path}")
+        emit_json(json_path, data, say)
     if stopped:
         raise stop_error(f"{stopped}; the report above covers the {played} "
                          f"episode{'s' * (played != 1)} finished before it")
+
+
+def _echo_err(message: str = "") -> None:
+    click.echo(message, err=True)
 
 
 def _print_card(bundle_path: str | None) -> None:
@@ -269,7 +295,17 @@ def success_interval(report: RunReport) -> tuple[float, float]:
     return wilson_interval(sum(e.success for e in report.episodes), len(report.episodes))
 
 
-def format_report(report: RunReport, oracle_mode: bool = True) -> str:
+def latency_mode(use_model: bool, mode: str, node_profile: bool) -> str:
+    """How the latency was measured, for its heading: with per-node profiling (py_trees runs every
+    tick, its cost included) or as an embedded runtime runs (the traversal cache on)."""
+    if node_profile:
+        return "node profiling on: py_trees runs every tick, each condition timed"
+    if use_model and mode == "fused":
+        return "as embedded: traversal cache on, no node profiling"
+    return "no node profiling"
+
+
+def format_report(report: RunReport, oracle_mode: bool = True, measured: str = "no node profiling") -> str:
     low, high = success_interval(report)
     lines = [
         f"success rate       {100 * report.success_rate:7.2f} %   95% CI {format_percent_interval(low, high)} "
@@ -286,7 +322,7 @@ def format_report(report: RunReport, oracle_mode: bool = True) -> str:
         f"conditions / tick  {report.conditions_per_tick:7.2f}",
         "",
         format_latency_table(report.latency.summary(),
-                             "latency per tick (ms)" + (" [model = oracle]" if oracle_mode else "")),
+                             "latency per tick (ms)" + (" [model = oracle]" if oracle_mode else "") + f" [{measured}]"),
         "",
         format_latency_table(report.episode_latency_summary(), "mean tick per episode (ms)"),
         "",
@@ -308,7 +344,7 @@ def format_node_table(report: RunReport) -> str:
         stats = r["latency_ms"]
         if stats.get("n"):
             cells = "  ".join(f"{stats[c] * 1e3:>8.2f}" for c in cols)
-        else:  # not profiled (--no-node-profile)
+        else:  # not profiled (without --node-profile)
             cells = "  ".join(f"{'-':>8}" for _ in cols)
         acc = r["decision_accuracy"]
         lines.append(f"{label:<{width}}  {r['calls']:>7}  {cells}  " + (f"{100 * acc:7.2f}%" if acc is not None else "       -"))

@@ -43,9 +43,10 @@ def assert_one_line_exit_2(result, *fragments):
 
 def test_model_mode_end_to_end(numberline_model, tmp_path):
     out = tmp_path / "report.json"
-    result = run("--tree", NUMBERLINE, "--model", numberline_model, "--episodes", 6, "--json", out)
+    result = run("--tree", NUMBERLINE, "--model", numberline_model, "--episodes", 6, "--json", out, "--node-profile")
     assert result.exit_code == 0, result.output
     text = result.output
+    assert "[node profiling on: py_trees runs every tick" in text  # the latency says how it was measured
     assert text.startswith("numberline | tree ") and "(fused)" in text and "image 32x32" in text
     for row in ("success rate", "decision accuracy", "mean return", "mean length", "latency per tick (ms)",
                 "mean tick per episode (ms)", "condition node (us)"):
@@ -90,9 +91,21 @@ def test_model_mode_end_to_end(numberline_model, tmp_path):
 
 def test_lazy_mode_env_override_and_threads(numberline_model):
     result = run("--tree", NUMBERLINE, "--model", numberline_model, "--episodes", 2, "--mode", "lazy",
-                 "--env", "numberline", "--threads", 0, "--threshold", 0.3)
+                 "--env", "numberline", "--threads", 2, "--threshold", 0.3)
     assert result.exit_code == 0, result.output
     assert "(lazy)" in result.output
+
+
+def test_latency_is_measured_as_embedded_by_default(numberline_model, tmp_path):
+    """Without --node-profile the runtime reuses remembered traversals, as an embedder's does: the
+    heading says so, no node is timed, and the JSON records the mode."""
+    out = tmp_path / "r.json"
+    result = run("--tree", NUMBERLINE, "--model", numberline_model, "--episodes", 2, "--json", out)
+    assert result.exit_code == 0, result.output
+    assert "latency per tick (ms) [as embedded: traversal cache on, no node profiling]" in result.output
+    data = json.loads(out.read_text())
+    assert data["node_profile"] is False
+    assert all(n["latency_ms"].get("n", 0) == 0 for n in data["nodes"])
 
 
 def test_expert_mode_unchanged(tmp_path):
@@ -111,7 +124,8 @@ def test_expert_mode_unchanged(tmp_path):
 def test_chrome_trace(numberline_model, tmp_path):
     trace = tmp_path / "trace.json"
     out = tmp_path / "r.json"
-    result = run("--tree", NUMBERLINE, "--model", numberline_model, "--episodes", 3, "--trace", trace, "--json", out)
+    result = run("--tree", NUMBERLINE, "--model", numberline_model, "--episodes", 3, "--trace", trace, "--json", out,
+                 "--node-profile")  # the condition spans need per-node times
     assert result.exit_code == 0, result.output
     data = json.loads(trace.read_text())
     events = data["traceEvents"]
