@@ -59,8 +59,9 @@ ExtraVariants = Callable[["Runtime", int, np.ndarray], "tuple[list[Variant], dic
 
 
 def time_variants(variants: list[Variant], n_obs: int, rounds: int = 5, round_time: float = 0.2,
-                  warmup: int = 3) -> None:
-    """Round-robin timing; fills ``variant.samples`` with seconds per call."""
+                  warmup: int = 3, on_round: Callable[[], None] | None = None) -> None:
+    """Round-robin timing; fills ``variant.samples`` with seconds per call (``on_round()`` after
+    each round: a progress bar)."""
     pc = time.perf_counter
     for v in variants:
         for i in range(warmup):
@@ -78,6 +79,8 @@ def time_variants(variants: list[Variant], n_obs: int, rounds: int = 5, round_ti
                 add(pc() - s)
                 i += 1
                 calls += 1
+        if on_round is not None:
+            on_round()
 
 
 def load_observations(path: str | Path, model: ConditionModel) -> np.ndarray:
@@ -171,7 +174,8 @@ def run_benchmark(runtime: Runtime, obs: np.ndarray, *, int8: ConditionModel | N
                   extra_variants: ExtraVariants | None = None, batch_sizes: tuple[int, ...] = (1, 8, 64),
                   rounds: int = 5, round_time: float = 0.2, cold_start: dict[str, Any] | None = None,
                   all_threads: int = 0,
-                  open_model: Callable[[SessionSettings], ConditionModel] | None = None) -> dict[str, Any]:
+                  open_model: Callable[[SessionSettings], ConditionModel] | None = None,
+                  on_round: Callable[[], None] | None = None) -> dict[str, Any]:
     """Time the variants side by side and return figures and ratios (a JSON-able dict).
 
     ``open_model(settings)`` opens the same model again with other session settings (for the
@@ -227,7 +231,7 @@ def run_benchmark(runtime: Runtime, obs: np.ndarray, *, int8: ConditionModel | N
         tv, torch_info = extra_variants(runtime, threads, batch_obs)
         variants += tv
 
-    time_variants(variants, n, rounds=rounds, round_time=round_time)
+    time_variants(variants, n, rounds=rounds, round_time=round_time, on_round=on_round)
     stats = {v.name: v.stats() for v in variants}
     med = {k: s["median_us"] for k, s in stats.items()}
 

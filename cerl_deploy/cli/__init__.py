@@ -42,7 +42,7 @@ OptionGroups = Sequence[tuple[str, Sequence[str]]]
 """``[(heading, [patterns]), ...]``: an option belongs to the first heading with a pattern (fnmatch)
 matching its parameter name (``vlm_*``) or one of its flags (``--vlm-*``)."""
 
-GENERAL = ("General", ("help", "version", "quiet", "json", "json_path"))
+GENERAL = ("General", ("--help", "--version", "quiet", "json_path"))
 """Appended to every command's groups: the options every tool has."""
 
 OTHER = "Other options"
@@ -93,9 +93,11 @@ class Command(click.Command):
         return OTHER
 
     def format_options(self, ctx, formatter):
-        sections: dict[str, list[tuple[str, str]]] = {title: [] for title, _ in [*self.option_groups, GENERAL]}
-        sections[OTHER] = []
+        sections: dict[str, list[tuple[str, str]]] = {title: [] for title, _ in self.option_groups}
+        sections[OTHER], sections[GENERAL[0]] = [], []
         for param in self.get_params(ctx):
+            if not isinstance(param, click.Option):
+                continue  # arguments are in the usage line and the docstring
             record = param.get_help_record(ctx)
             if record is not None:
                 sections[self.group_of(param)].append(record)
@@ -103,6 +105,19 @@ class Command(click.Command):
             if records:
                 with formatter.section(title):
                     formatter.write_dl(records)
+
+
+class Group(click.Group):
+    """A click group whose subcommands are :class:`Command` and whose own options (``--version``,
+    ``--help``) are listed under "General", as every command's are."""
+
+    command_class = Command
+    group_of = Command.group_of
+    option_groups: list[tuple[str, tuple[str, ...]]] = []
+
+    def format_options(self, ctx, formatter):
+        Command.format_options(self, ctx, formatter)  # type: ignore[arg-type]
+        self.format_commands(ctx, formatter)
 
 
 def rename_flags(args: Sequence[str], renamed: Mapping[str, str]) -> list[str]:
@@ -124,7 +139,7 @@ def rename_flags(args: Sequence[str], renamed: Mapping[str, str]) -> list[str]:
 
 def ungrouped_options(command: click.Command, ctx: click.Context | None = None) -> list[str]:
     """The flags of ``command``'s options that no heading claims (listed under "Other options")."""
-    if not isinstance(command, Command):
+    if not isinstance(command, (Command, Group)):
         return [p.opts[0] for p in command.params if isinstance(p, click.Option)]
     ctx = ctx or click.Context(command)
     return [p.opts[0] for p in command.get_params(ctx) if isinstance(p, click.Option) and not p.hidden
@@ -147,6 +162,12 @@ def json_option(what: str = "the report") -> Callable[[F], F]:
 def json_to_stdout(json_path: str | None) -> bool:
     """Whether ``--json`` asked for JSON on stdout (no PATH given)."""
     return json_path == "-"
+
+
+def text_echo(json_path: str | None) -> Callable[..., None]:
+    """Where the text report goes: stdout, or stderr when ``--json`` prints the JSON on stdout (so
+    that ``tool --json | jq`` reads one document)."""
+    return functools.partial(click.echo, err=True) if json_to_stdout(json_path) else click.echo
 
 
 def emit_json(json_path: str | None, data: Any, echo: Callable[[str], None] = click.echo) -> None:

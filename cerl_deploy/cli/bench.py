@@ -15,9 +15,9 @@ from pathlib import Path
 import click
 import numpy as np
 
-from cerl_deploy.cli import Command, check_output_path, load_bundle, probe_option, reports_errors, version_option
+from cerl_deploy.cli import (Command, check_output_path, emit_json, json_option, json_to_stdout, load_bundle,
+                             probe_option, progress_bar, quiet_option, reports_errors, text_echo, version_option)
 from cerl_deploy.cpu import cpu_info, describe_cpu
-from cerl_deploy.jsonio import write_json
 from cerl_deploy.errors import CerlError
 
 
@@ -31,7 +31,16 @@ def _batch_sizes(ctx, param, value: str) -> tuple[int, ...]:
     return sizes
 
 
-@click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
+OPTION_GROUPS = [
+    ("Tree and model", ("bundle_path", "tree_path", "model_path", "probe_policy")),
+    ("Compared with", ("int8_path", "checkpoint", "all_threads")),
+    ("Observations", ("obs_path", "env_name", "frames", "save_obs")),
+    ("Runtime", ("threads",)),
+    ("Measurement", ("batch_sizes", "rounds", "round_time", "cold_start")),
+]
+
+
+@click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]}, option_groups=OPTION_GROUPS)
 @version_option("cerl-bench")
 @click.option("--bundle", "bundle_path", type=click.Path(dir_okay=False), help="A .cerl bundle (tree + model).")
 @click.option("--tree", "tree_path", type=click.Path(dir_okay=False), help="Behavior tree JSON (with --model).")
@@ -46,8 +55,8 @@ def _batch_sizes(ctx, param, value: str) -> tuple[int, ...]:
               help="How many observations to generate.")
 @click.option("--save-observations", "save_obs", type=click.Path(dir_okay=False),
               help="Save the observations used (.npy), to replay them later.")
-@click.option("--threads", type=click.IntRange(min=0), default=1, show_default=True,
-              help="onnxruntime intra-op threads of the runtime under test (0 = one per physical core).")
+@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
+              help="onnxruntime intra-op threads of the runtime under test.")
 @click.option("--all-threads", type=click.IntRange(min=0), default=0, show_default=True,
               help="The thread count compared against (0 = onnxruntime's default, all physical cores).")
 @click.option("--batch-sizes", callback=_batch_sizes, default="1,8,64", show_default=True)
@@ -56,19 +65,27 @@ def _batch_sizes(ctx, param, value: str) -> tuple[int, ...]:
               help="Seconds per variant per round.")
 @click.option("--cold-start/--no-cold-start", default=True, show_default=True,
               help="Measure Runtime.load -> first action and memory in a fresh interpreter.")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the figures as JSON.")
+@json_option("the figures")
 @probe_option
+@quiet_option
 @reports_errors
 def main(bundle_path, tree_path, model_path, int8_path, checkpoint, obs_path, env_name, frames, save_obs,
-         threads, all_threads, batch_sizes, rounds, round_time, cold_start, json_path, probe_policy) -> None:
-    """Benchmark a model and tree on recorded or generated observations."""
+         threads, all_threads, batch_sizes, rounds, round_time, cold_start, json_path, probe_policy, quiet) -> None:
+    """Benchmark a model and tree on recorded or generated observations.
+
+    \b
+    Examples:
+      cerl-bench --bundle numberline.cerl
+      cerl-bench --tree examples/trees/numberline.json --model model.onnx --int8 model.int8.onnx
+      cerl-bench --bundle numberline.cerl --rounds 3 --no-cold-start --json bench.json
+    """
     from cerl_deploy.benchmark import (format_benchmark, load_observations, measure_cold_start, random_observations,
                                        run_benchmark)
     from cerl_deploy.condition_model import ConditionModel, SessionSettings
     from cerl_deploy.tasks.registry import get_task
     from cerl_deploy.runtime import Runtime
 
-    check_output_path(json_path, "--json")  # before any work: not after the benchmark ran
+    check_output_path(None if json_to_stdout(json_path) else json_path, "--json")  # before any work: not after the benchmark ran
     check_output_path(save_obs, "--save-observations")
     if bundle_path is None and (tree_path is None or model_path is None):
         raise CerlError("give --bundle, or --tree and --model")
@@ -109,24 +126,27 @@ def main(bundle_path, tree_path, model_path, int8_path, checkpoint, obs_path, en
         Path(save_obs).parent.mkdir(parents=True, exist_ok=True)
         np.save(save_obs, obs)
 
+    say = text_echo(json_path)  # stdout: the JSON alone
     meta = runtime.model.metadata
-    click.echo(f"cerl-bench | tree {runtime.tree.source} ({len(runtime.tree.vocabulary)} queries) | model "
+    say(f"cerl-bench | tree {runtime.tree.source} ({len(runtime.tree.vocabulary)} queries) | model "
                f"{runtime.model.source} ({meta.precision}, {meta.image_size}x{meta.image_size}"
                + (f", {meta.parameter_count:,} parameters" if meta.parameter_count else "") + ")")
-    click.echo(f"observations: {obs_desc} | session: threads={threads}, spinning off, optimization all")
-    click.echo(f"cpu: {describe_cpu()}")
+    say(f"observations: {obs_desc} | session: threads={threads}, spinning off, optimization all")
+    say(f"cpu: {describe_cpu()}")
     cold = measure_cold_start(load_args, threads) if cold_start else None
-    result = run_benchmark(runtime, obs, int8=int8, extra_variants=extra_variants, batch_sizes=batch_sizes,
-                           rounds=rounds, round_time=round_time, cold_start=cold, all_threads=all_threads,
-                           open_model=open_model)
+    bar = progress_bar(rounds, "bench rounds", quiet, unit="round")
+    try:
+        result = run_benchmark(runtime, obs, int8=int8, extra_variants=extra_variants, batch_sizes=batch_sizes,
+                               rounds=rounds, round_time=round_time, cold_start=cold, all_threads=all_threads,
+                               open_model=open_model, on_round=bar.update)
+    finally:
+        bar.close()
     result["observations_source"] = obs_desc
     result["cpu"] = cpu_info()
     if runtime.probe_report is not None:
         result["probe"] = runtime.probe_report.to_dict()
-    click.echo(format_benchmark(result))
-    if json_path:
-        write_json(json_path, result)
-        click.echo(f"wrote {json_path}")
+    say(format_benchmark(result))
+    emit_json(json_path, result, say)
 
 
 def _torch_eager(checkpoint: str):

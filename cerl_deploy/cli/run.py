@@ -18,7 +18,7 @@ from cerl_deploy import MAX_IMAGE_SIZE
 from cerl_deploy.checker import check_tree
 from cerl_deploy.cli import (Command, Interrupted, check_output_path, emit_json, interrupt_on_sigterm, json_option,
                              json_to_stdout, load_bundle, probe_option, progress_bar, quiet_option, reports_errors,
-                             signal_name, version_option)
+                             signal_name, text_echo, version_option)
 from cerl_deploy.tasks import TASKS, make_env, vlm_template
 from cerl_deploy.tasks.env_spec import env_options, pop_options, resolve_env
 from cerl_deploy.tasks.episodes import EVAL_SEED_BASE, AnswererStepper, RunReport, run_episodes
@@ -204,7 +204,7 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
                 raise Interrupted(f"{stopped} before the first episode finished") from None
 
     played = len(report.episodes)
-    say = click.echo if not json_to_stdout(json_path) else _echo_err  # stdout: the JSON alone
+    say = text_echo(json_path)  # stdout: the JSON alone
     say(f"{env_name} | tree {spec.source} | {who} | {played}{f' of {episodes}' if stopped else ''} episodes "
                f"(seeds {seed_base}..{seed_base + played - 1}) | image {image_size}x{image_size}")
     if graded and unanswerable:
@@ -243,10 +243,6 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
     if stopped:
         raise stop_error(f"{stopped}; the report above covers the {played} "
                          f"episode{'s' * (played != 1)} finished before it")
-
-
-def _echo_err(message: str = "") -> None:
-    click.echo(message, err=True)
 
 
 def _print_card(bundle_path: str | None) -> None:
