@@ -40,11 +40,11 @@ from pathlib import Path
 import click
 
 from cerl_deploy.bundle import read_bundle, write_bundle
-from cerl_deploy.cli import Command, check_output_path, reports_errors, version_option
+from cerl_deploy.cli import (Command, check_output_path, emit_json, json_option, json_to_stdout, progress_bar,
+                             quiet_option, reports_errors, text_echo, version_option)
 from cerl_deploy.cpu import describe_cpu
 from cerl_deploy.errors import CerlError
 from cerl_deploy.frames import RESIZE
-from cerl_deploy.jsonio import write_json
 from cerl_deploy.model_card import card_text
 from cerl_deploy.probe import ProbeSet
 
@@ -81,10 +81,18 @@ def _needs_train_extra():
                         "pip install 'cerl-deploy[train]'") from None
 
 
-@click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
+OPTION_GROUPS = [
+    ("Output", ("output", "quantize", "bundle_path", "probe_samples")),
+    ("Observations", ("env_name", "no_label_store", "parity_samples", "calibration_samples")),
+    ("Checks", ("atol", "min_agreement", "bench_repeats", "threads", "verify_path")),
+]
+
+
+@click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]}, option_groups=OPTION_GROUPS,
+               renamed={"--output": "--out"})  # one spelling across the tools: -o/--out
 @version_option("cerl-export")
 @click.argument("checkpoint", required=False)
-@click.option("-o", "--output", type=click.Path(dir_okay=False),
+@click.option("-o", "--out", "output", type=click.Path(dir_okay=False),
               help="fp32 ONNX path [default: model.onnx next to the checkpoint]; int8 goes to NAME.int8.onnx.")
 @click.option("--quantize", type=click.Choice(["int8"]), help="Also write a static QDQ int8 model.")
 @click.option("--bundle", "bundle_path", type=click.Path(dir_okay=False),
@@ -105,36 +113,51 @@ def _needs_train_extra():
               help="Single-image calls per model for the int8/fp32 speed ratio (0: skip).")
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
               help="onnxruntime intra-op threads for the speed measurement.")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False), help="Also write the report as JSON.")
+@json_option()
 @click.option("--verify-bundle", "verify_path", type=click.Path(dir_okay=False),
-              help="Only verify an existing .cerl bundle and print its manifest.")
+              help="Only verify an existing .cerl bundle and print its model card and manifest.")
+@quiet_option
 @reports_errors
 def main(checkpoint: str | None, output: str | None, quantize: str | None, bundle_path: str | None,
          parity_samples: int, calibration_samples: int, env_name: str | None, no_label_store: bool,
          atol: float, min_agreement: float, probe_samples: int, bench_repeats: int, threads: int,
-         json_path: str | None, verify_path: str | None) -> None:
-    """Export a cerl checkpoint to a verified, self-contained ONNX model."""
+         json_path: str | None, verify_path: str | None, quiet: bool) -> None:
+    """Export a cerl checkpoint to a verified, self-contained ONNX model.
+
+    \b
+    Examples:
+      cerl-export runs/numberline/model.pt                      # -> runs/numberline/model.onnx
+      cerl-export runs/numberline/model.pt --quantize int8 --bundle numberline.cerl
+      cerl-export --verify-bundle numberline.cerl --json        # the card and manifest as JSON
+    """
     if verify_path is not None:
         if checkpoint is not None:
             raise CerlError("--verify-bundle takes no checkpoint argument")
-        _verify_bundle(verify_path)
+        _verify_bundle(verify_path, json_path)
         return
     if checkpoint is None:
         raise CerlError("missing the checkpoint argument (cerl-export model.pt)")
-    export(checkpoint, output=output, quantize=quantize, bundle_path=bundle_path,
-           parity_samples=parity_samples, calibration_samples=calibration_samples, env_name=env_name,
-           use_label_store=not no_label_store, atol=atol, min_agreement=min_agreement,
-           probe_samples=probe_samples, bench_repeats=bench_repeats, threads=threads, json_path=json_path,
-           echo=click.echo)
+    bar = progress_bar(2 + bool(quantize) + bool(bundle_path), "export", quiet, unit="step")
+    try:
+        export(checkpoint, output=output, quantize=quantize, bundle_path=bundle_path,
+               parity_samples=parity_samples, calibration_samples=calibration_samples, env_name=env_name,
+               use_label_store=not no_label_store, atol=atol, min_agreement=min_agreement,
+               probe_samples=probe_samples, bench_repeats=bench_repeats, threads=threads, json_path=json_path,
+               echo=text_echo(json_path), on_step=lambda: bar.update(1))
+    finally:
+        bar.close()
 
 
 def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize: str | None = None,
            bundle_path: str | Path | None = None, parity_samples: int = 256, calibration_samples: int = 256,
            env_name: str | None = None, use_label_store: bool = True, atol: float = 1e-5,
            min_agreement: float = 0.99, probe_samples: int = 32, bench_repeats: int = 300, threads: int = 1,
-           json_path: str | Path | None = None, echo=print) -> dict:
+           json_path: str | Path | None = None, echo=print, on_step=None) -> dict:
     """The whole of ``cerl-export`` as a function; returns the report as plain data (and writes
-    it to ``json_path`` when given)."""
+    it to ``json_path`` when given; ``"-"``: prints it on stdout). ``on_step()`` is called after
+    each step (observations, fp32, int8, bundle): a progress bar."""
+    step = on_step or (lambda: None)
+    json_path = None if json_path is None else str(json_path)
     # Heavy imports here, so `--help` and argument errors stay instant.
     with _needs_train_extra():
         from exporters.observations import gather_observations
@@ -148,16 +171,17 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
         raise CerlError(f"{ckpt_path}: is a directory, expected a checkpoint file (model.pt)")
     _precheck_checkpoint(ckpt_path)
     out = Path(output) if output else ckpt_path.parent / "model.onnx"
-    for path, option in ((out, "-o/--output"), (int8_path_for(out) if quantize else None, "the int8 model"),
-                         (bundle_path, "--bundle"), (json_path, "--json")):
+    json_file = None if json_path is None or json_to_stdout(json_path) else json_path
+    for path, option in ((out, "-o/--out"), (int8_path_for(out) if quantize else None, "the int8 model"),
+                         (bundle_path, "--bundle"), (json_file, "--json")):
         check_output_path(path, option)  # before any work, and not naming a temporary file later
     ck = Checkpoint.load(ckpt_path)
     _check_vocabulary(ck, ckpt_path)
     out = Path(output) if output else ckpt_path.parent / "model.onnx"
     int8_out = int8_path_for(out) if quantize else None
-    _check_targets(ckpt_path, {"-o/--output": out, "the int8 model": int8_out,
+    _check_targets(ckpt_path, {"-o/--out": out, "the int8 model": int8_out,
                                "--bundle": Path(bundle_path) if bundle_path else None,
-                               "--json": Path(json_path) if json_path else None})
+                               "--json": Path(json_file) if json_file else None})
     size = ck.model.config.image_size
     task = env_name or ck.task
     if env_name:
@@ -174,6 +198,7 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
          f"{len(ck.vocabulary)} queries; observations: {len(evaluation)} from {evaluation.source}")
     report: dict = {"checkpoint": str(ckpt_path), "task": ck.task, "method": ck.method, "image_size": size,
                     "vocabulary": list(ck.vocabulary), "observations": evaluation.source}
+    step()
 
     # --- fp32: export, check, parity, then move into place -------------------------------------
     tmp = _temp_sibling(out)
@@ -195,6 +220,7 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
     echo(parity.line())
     report["onnx"] = {"path": str(out), "bytes": out.stat().st_size, "metadata": meta, "parity": parity.to_dict()}
     bundle_model, bundle_precision = out, "fp32"
+    step()
 
     # --- int8 ----------------------------------------------------------------------------------
     if quantize:
@@ -227,6 +253,7 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
         report["int8"] = {"path": str(int8_out), "bytes": int8_out.stat().st_size,
                           "calibration": calibration.source, "quantization": quantization, **q.to_dict()}
         bundle_model, bundle_precision = int8_out, "int8"
+        step()
 
     # --- bundle --------------------------------------------------------------------------------
     if bundle_path:
@@ -266,9 +293,8 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
         if runtime.probe_report is not None:
             echo(runtime.probe_report.line())
             report["bundle"]["probe"] = runtime.probe_report.to_dict()
-    if json_path:
-        write_json(json_path, report)
-        echo(f"wrote {json_path}")
+        step()
+    emit_json(json_path, report, echo)
     return report
 
 
@@ -345,19 +371,29 @@ def _opset(path: Path) -> int:
     return max((o.version for o in load_onnx(path).opset_import if o.domain in ("", "ai.onnx")), default=0)
 
 
-def _verify_bundle(path: str) -> None:
+def _verify_bundle(path: str, json_path: str | None = None) -> None:
     """What Runtime.load checks (hashes and members, the model's metadata, signature and a warm-up
-    run, vocabulary against vocab.json and the tree), torch-free; then the manifest."""
+    run, vocabulary against vocab.json and the tree), torch-free; then the card and the manifest
+    (with ``--json``: all of it as one JSON document)."""
     from cerl_deploy.runtime import Runtime
 
+    if json_path is not None and not json_to_stdout(json_path):
+        check_output_path(json_path, "--json")
     runtime = Runtime.load(path)
     b = read_bundle(path)
-    click.echo(f"{path}: valid cerl bundle (format version {b.manifest['format_version']}), "
-               f"{len(b.vocabulary)} queries, model {len(b.model_onnx) / 2**20:.1f} MiB")
-    click.echo(runtime.probe_report.line() if runtime.probe_report else
-               "probe set: none in this bundle (the model's faithfulness on this CPU is not checked)")
-    click.echo(card_text(b.card))
-    click.echo(json.dumps(b.manifest, indent=2, sort_keys=True))
+    echo = text_echo(json_path)
+    echo(f"{path}: valid cerl bundle (format version {b.manifest['format_version']}), "
+         f"{len(b.vocabulary)} queries, model {len(b.model_onnx) / 2**20:.1f} MiB")
+    echo(runtime.probe_report.line() if runtime.probe_report else
+         "probe set: none in this bundle (the model's faithfulness on this CPU is not checked)")
+    if json_path is not None:
+        emit_json(json_path, {"bundle": str(path), "valid": True, "format_version": b.manifest["format_version"],
+                              "queries": len(b.vocabulary), "model_bytes": len(b.model_onnx),
+                              "probe": runtime.probe_report.to_dict() if runtime.probe_report else None,
+                              "card": b.card, "manifest": b.manifest}, echo)
+        return
+    echo(card_text(b.card))
+    echo(json.dumps(b.manifest, indent=2, sort_keys=True))
 
 
 if __name__ == "__main__":  # pragma: no cover

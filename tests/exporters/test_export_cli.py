@@ -265,12 +265,12 @@ def test_a_vocabulary_the_runtime_would_refuse_is_refused_up_front(checkpoint_fi
 
 
 @pytest.mark.parametrize("args, needle", [
-    (["-o", "x.onnx", "--bundle", "x.onnx"], "x.onnx: given as both -o/--output and --bundle"),
-    (["-o", "m.onnx", "--json", "m.onnx"], "m.onnx: given as both -o/--output and --json"),
+    (["-o", "x.onnx", "--bundle", "x.onnx"], "x.onnx: given as both -o/--out and --bundle"),
+    (["-o", "m.onnx", "--json", "m.onnx"], "m.onnx: given as both -o/--out and --json"),
     (["--bundle", "r.json", "--json", "r.json"], "r.json: given as both --bundle and --json"),
     (["-o", "m.onnx", "--quantize", "int8", "--bundle", "m.int8.onnx"],
      "m.int8.onnx: given as both the int8 model and --bundle"),
-    (["-o", "m.onnx", "--bundle", "sub/../m.onnx"], "given as both -o/--output and --bundle"),
+    (["-o", "m.onnx", "--bundle", "sub/../m.onnx"], "given as both -o/--out and --bundle"),
 ])
 def test_output_paths_must_be_distinct(checkpoint_file, tmp_path, monkeypatch, args, needle):  # noqa: F811
     ckpt = tmp_path / "model.pt"
