@@ -38,7 +38,7 @@ def main() -> None:
     out = Path(args.out)
     start = time.time()
 
-    train = ["cerl-train", "--task", "frozenlake-4x4", "--method", "cerl", "--seed", "0", "--out", str(out / "train")]
+    train = ["cerl-train", "--env", "frozenlake-4x4", "--method", "cerl", "--seed", "0", "--out", str(out / "train")]
     if args.iterations:
         train += ["--iterations", str(args.iterations)]
     if (out / "train" / "config.json").exists():

@@ -2,7 +2,7 @@
 
 For each seed, at the same label budget:
 
-1. ``cerl-train --task frozenlake-4x4 --method bc --budget B`` (labels bought in the env);
+1. ``cerl-train --env frozenlake-4x4 --method bc --budget B`` (labels bought in the env);
 2. frames recorded from FrozenLake 4x4 expert episodes (``examples/record_frames.py``), labelled by
    ``cerl-label --expert vlm`` against ``examples/oracle_vlm_server.py`` (started here), and
    ``cerl-train --frames``; the model is then graded on the same fixed evaluation episodes.
@@ -70,7 +70,7 @@ def main() -> int:
             env_run, frames_run = args.out / f"env_bc_seed{seed}", args.out / f"frames_bc_seed{seed}"
             t0 = time.time()
             if not (env_run / "report.json").exists():
-                run("-m", "training.cli", "--task", "frozenlake-4x4", "--method", "bc", "--budget", str(args.budget),
+                run("-m", "training.cli", "--env", "frozenlake-4x4", "--method", "bc", "--budget", str(args.budget),
                     "--seed", str(seed), "--eval-episodes", str(args.eval_episodes), "--out", str(env_run), *common)
             env_s = time.time() - t0
             t0 = time.time()

@@ -63,7 +63,7 @@ def markdown(results: list[dict], tasks: list[str], noises: list[float], key: st
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--task", action="append", choices=list(TASKS), help="default: all seven")
+    parser.add_argument("--env", dest="task", action="append", choices=list(TASKS), help="default: all seven")
     parser.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.05, 0.1, 0.2])
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seeds", type=int, default=4, help="noise seeds per rate (the mean is reported)")

@@ -7,7 +7,7 @@ a code fence, with a ``usage`` block, exactly as a Chat Completions server does.
 makes it an imperfect or unreliable expert.
 
     python -m examples.oracle_vlm_server --port 8000 &
-    cerl-train --task frozenlake-4x4 --method bc --expert vlm \\
+    cerl-train --env frozenlake-4x4 --method bc --expert vlm \\
         --vlm-base-url http://127.0.0.1:8000/v1 --vlm-model oracle-echo --out runs/vlm-bc
 
     # an unreliable one: 10% wrong verdicts, 5% unreadable answers, 5% HTTP 500, 5% 429

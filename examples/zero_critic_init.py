@@ -31,7 +31,7 @@ def zero_critic_output(init):
 
 
 @click.command()
-@click.option("--task", type=click.Choice(list(TASKS)), default="frozenlake-4x4", show_default=True)
+@click.option("--env", "task", type=click.Choice(list(TASKS)), default="frozenlake-4x4", show_default=True)
 @click.option("--method", type=click.Choice(["rl_b", "rl_f"]), default="rl_b", show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--minibatches", type=click.IntRange(min=1), default=None, help="As cerl-train's --minibatches.")

@@ -130,7 +130,7 @@ def test_a_missing_extra_is_one_line_that_names_it(extra, script, bundle):
     assert one_line(out).endswith(f"pip install 'cerl-deploy[{extra}]'"), out
 
 
-@pytest.mark.parametrize("args", [["--help"], ["--task", "numberline", "--out", "x"]])
+@pytest.mark.parametrize("args", [["--help"], ["--env", "numberline", "--out", "x"]])
 def test_cerl_train_without_the_train_extra_names_it(args):
     proc = subprocess.run([sys.executable, "-c", BLOCKER + "import runpy\nrunpy.run_module('training.cli', run_name='__main__')",
                            *args], capture_output=True, text=True, timeout=120, cwd=ROOT)

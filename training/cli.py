@@ -10,8 +10,8 @@ from cerl_deploy.extras import exit_unless_installed
 
 exit_unless_installed("train", "cerl-train")  # one line, even for --help, before torch is imported below
 
-from cerl_deploy.cli import (Command, Interrupted, check_output_folder, interrupt_on_sigterm, reports_errors,  # noqa: E402
-                             signal_name, version_option)
+from cerl_deploy.cli import (Command, Interrupted, check_output_folder, emit_json, interrupt_on_sigterm,  # noqa: E402
+                             json_option, quiet_option, reports_errors, signal_name, text_echo, version_option)
 from cerl_deploy.stats import format_percent_interval  # noqa: E402
 from cerl_deploy.tasks import TASKS  # noqa: E402
 from cerl_deploy.tasks.env_spec import env_options, pop_options, resolve_task  # noqa: E402
@@ -22,10 +22,27 @@ from training.config import INITS, METHODS, TrainArgs  # noqa: E402
 from training.precision import PRECISIONS  # noqa: E402
 
 
-@click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
+OPTION_GROUPS = [
+    ("Task/env", ("env", "env_kwargs", "obs_key", "image_from", "action_map", "success_key", "oracle", "max_steps",
+                  "frames_dir", "tree_path", "image_size")),
+    ("Method", ("method", "init", "er_coef", "seed", "profile")),
+    ("Expert", ("expert", "expert_*", "budget")),
+    ("VLM", ("vlm_*",)),
+    ("PPO", ("iterations", "rollout_steps", "num_envs", "lr", "minibatch_size", "num_minibatches",
+             "normalize_rewards", "value_loss", "target_kl")),
+    ("Supervised", ("sup_epochs",)),
+    ("Evaluation", ("eval_interval", "eval_episodes")),
+    ("Runtime", ("precision", "threads")),
+    ("Output", ("out", "tensorboard", "resume")),
+]
+
+
+@click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]}, option_groups=OPTION_GROUPS,
+               renamed={"--task": "--env"})  # one name for the task across the tools; --task until the next release
 @version_option("cerl-train")
-@click.option("--task", default=None, type=click.Choice(list(TASKS)), help="Built-in task.")
-@click.option("--env", default=None, help="An own env instead of --task: a gymnasium id or module:Class (needs --tree).")
+@click.option("--env", default=None, metavar="NAME",
+              help=f"Task: a built-in one ({', '.join(TASKS)}), or an own env, a gymnasium id or module:Class "
+                   "(needs --tree).")
 @env_options
 @click.option("--frames", "frames_dir", type=click.Path(file_okay=False), default=None,
               help="Train BC on the labelled frames of a cerl-label --out folder instead of an env.")
@@ -35,7 +52,7 @@ from training.precision import PRECISIONS  # noqa: E402
 @click.option("--er-coef", type=float, default=None, help="lambda_ER of expert regularization (default 0; cerl: 0.1).")
 @click.option("--budget", type=click.IntRange(min=0), default=None, help="Expert labels to buy (default: the profile's).")
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--out", type=click.Path(file_okay=False), required=True, help="Run folder.")
+@click.option("-o", "--out", type=click.Path(file_okay=False), required=True, help="Run folder.")
 @click.option("--tree", "tree_path", type=click.Path(dir_okay=False), default=None,
               help="Behavior tree (default: the paper's tree for the task).")
 @options.profile
@@ -61,11 +78,20 @@ from training.precision import PRECISIONS  # noqa: E402
 @vlm_options
 @options.tensorboard
 @click.option("--resume", is_flag=True, help="Continue the run in --out without buying labels again.")
-@click.option("--quiet", is_flag=True, help="No progress bars.")
+@json_option("the final report")
+@quiet_option
 @reports_errors
-def main(tree_path, quiet, env, frames_dir, **settings) -> None:
-    """Buy expert labels, train, evaluate on the fixed evaluation episodes, write model.pt."""
-    settings["task"] = resolve_task(settings["task"], env, pop_options(settings), tree_path, frames_dir)
+def main(tree_path, quiet, env, frames_dir, json_path, **settings) -> None:
+    """Buy expert labels, train, evaluate on the fixed evaluation episodes, write model.pt.
+
+    \b
+    Examples:
+      cerl-train --env numberline --method cerl --out runs/numberline
+      cerl-train --env frozenlake-4x4 --method bc --budget 500 --out runs/fl-bc --json
+      cerl-train --env mypkg.envs:Courier --tree courier.json --out runs/courier
+      cerl-train --frames frames/ --tree tree.json --out runs/frames   # BC on cerl-label's labels
+    """
+    settings["task"] = resolve_task(env, pop_options(settings), tree_path, frames_dir)
     check_output_folder(settings["out"], "--out")
 
     settings["vlm"] = pop_vlm_config(settings["expert"], settings)
@@ -74,7 +100,7 @@ def main(tree_path, quiet, env, frames_dir, **settings) -> None:
     if frames_dir is not None:
         from training.frames import main_frames  # recorded frames: BC on cerl-label's labels, no env
 
-        return main_frames(frames_dir, tree_path, quiet, settings)
+        return main_frames(frames_dir, tree_path, quiet, settings, json_path)
     from training.train import train  # torch loads here, after the arguments are checked
 
     try:
@@ -89,9 +115,11 @@ def main(tree_path, quiet, env, frames_dir, **settings) -> None:
         raise Interrupted(f"{signal_name(exc)}: stopped; every label bought is kept in {args.out}/labels.sqlite "
                           f"(and the RL state of the last evaluation in state.pt): rerun with --resume to "
                           "continue") from None
-    click.echo(format_report(report))
+    echo = text_echo(json_path)  # --json: stdout holds the JSON alone
+    echo(format_report(report))
     views = "metrics.csv, tensorboard/" if args.tensorboard and (Path(args.out) / "tensorboard").is_dir() else "metrics.csv"
-    click.echo(f"wrote {args.out}/model.pt, metrics.jsonl, {views}, report.json, learning_curve.png")
+    echo(f"wrote {args.out}/model.pt, metrics.jsonl, {views}, report.json, learning_curve.png")
+    emit_json(json_path, report, echo)
 
 
 def format_report(report: dict) -> str:

@@ -1,10 +1,10 @@
 """Learning curves of Table 1 rows over several seeds, side by side at the same env steps.
 
-    python -m training.compare --task frozenlake-4x4 --row RL_f --row RL_b --seed 0 --seed 1 --seed 2 \\
+    python -m training.compare --env frozenlake-4x4 --row RL_f --row RL_b --seed 0 --seed 1 --seed 2 \\
         --out runs/rl_f_vs_rl_b
-    python -m training.compare --task frozenlake-4x4 --row RL_f --minibatch-size 64 --out runs/rl_f_mb64
-    python -m training.compare --task frozenlake-4x4 --row RL_f --row RL_b --minibatches 4 --out runs/equal_steps
-    python -m training.compare --task frozenlake-4x4 --row RL_f --row RL_b --seed 0 --profile paper \\
+    python -m training.compare --env frozenlake-4x4 --row RL_f --minibatch-size 64 --out runs/rl_f_mb64
+    python -m training.compare --env frozenlake-4x4 --row RL_f --row RL_b --minibatches 4 --out runs/equal_steps
+    python -m training.compare --env frozenlake-4x4 --row RL_f --row RL_b --seed 0 --profile paper \\
         --image-size 64 --num-envs 16 --out runs/paper64
 
 Each (row, seed) is an ordinary ``cerl-train`` run in ``OUT/<task>/<row>/seed<k>``, skipped when its
@@ -26,7 +26,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from cerl_deploy.cli import Command, reports_errors
+from cerl_deploy.cli import Command, reports_errors, version_option
 from cerl_deploy.tasks import TASKS
 from cerl_deploy.errors import CerlError
 from cerl_deploy.stats import format_percent_interval, seed_summary
@@ -139,18 +139,36 @@ def plot_curves(task: str, rows: dict[str, SeedCurves], path: Path) -> None:
     plt.close(fig)
 
 
-@click.command(cls=Command)
-@click.option("--task", required=True, type=click.Choice(list(TASKS)))
+OPTION_GROUPS = [
+    ("Runs", ("task", "rows", "seeds", "profile")),
+    ("PPO", ("iterations", "num_envs", "minibatch_size", "num_minibatches", "normalize_rewards", "value_loss",
+             "image_size")),
+    ("Evaluation", ("eval_interval",)),
+    ("Runtime", ("threads",)),
+    ("Output", ("out",)),
+]
+
+
+@click.command(cls=Command, option_groups=OPTION_GROUPS, renamed={"--task": "--env"},
+               context_settings={"help_option_names": ["-h", "--help"]})
+@version_option("python -m training.compare")
+@click.option("--env", "task", required=True, type=click.Choice(list(TASKS)), help="Built-in task.")
 @click.option("--row", "rows", multiple=True, required=True, type=click.Choice(RL_ROWS),
               help="A Table 1 row with an RL phase (BC and DAgger have no learning curve).")
 @click.option("--seed", "seeds", multiple=True, type=int, default=(0, 1, 2), show_default=True)
-@click.option("--out", type=click.Path(file_okay=False), default="runs/compare", show_default=True)
+@click.option("-o", "--out", type=click.Path(file_okay=False), default="runs/compare", show_default=True)
 @options.profile
 @options.threads
 @options.rl_settings
 @reports_errors
 def main(task, rows, seeds, out, profile, threads, **settings) -> None:
-    """Run every (row, seed), then write OUT/TASK/curves.md and OUT/TASK/curves.png."""
+    """Run every (row, seed), then write OUT/TASK/curves.md and OUT/TASK/curves.png.
+
+    \b
+    Examples:
+      python -m training.compare --env frozenlake-4x4 --row RL_f --row RL_b --seed 0 --seed 1 --out runs/cmp
+      python -m training.compare --env numberline --row CERL --minibatches 4 --out runs/cmp-mb4
+    """
     folder = Path(out) / task
     overrides = {k: v for k, v in settings.items() if v is not None}  # the options are named after TrainArgs fields
     try:  # cerl-train's own checks of the settings, before any run starts

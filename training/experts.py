@@ -30,7 +30,7 @@ each pay for the same label (the store keeps one).
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -59,6 +59,8 @@ class LabelingSession:
         self.expert = expert
         self.store = store
         self.budget = int(budget)
+        self.on_bought: Callable[[int], None] | None = None
+        """Called with :attr:`spent` after each purchase (a progress bar over the budget)."""
 
     @property
     def spent(self) -> int:
@@ -111,6 +113,12 @@ class LabelingSession:
         return pairs, known, misses
 
     def _buy(self, misses: dict[Pair, LabelRequest]) -> dict[Pair, bool]:
+        bought = self._buy_from_expert(misses)
+        if bought and self.on_bought is not None:
+            self.on_bought(self.spent)
+        return bought
+
+    def _buy_from_expert(self, misses: dict[Pair, LabelRequest]) -> dict[Pair, bool]:
         """Ask the expert, commit the answers, and return the labels as stored.
 
         Whatever the expert answered is committed, even when it fails on part of the batch

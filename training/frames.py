@@ -34,8 +34,10 @@ NEEDS_ENV = {
 }
 
 
-def main_frames(frames_dir: str, tree_path: str | None, quiet: bool, settings: dict) -> None:
+def main_frames(frames_dir: str, tree_path: str | None, quiet: bool, settings: dict, json_path: str | None = None) -> None:
     """The ``cerl-train --frames`` command (settings: cerl-train's parsed options)."""
+    from cerl_deploy.cli import emit_json, text_echo
+
     method = settings["method"]
     if method in NEEDS_ENV:
         raise CerlError(f"--frames trains --method bc only: {NEEDS_ENV[method]}; recorded frames have none")
@@ -47,8 +49,10 @@ def main_frames(frames_dir: str, tree_path: str | None, quiet: bool, settings: d
         raise CerlError(f"--frames trains on labels already bought: --{(ignored or ['resume'])[0].replace('_', '-')} "
                         "does not apply (label with cerl-label)")
     report = train_on_frames(Path(frames_dir), TreeSpec.load(tree_path), settings, progress=not quiet)
-    click.echo(format_report(report))
-    click.echo(f"wrote {settings['out']}/model.pt, metrics.jsonl, report.json")
+    echo = text_echo(json_path)  # --json: stdout holds the JSON alone
+    echo(format_report(report))
+    echo(f"wrote {settings['out']}/model.pt, metrics.jsonl, report.json")
+    emit_json(json_path, report, echo)
 
 
 def load_labelled(frames_dir: Path, spec: TreeSpec):

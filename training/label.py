@@ -36,7 +36,8 @@ from pathlib import Path
 
 import click
 
-from cerl_deploy.cli import Command, reports_errors, version_option
+from cerl_deploy.cli import (Command, emit_json, json_option, progress_bar, quiet_option, reports_errors, text_echo,
+                             version_option)
 from cerl_deploy.jsonio import write_json
 from cerl_deploy.errors import CerlError, ExpertUnavailable
 from cerl_deploy.executor import Executor
@@ -194,11 +195,21 @@ def _check_folder(out: Path, config: dict) -> None:
     write_json(path, config)
 
 
-@click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
+OPTION_GROUPS = [
+    ("Frames and tree", ("tree_path", "image_size", "queries")),
+    ("Expert", ("expert", "budget", "seed")),
+    ("VLM", ("vlm_*",)),
+    ("Import", ("labels_path", "source")),
+    ("Output", ("out",)),
+]
+
+
+@click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]}, option_groups=OPTION_GROUPS)
 @version_option("cerl-label")
 @click.argument("frames_path", metavar="FRAMES", type=click.Path())
 @click.option("--tree", "tree_path", required=True, type=click.Path(dir_okay=False), help="Behavior tree JSON.")
-@click.option("--out", required=True, type=click.Path(file_okay=False), help="Folder of the label store and reports.")
+@click.option("-o", "--out", required=True, type=click.Path(file_okay=False),
+              help="Folder of the label store and reports.")
 @click.option("--expert", type=click.Choice(["vlm"]), default=None, help="Who labels (a VLM: --vlm-base-url, --vlm-model).")
 @click.option("--labels", "labels_path", type=click.Path(dir_okay=False), default=None,
               help="Import annotators' labels (CSV frame,query,answer or JSON lines) instead of --expert.")
@@ -210,11 +221,20 @@ def _check_folder(out: Path, config: dict) -> None:
               help="Resize frames to this square side (area averaging); 0 keeps them as they are.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seeds the VLM client.")
 @vlm_options
-@click.option("--quiet", is_flag=True)
+@json_option("the report (what was bought or imported, and its cost)")
+@quiet_option
 @reports_errors
 def main(frames_path, tree_path, out, expert, labels_path, source, budget, queries, image_size, seed, quiet,
-         **vlm_settings) -> None:
-    """Label recorded frames along the tree (or import labels) into OUT/labels.sqlite."""
+         json_path, **vlm_settings) -> None:
+    """Label recorded frames along the tree (or import labels) into OUT/labels.sqlite.
+
+    \b
+    Examples:
+      cerl-label frames/ --tree tree.json --expert vlm --vlm-base-url http://localhost:8000/v1 \\
+          --vlm-model Qwen/Qwen2-VL-7B-Instruct --budget 500 --out labels/
+      cerl-label frames/ --tree tree.json --labels annotations.csv --out labels/ --json
+    """
+    echo = text_echo(json_path)  # --json: stdout holds the JSON alone
     if (expert is None) == (labels_path is None):
         raise CerlError("give --expert vlm (buy labels) or --labels FILE (import them), one of the two")
     vlm = pop_vlm_config(expert or "", vlm_settings)
@@ -234,14 +254,16 @@ def main(frames_path, tree_path, out, expert, labels_path, source, budget, queri
         report = {"source": source, "imported": added, "labels_in_store": total, "frames": len(frames.names),
                   "wall_time_s": round(time.time() - t0, 3)}
         write_json(out / REPORT, report)
-        click.echo(f"imported {added} labels from {labels_path} ({total} from {source!r} in {out / STORE})")
+        echo(f"imported {added} labels from {labels_path} ({total} from {source!r} in {out / STORE})")
+        emit_json(json_path, report, echo)
         return
-    report = _buy(frames, spec, out, config, vlm, seed, budget, queries, t0)
-    click.echo(format_report(report))
+    report = _buy(frames, spec, out, config, vlm, seed, budget, queries, t0, quiet)
+    echo(format_report(report))
+    emit_json(json_path, report, echo)
 
 
 def _buy(frames: Frames, spec: TreeSpec, out: Path, config: dict, vlm, seed: int, budget: int, queries: str,
-         t0: float) -> dict:
+         t0: float, quiet: bool = False) -> dict:
     from cerl_deploy.experts.vlm.client import VLMClient
     from cerl_deploy.experts.vlm.expert import VLMExpert
     from cerl_deploy.tasks import vlm_template
@@ -261,12 +283,16 @@ def _buy(frames: Frames, spec: TreeSpec, out: Path, config: dict, vlm, seed: int
             _check_folder(out, config)
             session = LabelingSession(expert, store, budget)
             spent_before = session.spent
+            bar = progress_bar(budget, "labels", quiet, unit="label", initial=min(spent_before, budget))
+            session.on_bought = lambda spent: bar.update(spent - bar.n)
             try:
                 counts = label_frames(frames, spec, session, queries, parallel=vlm.concurrency)
             except ExpertUnavailable as exc:
+                bar.close()
                 save_usage()
                 raise ExpertUnavailable(f"{exc}. The {session.spent} labels bought so far are kept in {store.path}; "
                                         "rerun the same command to continue without paying for them again") from None
+            bar.close()
             save_usage()
             report = {"expert": expert.name, "budget": budget, "labels_bought_now": session.spent - spent_before,
                       "labels_spent": session.spent, **counts, "queries": queries,

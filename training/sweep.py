@@ -1,7 +1,7 @@
 """Table 1 rows x tasks x seeds as Ray Tune trials, tabulated with intervals beside the paper's numbers.
 
-    cerl-sweep --task numberline --row all --seed 0 --seed 1 --seed 2 --seed 3 --out runs/sweep
-    cerl-sweep --task all --row CERL --seed 0 --seed 1 --cpus-per-trial 2 --out runs/sweep-cerl
+    cerl-sweep --env numberline --row all --seed 0 --seed 1 --seed 2 --seed 3 --out runs/sweep
+    cerl-sweep --env all --row CERL --seed 0 --seed 1 --cpus-per-trial 2 --out runs/sweep-cerl
 
 Each trial is one ``training.table`` row, i.e. a ``cerl-train`` run, in its own run folder
 ``OUT/<task>/<row>/seed<k>`` (the layout of ``training.compare``). Rows are named as in
@@ -36,7 +36,7 @@ Where it runs:
       # on every worker node
       ray start --address=HEAD_IP:6379
       # anywhere that reaches the head, with OUT on the shared file system
-      cerl-sweep --address HEAD_IP:6379 --task all --row all --seed 0 --seed 1 --seed 2 --seed 3 \\
+      cerl-sweep --address HEAD_IP:6379 --env all --row all --seed 0 --seed 1 --seed 2 --seed 3 \\
           --cpus-per-trial 4 --out /shared/runs/table1
       # when done, on every node
       ray stop

@@ -4,20 +4,32 @@ from __future__ import annotations
 
 import click
 
-from cerl_deploy.cli import Command, UserError, reports_errors, version_option
+from cerl_deploy.cli import Command, UserError, emit_json, json_option, quiet_option, reports_errors, text_echo, version_option
 from cerl_deploy.tasks import TASKS
 from training import options
 from training.precision import PRECISIONS
 
 
-@click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
+OPTION_GROUPS = [
+    ("Runs", ("tasks", "rows", "seeds", "profile", "budget", "precision")),
+    ("PPO", ("iterations", "rollout_steps", "num_envs", "minibatch_size", "num_minibatches", "normalize_rewards",
+             "value_loss", "image_size")),
+    ("Supervised", ("sup_epochs",)),
+    ("Evaluation", ("eval_interval", "eval_episodes")),
+    ("Ray", ("address", "num_cpus", "cpus_per_trial", "gpus_per_trial")),
+    ("Output", ("out",)),
+]
+
+
+@click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]}, option_groups=OPTION_GROUPS,
+               renamed={"--task": "--env"})  # one name for the task across the tools; --task until the next release
 @version_option("cerl-sweep")
-@click.option("--task", "tasks", multiple=True, required=True, type=click.Choice([*TASKS, "all"]),
+@click.option("--env", "tasks", multiple=True, required=True, type=click.Choice([*TASKS, "all"]),
               help="Built-in task (repeat it), or all.")
 @click.option("--row", "rows", multiple=True,
               help="Table 1 row as training.table names it, its folder name, CERL, or all (default; repeat it).")
 @click.option("--seed", "seeds", multiple=True, type=int, default=(0,), show_default=True, help="Repeat it.")
-@click.option("--out", type=click.Path(file_okay=False), default="runs/sweep", show_default=True,
+@click.option("-o", "--out", type=click.Path(file_okay=False), default="runs/sweep", show_default=True,
               help="Results folder: every run's folder, sweep.md, sweep.json, sweep.png, Tune's files.")
 @click.option("--address", default=None,
               help="Join this Ray cluster (HOST:PORT or auto) instead of starting Ray here; see the docs.")
@@ -35,14 +47,22 @@ from training.precision import PRECISIONS
               help="Evaluation episodes (seeds 1,000,000 + i; the first 100 are the paper's; default: the profile's 100).")
 @click.option("--sup-epochs", type=click.IntRange(min=1), default=None, help="Maximum supervised epochs.")
 @click.option("--precision", type=click.Choice(PRECISIONS), default=None, help="Default: auto.")
-@click.option("--quiet", is_flag=True, help="No Tune progress tables.")
+@json_option("the summary")
+@quiet_option
 @reports_errors
-def main(tasks, rows, seeds, out, address, num_cpus, cpus_per_trial, gpus_per_trial, profile, quiet, **settings) -> None:
+def main(tasks, rows, seeds, out, address, num_cpus, cpus_per_trial, gpus_per_trial, profile, quiet, json_path,
+         **settings) -> None:
     """Run Table 1 rows x tasks x seeds as Ray Tune trials; write OUT/sweep.md, sweep.json, sweep.png.
 
     A killed or failed sweep continues where it stopped when the same command is run again:
     finished runs are kept, started ones resume without buying their labels again.
     Exit codes: 0 done, 1 some trials failed (listed; the table covers the others), 2 bad input or no Ray.
+
+    \b
+    Examples:
+      cerl-sweep --env numberline --row all --seed 0 --seed 1 --seed 2 --out runs/sweep
+      cerl-sweep --env all --row CERL --seed 0 --seed 1 --cpus-per-trial 2 --out runs/sweep-cerl
+      cerl-sweep --address auto --env all --row all --seed 0 --out /shared/runs/table1   # a Ray cluster
     """
     from training.config import TrainArgs
     from training.sweep import RAY_MISSING, markdown, resolve_rows, sweep
@@ -63,8 +83,10 @@ def main(tasks, rows, seeds, out, address, num_cpus, cpus_per_trial, gpus_per_tr
     summary, failures = sweep(out, tasks, row_names, list(dict.fromkeys(seeds)), profile, cpus_per_trial=cpus_per_trial,
                               gpus_per_trial=gpus_per_trial, address=address, num_cpus=num_cpus,
                               verbose=0 if quiet else 1, **overrides)
-    click.echo(markdown(summary))
-    click.echo(f"wrote {out}/sweep.md, sweep.json" + (", sweep.png" if summary["runs"] else ""))
+    echo = text_echo(json_path)  # --json: stdout holds the JSON alone
+    echo(markdown(summary))
+    echo(f"wrote {out}/sweep.md, sweep.json" + (", sweep.png" if summary["runs"] else ""))
+    emit_json(json_path, summary, echo)
     if failures:
         for line in failures:
             click.echo(f"failed: {line}", err=True)

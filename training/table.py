@@ -1,6 +1,6 @@
 """Reproduce rows of the paper's Table 1: run each (task, method) and tabulate and plot the results.
 
-    python -m training.table --task frozenlake-4x4 --task numberline --out runs/table1
+    python -m training.table --env frozenlake-4x4 --task numberline --out runs/table1
 
 Each row is an ordinary ``cerl-train`` run in ``OUT/<task>/<row>``; a row whose ``report.json``
 exists is not run again, so an interrupted table continues where it stopped. The table goes to
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import click
 
-from cerl_deploy.cli import Command, reports_errors
+from cerl_deploy.cli import Command, reports_errors, version_option
 from cerl_deploy.jsonio import write_json
 from cerl_deploy.tasks import TASKS
 from cerl_deploy.errors import CerlError
@@ -119,10 +119,21 @@ def plot(results: dict[str, dict[str, dict]], path: Path) -> None:
     plt.close(fig)
 
 
-@click.command(cls=Command)
-@click.option("--task", "tasks", multiple=True, required=True, type=click.Choice(list(TASKS)))
+OPTION_GROUPS = [
+    ("Runs", ("tasks", "rows", "seed", "profile")),
+    ("PPO", ("value_loss", "normalize_rewards")),
+    ("Runtime", ("threads",)),
+    ("Output", ("out",)),
+]
+
+
+@click.command(cls=Command, option_groups=OPTION_GROUPS, renamed={"--task": "--env"},
+               context_settings={"help_option_names": ["-h", "--help"]})
+@version_option("python -m training.table")
+@click.option("--env", "tasks", multiple=True, required=True, type=click.Choice(list(TASKS)),
+              help="Built-in task (repeat it).")
 @click.option("--row", "rows", multiple=True, type=click.Choice(list(ROWS)), help="Default: every row.")
-@click.option("--out", type=click.Path(file_okay=False), default="runs/table1", show_default=True)
+@click.option("-o", "--out", type=click.Path(file_okay=False), default="runs/table1", show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @options.profile
 @options.threads
@@ -130,7 +141,12 @@ def plot(results: dict[str, dict[str, dict]], path: Path) -> None:
 @options.normalize_rewards
 @reports_errors
 def main(tasks, rows, out, seed, profile, threads, **ppo) -> None:
-    """Run Table 1 rows and write OUT/table.md and OUT/table.png."""
+    """Run Table 1 rows and write OUT/table.md and OUT/table.png.
+
+    \b
+    Example:
+      python -m training.table --env frozenlake-4x4 --env numberline --out runs/table1
+    """
     out = Path(out)  # ppo: the TrainArgs-named PPO options (None = the profile's)
     results = {task: {row: run_row(task, row, out / task / slug(row), seed, profile, threads, **ppo)
                       for row in (rows or ROWS)} for task in tasks}

@@ -312,7 +312,8 @@ def _imitation_phase(cfg: ResolvedArgs, spec, model, session, log: MetricsLog, o
     if not dagger:  # BC is replayed from its start (DAgger continues, so its rows stay)
         log.drop(lambda row: row.get("phase") == "bc")
     if dagger:
-        bar = tqdm(total=cfg.budget, initial=session.spent, desc="dagger labels", disable=not progress, unit="label")
+        bar = tqdm(total=cfg.budget, initial=session.spent, desc="dagger labels", disable=None if progress else True,
+                   unit="label")
 
         def on_iteration(rec: dict) -> None:
             bar.update(rec["labels_spent"] - bar.n)
@@ -325,7 +326,15 @@ def _imitation_phase(cfg: ResolvedArgs, spec, model, session, log: MetricsLog, o
     else:
         # a VLM answers up to its concurrency at once: that many expert episodes run in lockstep
         parallel = cfg.vlm.concurrency if cfg.vlm is not None else 1
-        pairs, stats = collect_expert_episodes(cfg.task, spec, session, cfg.image_size, cfg.seed, parallel=parallel)
+        # disable=None: no bar (and no carriage returns) when stderr is a log file, not a terminal
+        bar = tqdm(total=cfg.budget, initial=session.spent, desc="expert labels", unit="label",
+                   disable=None if progress else True, leave=False)
+        session.on_bought = lambda spent: bar.update(spent - bar.n)
+        try:
+            pairs, stats = collect_expert_episodes(cfg.task, spec, session, cfg.image_size, cfg.seed, parallel=parallel)
+        finally:
+            session.on_bought = None
+            bar.close()
         log.write(phase="bc", labels_spent=session.spent, collect_episodes=stats.episodes,
                   collect_successful_episodes=stats.successful_episodes, pairs_kept=stats.pairs_kept,
                   stopped_idle=stats.stopped_idle)
@@ -378,7 +387,7 @@ def _load_pairs(path: Path, vocab_size: int | None = None) -> LabeledPairs:
 
 
 def _fit_bc(cfg: ResolvedArgs, model, pairs: LabeledPairs, log: MetricsLog, precision: str, progress: bool) -> None:
-    bar = tqdm(total=cfg.supervised.epochs, desc="bc epochs", disable=not progress)
+    bar = tqdm(total=cfg.supervised.epochs, desc="bc epochs", disable=None if progress else True)
 
     def on_epoch(row: dict) -> None:
         bar.update(1)
@@ -435,7 +444,8 @@ def _rl_phase(cfg: ResolvedArgs, spec, model, expert_pairs, session, log: Metric
     er_pairs = expert_pairs if cfg.er_coef > 0 else None
     if cfg.er_coef > 0 and er_pairs is None:
         raise CerlError("expert regularization needs expert labels, but none were kept (budget 0?)")
-    bar = tqdm(total=cfg.iterations, initial=start, desc=f"{cfg.method} iterations", disable=not progress)
+    bar = tqdm(total=cfg.iterations, initial=start, desc=f"{cfg.method} iterations",
+               disable=None if progress else True)
     if start == 0 and cfg.init != "none":  # the starting point of the curve: the imitation policy
         log.write(phase="rl", iteration=0, env_steps=0, labels_spent=session.spent,
                   **evaluate(model, spec, cfg.task, cfg.image_size, cfg.eval_episodes).metrics())

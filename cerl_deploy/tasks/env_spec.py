@@ -190,18 +190,16 @@ def check_env_fits(spec, name: str, seed: int = 0) -> list[str]:
     return problems
 
 
-def resolve_task(task: str | None, env: str | None, values: dict[str, Any], tree: str | None,
-                 frames: str | None = None) -> str:
-    """``cerl-train``'s task name from ``--task`` / ``--env`` / ``--frames`` and the own-env options."""
-    chosen = [flag for flag, value in (("--task", task), ("--env", env), ("--frames", frames)) if value is not None]
+def resolve_task(env: str | None, values: dict[str, Any], tree: str | None, frames: str | None = None) -> str:
+    """``cerl-train``'s task name from ``--env`` (a built-in task or an own env) or ``--frames``, and
+    the own-env options."""
+    chosen = [flag for flag, value in (("--env", env), ("--frames", frames)) if value is not None]
     if len(chosen) != 1:
-        raise CerlError("give one of --task (a built-in task), --env (an own env) or --frames (recorded frames)"
-                        + (f", not {' and '.join(chosen)}" if chosen else ""))
+        raise CerlError("give one of --env (a built-in task, a gymnasium id or module:Class) or --frames (recorded "
+                        "frames)" + (f", not {' and '.join(chosen)}" if chosen else ""))
     if frames is not None:
         resolve_env(None, values)  # own-env options without an env are an error
         return FRAMES_TASK
-    if task is not None:
-        return resolve_env(task, values)  # type: ignore[return-value]
     name = resolve_env(env, values)
     from cerl_deploy.tasks import is_builtin
 

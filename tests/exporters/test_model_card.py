@@ -155,7 +155,7 @@ def test_a_trained_and_exported_bundle_carries_its_evaluation_and_labels(tmp_pat
     from training.cli import main as train_main
 
     out = tmp_path / "run"
-    result = CliRunner().invoke(train_main, ["--out", str(out), "--task", "numberline", "--method", "cerl", "--budget", "30",
+    result = CliRunner().invoke(train_main, ["--out", str(out), "--env", "numberline", "--method", "cerl", "--budget", "30",
                                              "--iterations", "2", "--image-size", "16", "--num-envs", "2",
                                              "--rollout-steps", "16", "--eval-episodes", "5", "--sup-epochs", "2",
                                              "--precision", "fp32", "--quiet", "--no-tensorboard"])

@@ -26,7 +26,7 @@ def run(out, *args) -> dict:
 
 
 def test_cerl_on_frozenlake_4x4_with_1000_labels(tmp_path):
-    report = run(tmp_path / "cerl", "--task", "frozenlake-4x4", "--method", "cerl", "--budget", "1000", "--seed", "0")
+    report = run(tmp_path / "cerl", "--env", "frozenlake-4x4", "--method", "cerl", "--budget", "1000", "--seed", "0")
     assert report["labels_spent"] == 1000
     assert report["success_rate"] >= 0.95
     assert report["decision_accuracy"] >= 0.90
@@ -34,6 +34,6 @@ def test_cerl_on_frozenlake_4x4_with_1000_labels(tmp_path):
 
 @pytest.mark.parametrize("method", ["bc", "cerl"])
 def test_numberline_is_solved(tmp_path, method):
-    report = run(tmp_path / method, "--task", "numberline", "--method", method, "--seed", "0")
+    report = run(tmp_path / method, "--env", "numberline", "--method", method, "--seed", "0")
     assert report["success_rate"] == 1.0
     assert report["decision_accuracy"] == 1.0

@@ -85,7 +85,7 @@ def test_settings_that_cerl_train_refuses_are_refused_before_any_run(tmp_path):
 
     from training.compare import main
 
-    result = CliRunner().invoke(main, ["--task", "frozenlake-4x4", "--row", "RL_f", "--minibatch-size", "8",
+    result = CliRunner().invoke(main, ["--env", "frozenlake-4x4", "--row", "RL_f", "--minibatch-size", "8",
                                        "--minibatches", "2", "--out", str(tmp_path)])
     assert result.exit_code == 2 and "not both" in result.output
     assert not any(tmp_path.iterdir())  # nothing was started
@@ -96,7 +96,7 @@ def test_rows_without_an_rl_phase_are_refused_before_any_run(tmp_path):
 
     from training.compare import main
 
-    result = CliRunner().invoke(main, ["--task", "numberline", "--row", "RL_f", "--row", "BC", "--out", str(tmp_path)])
+    result = CliRunner().invoke(main, ["--env", "numberline", "--row", "RL_f", "--row", "BC", "--out", str(tmp_path)])
     assert result.exit_code == 2 and "'BC' is not one of" in result.output
     assert not any(tmp_path.iterdir())
 
@@ -108,7 +108,7 @@ def test_cli_passes_the_profile_overrides_to_every_run(tmp_path, monkeypatch):
 
     seen = {}
     monkeypatch.setattr(module, "compare", lambda *args, **overrides: seen.update(overrides) or "table")
-    result = CliRunner().invoke(module.main, ["--task", "frozenlake-4x4", "--row", "RL_f", "--profile", "paper",
+    result = CliRunner().invoke(module.main, ["--env", "frozenlake-4x4", "--row", "RL_f", "--profile", "paper",
                                               "--image-size", "64", "--num-envs", "16", "--minibatches", "4",
                                               "--out", str(tmp_path)])
     assert result.exit_code == 0, result.output

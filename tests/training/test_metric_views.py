@@ -67,7 +67,7 @@ def numeric(row):
 def test_a_run_folder_opens_in_tensorboard_with_the_metrics_names_and_steps(tmp_path):
     pytest.importorskip("tensorboard")
     out = tmp_path / "run"
-    result = CliRunner().invoke(main, ["--out", str(out), *TINY, "--task", "numberline", "--method", "cerl",
+    result = CliRunner().invoke(main, ["--out", str(out), *TINY, "--env", "numberline", "--method", "cerl",
                                        "--budget", "30", "--iterations", "2"])
     assert result.exit_code == 0, result.output
     assert "metrics.csv, tensorboard/" in result.output
@@ -112,7 +112,7 @@ def test_a_resumed_phase_leaves_each_step_once_in_the_event_files(tmp_path):
 
 def test_no_tensorboard_writes_no_event_files(tmp_path):
     out = tmp_path / "run"
-    result = CliRunner().invoke(main, ["--out", str(out), *TINY, "--task", "numberline", "--method", "bc",
+    result = CliRunner().invoke(main, ["--out", str(out), *TINY, "--env", "numberline", "--method", "bc",
                                        "--budget", "10", "--no-tensorboard"])
     assert result.exit_code == 0, result.output
     assert not (out / "tensorboard").exists() and (out / "metrics.csv").exists()

@@ -51,7 +51,7 @@ def test_an_own_env_needs_its_tree_and_one_source(tmp_path):
     no_tree = runner.invoke(train_main, ["--env", "tests.helpers.own_envs:Corridor", "--out", str(tmp_path / "a")])
     assert no_tree.exit_code == 2 and "an own env needs its tree (--tree T.json)" in no_tree.output
     both = runner.invoke(train_main, ["--env", "tests.helpers.own_envs:Corridor", "--task", "numberline", "--out", str(tmp_path / "b")])
-    assert both.exit_code == 2 and "not --task and --env" in both.output
+    assert both.exit_code == 2 and "--task is the old name of --env: give --env once" in both.output
 
 
 def test_an_oracle_that_breaks_keeps_the_labels_bought(tmp_path, corridor_tree):

@@ -20,7 +20,7 @@ from training.checkpoint import Checkpoint, CheckpointError
 from training.cli import main
 
 ROOT = Path(__file__).resolve().parents[2]
-TINY = ["--task", "numberline", "--image-size", "16", "--num-envs", "2", "--rollout-steps", "16",
+TINY = ["--env", "numberline", "--image-size", "16", "--num-envs", "2", "--rollout-steps", "16",
         "--eval-episodes", "2", "--eval-interval", "1", "--sup-epochs", "2", "--precision", "fp32", "--quiet",
         "--threads", "1"]
 BC = [*TINY, "--method", "bc", "--budget", "20"]

@@ -103,7 +103,7 @@ def test_without_ray_cerl_sweep_says_so_in_one_line(monkeypatch):
 
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
     monkeypatch.setitem(sys.modules, "ray.tune", None)
-    result = CliRunner().invoke(main, ["--task", "numberline"])
+    result = CliRunner().invoke(main, ["--env", "numberline"])
     assert result.exit_code == 2
     assert result.output.strip().splitlines() == ["Error: cerl-sweep needs Ray Tune, which is not installed: "
                                                   "pip install 'cerl-deploy[sweep]'"]
@@ -156,7 +156,7 @@ def test_cli_passes_the_training_options_and_prints_the_table(first_sweep):
     out, _, _ = first_sweep
     tiny = ["--image-size", 16, "--num-envs", 2, "--rollout-steps", 16, "--eval-episodes", 4, "--eval-interval", 1,
             "--iterations", 1, "--budget", 20, "--sup-epochs", 1, "--precision", "fp32"]
-    args = ["--task", "numberline", "--row", "BC", "--row", "CERL", "--seed", 0, "--seed", 1, "--out", out, "--quiet"]
+    args = ["--env", "numberline", "--row", "BC", "--row", "CERL", "--seed", 0, "--seed", 1, "--out", out, "--quiet"]
     result = CliRunner().invoke(main, [str(a) for a in args + tiny])  # every run is finished: nothing to submit
     assert result.exit_code == 0, result.output
     assert "### Over seeds, beside the paper's Table 1" in result.output and f"| numberline | {CERL} | 2 |" in result.output

@@ -25,7 +25,7 @@ def test_cli_passes_the_ppo_options_to_every_row(tmp_path, monkeypatch):
         return {"success_rate": 1.0, "decision_accuracy": 1.0, "wall_time_s": 1.0, "mean_sps": 1.0, "labels_spent": 0}
 
     monkeypatch.setattr(module, "run_row", fake_run_row)
-    result = CliRunner().invoke(module.main, ["--task", "numberline", "--row", "BC", "--row", "RL_f", "--seed", "3",
+    result = CliRunner().invoke(module.main, ["--env", "numberline", "--row", "BC", "--row", "RL_f", "--seed", "3",
                                               "--threads", "1", "--value-loss", "mse", "--raw-rewards",
                                               "--out", str(tmp_path)])
     assert result.exit_code == 0, result.output

@@ -17,7 +17,7 @@ def train(out, *extra):
 
 
 def test_small_cerl_run_through_the_cli(tmp_path):
-    result = train(tmp_path / "run", "--task", "numberline", "--method", "cerl", "--budget", "40", "--iterations", "2")
+    result = train(tmp_path / "run", "--env", "numberline", "--method", "cerl", "--budget", "40", "--iterations", "2")
     assert result.exit_code == 0, result.output
     assert "cerl on numberline" in result.output and "decision accuracy" in result.output
     for name in ("model.pt", "metrics.jsonl", "report.json", "learning_curve.png", "config.json", "labels.sqlite",
@@ -44,7 +44,7 @@ def test_every_metric_name_written_is_one_the_module_documents(tmp_path):
     documented = set(re.findall(r"``([a-z_/]+)``", train_module.__doc__))
     written = set()
     for method in ("cerl", "dagger"):
-        result = train(tmp_path / method, "--task", "numberline", "--method", method, "--budget", "30", "--iterations", "1")
+        result = train(tmp_path / method, "--env", "numberline", "--method", method, "--budget", "30", "--iterations", "1")
         assert result.exit_code == 0, result.output
         for line in (tmp_path / method / "metrics.jsonl").read_text().splitlines():
             written |= set(json.loads(line))
@@ -53,7 +53,7 @@ def test_every_metric_name_written_is_one_the_module_documents(tmp_path):
 
 
 def test_same_seed_same_run(tmp_path):
-    args = ["--task", "frozenlake-4x4", "--method", "rl_f", "--er-coef", "0.1", "--budget", "30", "--iterations", "2"]
+    args = ["--env", "frozenlake-4x4", "--method", "rl_f", "--er-coef", "0.1", "--budget", "30", "--iterations", "2"]
     for name in ("a", "b"):
         assert train(tmp_path / name, *args).exit_code == 0
     a, b = (Checkpoint.load(tmp_path / n / "model.pt") for n in ("a", "b"))
@@ -65,7 +65,7 @@ def test_same_seed_same_run(tmp_path):
 
 
 def test_rl_b_runs(tmp_path):
-    result = train(tmp_path / "b", "--task", "frozenlake-4x4", "--method", "rl_b", "--iterations", "1",
+    result = train(tmp_path / "b", "--env", "frozenlake-4x4", "--method", "rl_b", "--iterations", "1",
                    "--minibatch-size", "8")
     assert result.exit_code == 0, result.output
     assert Checkpoint.load(tmp_path / "b" / "model.pt").model.config.critic == "image_query"
@@ -79,13 +79,13 @@ def test_rl_b_runs(tmp_path):
 def test_minibatches_gives_rl_f_and_rl_b_the_same_optimizer_steps(tmp_path):
     steps = {}
     for method in ("rl_f", "rl_b"):
-        result = train(tmp_path / method, "--task", "frozenlake-4x4", "--method", method, "--iterations", "1",
+        result = train(tmp_path / method, "--env", "frozenlake-4x4", "--method", method, "--iterations", "1",
                        "--minibatches", "3")
         assert result.exit_code == 0, result.output
         rl = [json.loads(l) for l in (tmp_path / method / "metrics.jsonl").read_text().splitlines() if '"rl"' in l]
         steps[method] = rl[-1]["ppo/gradient_steps"]
     assert steps == {"rl_f": 12, "rl_b": 12}  # 4 epochs x 3, though RL_b's rollout has more rows
-    both = train(tmp_path / "x", "--task", "frozenlake-4x4", "--method", "rl_f", "--minibatch-size", "8", "--minibatches", "3")
+    both = train(tmp_path / "x", "--env", "frozenlake-4x4", "--method", "rl_f", "--minibatch-size", "8", "--minibatches", "3")
     assert both.exit_code == 2 and "not both" in both.output
 
 
@@ -93,7 +93,7 @@ def test_resume_continues_without_buying_labels(tmp_path, monkeypatch):
     import training.train as train_module
 
     out = tmp_path / "run"
-    args = ["--task", "frozenlake-4x4", "--method", "cerl", "--budget", "30", "--iterations", "4", "--eval-interval", "2"]
+    args = ["--env", "frozenlake-4x4", "--method", "cerl", "--budget", "30", "--iterations", "4", "--eval-interval", "2"]
     real_evaluate, calls = train_module.evaluate, []
 
     def crash_on_third_eval(*a, **k):
@@ -117,22 +117,22 @@ def test_resume_continues_without_buying_labels(tmp_path, monkeypatch):
 
 
 def test_resume_refuses_other_settings_and_fresh_runs_refuse_old_folders(tmp_path):
-    args = ["--task", "numberline", "--method", "bc", "--budget", "10"]
+    args = ["--env", "numberline", "--method", "bc", "--budget", "10"]
     assert train(tmp_path / "r", *args).exit_code == 0
     again = train(tmp_path / "r", *args)
     assert again.exit_code == 2 and "already holds a run" in again.output
-    changed = train(tmp_path / "r", "--task", "numberline", "--method", "bc", "--budget", "11", "--resume")
+    changed = train(tmp_path / "r", "--env", "numberline", "--method", "bc", "--budget", "11", "--resume")
     assert changed.exit_code == 2 and "different settings (budget)" in changed.output
 
 
 def test_reward_scale_is_kept_for_resume_and_old_folders_resume_unchanged(tmp_path):
-    args = ["--task", "ezpoints", "--method", "rl_f", "--iterations", "2", "--normalize-rewards", "--target-kl", "0.05"]
+    args = ["--env", "ezpoints", "--method", "rl_f", "--iterations", "2", "--normalize-rewards", "--target-kl", "0.05"]
     assert train(tmp_path / "n", *args).exit_code == 0
     config = json.loads((tmp_path / "n" / "config.json").read_text())
     assert config["normalize_rewards"] is True and config["ppo"]["target_kl"] == 0.05
     count = Checkpoint.load(tmp_path / "n" / "state.pt").extra["reward_rms"][2]
     assert count == pytest.approx(2 * 16, abs=1e-3)  # every env step of the 2 iterations of 16 (+ epsilon 1e-4)
-    raw = train(tmp_path / "n", "--task", "ezpoints", "--method", "rl_f", "--iterations", "3", "--raw-rewards",
+    raw = train(tmp_path / "n", "--env", "ezpoints", "--method", "rl_f", "--iterations", "3", "--raw-rewards",
                 "--target-kl", "0.05", "--resume")
     assert raw.exit_code == 2 and "normalize_rewards" in raw.output
 
@@ -179,10 +179,10 @@ def _one_line_exit_2(result, *needles):
 
 
 def test_usage_errors_and_bad_out_folders_are_one_line(tmp_path):
-    base = ["--task", "numberline", "--method", "bc"]
+    base = ["--env", "numberline", "--method", "bc"]
     _one_line_exit_2(train(tmp_path / "a", *base, "--budget", "-1"), "--budget")
     _one_line_exit_2(train(tmp_path / "a", *base, "--image-size", "100000"), "--image-size")
-    _one_line_exit_2(CliRunner().invoke(main, ["--task", "numberline"]), "--out")
+    _one_line_exit_2(CliRunner().invoke(main, ["--env", "numberline"]), "--out")
     a_file = tmp_path / "file"
     a_file.write_text("x")
     _one_line_exit_2(train(a_file, *base), "file")
@@ -197,7 +197,7 @@ def test_run_files_get_the_umask_mode(tmp_path):
 
     before = os.umask(0o022)
     try:
-        result = train(tmp_path / "run", "--task", "numberline", "--method", "bc", "--budget", "20")
+        result = train(tmp_path / "run", "--env", "numberline", "--method", "bc", "--budget", "20")
         assert result.exit_code == 0, result.output
         for name in ("model.pt", "init.pt", "metrics.jsonl", "report.json", "config.json"):
             assert stat.S_IMODE((tmp_path / "run" / name).stat().st_mode) == 0o644, name

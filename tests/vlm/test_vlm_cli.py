@@ -22,7 +22,7 @@ from tests.helpers.vlm_fixtures import make_client, server  # noqa: F401  (fixtu
 
 ROOT = Path(__file__).resolve().parents[2]
 SECRET = "sk-never-print-me-123"
-TINY = ["--task", "frozenlake-4x4", "--method", "bc", "--image-size", "16", "--eval-episodes", "3",
+TINY = ["--env", "frozenlake-4x4", "--method", "bc", "--image-size", "16", "--eval-episodes", "3",
         "--sup-epochs", "2", "--precision", "fp32", "--quiet", "--threads", "1"]
 
 
