@@ -59,9 +59,10 @@ import math
 import threading
 from pathlib import Path
 from time import perf_counter
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence, TypeAlias, Union
 
 import numpy as np
+from numpy.typing import NDArray
 
 from cerl_deploy.condition_model import ConditionModel, ImageError, ModelError, SessionSettings
 from cerl_deploy.cpu import describe_cpu
@@ -71,6 +72,12 @@ from cerl_deploy.executor import Executor, TickResult
 from cerl_deploy.frames import check_resize
 from cerl_deploy.probe import ProbeReport, ProbeSet, check_policy, check_probe, enforce, min_agreement_of
 from cerl_deploy.tree import TreeSpec
+
+Image: TypeAlias = NDArray[np.uint8]
+"""One RGB image, uint8 ``[H, W, 3]`` (another size is resized when the bundle allows it)."""
+ImageBatch: TypeAlias = Union[NDArray[np.uint8], Sequence[NDArray[np.uint8]]]
+"""A batch: uint8 ``[N, H, W, 3]``, or a list of N images of one shape (stacked once); one image
+``[H, W, 3]`` is a batch of one."""
 
 MODES = ("fused", "lazy")
 NAN_POLICIES = ("raise", "false", "true")
@@ -188,16 +195,16 @@ class Runtime:
         return self.model.metadata.tree_sha256 == self.tree.sha256
 
     # --- inference -----------------------------------------------------------------------------
-    def probs(self, images: Any) -> np.ndarray:
+    def probs(self, images: ImageBatch) -> NDArray[np.float32]:
         """p(true) ``[B, len(vocabulary)]`` in the tree's query order (one model call)."""
         p = self._run(self._check(images))
         return p if self._identity else p[:, self.columns]
 
-    def act(self, image: np.ndarray) -> str:
+    def act(self, image: Image) -> str:
         """The action label for one uint8 image ``[H, W, 3]``."""
         return self.step(image).action
 
-    def step(self, image: np.ndarray) -> Decision:
+    def step(self, image: Image) -> Decision:
         """One greedy tick: the action, the visited conditions and the latency split."""
         if self.mode == "lazy":
             return self._step_lazy(image)
@@ -327,7 +334,7 @@ class Runtime:
         latency = TickLatency(t0, t2 - t0, model_time, (t2 - t1) - model_time, t1 - t0, calls, 1)
         return Decision(result.action, result, latency, probs, tuple(times) if times is not None else None)
 
-    def step_batch(self, images: Any) -> list[Decision]:
+    def step_batch(self, images: ImageBatch) -> list[Decision]:
         """One decision per image of a batch ``[N, H, W, 3]`` (fused: one model call for all N).
 
         Every decision of the batch carries the batch's :class:`TickLatency` (``batch=N``).
@@ -348,7 +355,7 @@ class Runtime:
         latency = TickLatency(t0, t4 - t0, t2 - t1, t4 - t3, (t1 - t0) + (t3 - t2), 1, n)
         return [Decision(r.action, r, latency, p[i]) for i, r in enumerate(results)]
 
-    def act_batch(self, images: Any) -> list[str]:
+    def act_batch(self, images: ImageBatch) -> list[str]:
         """Action labels for a batch of images ``[N, H, W, 3]`` (many agents, a vector env)."""
         batch = self._check(images)
         if self.mode == "lazy":

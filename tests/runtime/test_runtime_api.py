@@ -109,6 +109,22 @@ def test_batches_match_single_steps(frozen):
     assert lazy.act_batch(x[:8]) == [d.action for d in singles[:8]]
 
 
+def test_batch_methods_are_precisely_typed():
+    """act_batch / step_batch / probs take a uint8 array or a list of them (as the test above
+    passes), and say what they return: an IDE and mypy see it without reading the code."""
+    import typing
+
+    from numpy.typing import NDArray
+
+    from cerl_deploy.decision import Decision
+
+    image_batch = typing.Union[NDArray[np.uint8], typing.Sequence[NDArray[np.uint8]]]
+    for method, returns in ((Runtime.act_batch, list[str]), (Runtime.step_batch, list[Decision])):
+        hints = typing.get_type_hints(method)
+        assert hints == {"images": image_batch, "return": returns}, method.__name__
+    assert typing.get_type_hints(Runtime.act)["return"] is str
+
+
 def test_latency_split_and_node_profile(frozen):
     spec, _, path = frozen
     rt = Runtime.from_files(tree=spec, model=path, profile_nodes=True)
