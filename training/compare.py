@@ -111,32 +111,82 @@ def curves_table(task: str, rows: dict[str, SeedCurves]) -> str:
     return "\n".join(lines)
 
 
-def plot_curves(task: str, rows: dict[str, SeedCurves], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
+def plot_curves(task: str, rows: dict[str, SeedCurves], path: Path,
+                raw: dict[str, list[Curve]] | None = None) -> None:
+    """Write :func:`curves_figure` to ``path``."""
+    fig = curves_figure(task, rows, raw)
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), dpi=110, sharey=True)
-    for k, (name, c) in enumerate(rows.items()):
-        color = f"C{k}"
-        mean = 100 * c.success.mean(0)
-        axes[0].plot(c.env_steps, mean, color=color, marker="o", ms=3, label=f"{name} (mean of {len(c.success)})")
-        axes[0].fill_between(c.env_steps, 100 * c.success.min(0), 100 * c.success.max(0), color=color, alpha=0.15)
-        for seed_success, seed_grads in zip(c.success, c.gradient_steps):
-            axes[1].plot(seed_grads, 100 * seed_success, color=color, alpha=0.5, lw=1)
-        axes[1].plot(c.gradient_steps.mean(0), mean, color=color, lw=2, label=name)
-    axes[0].set_xlabel("env steps")
-    axes[1].set_xlabel("optimizer steps")
-    axes[0].set_ylabel("evaluation success (%)")
-    for ax in axes:
-        ax.set_ylim(-2, 102)
-        ax.grid(alpha=0.3)
-        ax.legend(loc="lower right", fontsize=8)
-    fig.suptitle(f"{task}: mean over seeds, band = min..max (left), one line per seed (right)")
-    fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def curves_figure(task: str, rows: dict[str, SeedCurves], raw: dict[str, list[Curve]] | None = None):
+    """Success against env steps (left) and optimizer steps (right), one colour per row.
+
+    Where every seed reached: the mean, with a min..max band only when there are two seeds or more
+    (a single seed is drawn as itself and labelled "1 seed"). ``raw`` (each row's uncut curves)
+    adds the tail that only some seeds reached, dashed, after a dotted line where the seed count
+    drops, with the count at each of its points.
+    """
+    from training.plots import count_axis, seeds_text  # first: it selects the headless backend
+
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), dpi=110, sharey=True)
+    counts = []
+    for k, (name, c) in enumerate(rows.items()):
+        color, n = f"C{k}", len(c.success)
+        counts.append(n)
+        mean = 100 * c.success.mean(0)
+        label = f"{name}: mean of {n} seeds, band = min..max" if n > 1 else f"{name}: 1 seed"
+        axes[0].plot(c.env_steps, mean, color=color, marker="o", ms=3, label=label)
+        if n > 1:
+            axes[0].fill_between(c.env_steps, 100 * c.success.min(0), 100 * c.success.max(0), color=color, alpha=0.15)
+        tail = _tail(raw.get(name, []) if raw else [], len(c.env_steps))
+        if tail is not None:
+            steps, means, seeds = tail
+            counts += seeds
+            axes[0].axvline(c.env_steps[-1], color=color, ls=":", lw=1)
+            axes[0].plot(np.r_[c.env_steps[-1], steps], np.r_[mean[-1], means], color=color, ls="--", marker="o",
+                         ms=3, mfc="white", label=f"{name}: tail reached by fewer seeds ({seeds_text(seeds)})")
+            for x, y, m in zip(steps, means, seeds):
+                axes[0].annotate(f"{m}", (x, y), textcoords="offset points", xytext=(0, 5), ha="center",
+                                 fontsize=7, color=color)
+        for seed_success, seed_grads in zip(c.success, c.gradient_steps):
+            axes[1].plot(seed_grads, 100 * seed_success, color=color, alpha=0.5 if n > 1 else 1.0, lw=1)
+        if n > 1:
+            axes[1].plot(c.gradient_steps.mean(0), mean, color=color, lw=2, label=f"{name}: mean of {n} seeds")
+        else:
+            axes[1].lines[-1].set_label(f"{name}: 1 seed")
+    axes[0].set_title(f"{task}: success against env steps", fontsize=10)
+    axes[1].set_title(f"{task}: success against optimizer steps (thin: one line per seed)", fontsize=10)
+    axes[0].set_xlabel("env steps")
+    axes[1].set_xlabel("optimizer steps (gradient updates)")
+    axes[0].set_ylabel("greedy evaluation success (%)")
+    for ax in axes:
+        ax.set_ylim(-2, 102)
+        count_axis(ax.xaxis)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right", fontsize=8)
+    fig.suptitle(f"{task}: evaluation success of {', '.join(rows)} ({seeds_text(counts)})", fontsize=11)
+    fig.tight_layout()
+    return fig
+
+
+def _tail(curves: list[Curve], common: int) -> tuple[np.ndarray, np.ndarray, list[int]] | None:
+    """The evaluations after the first ``common`` that only some of ``curves`` reached: env steps,
+    mean success (%) over the seeds that reached each, and how many did."""
+    longest = max((len(c.env_steps) for c in curves), default=0)
+    if longest <= common:
+        return None
+    steps, means, seeds = [], [], []
+    for k in range(common, longest):
+        reached = [c for c in curves if len(c.env_steps) > k]
+        steps.append(reached[0].env_steps[k])
+        means.append(100 * float(np.mean([c.success[k] for c in reached])))
+        seeds.append(len(reached))
+    return np.asarray(steps), np.asarray(means), seeds
 
 
 OPTION_GROUPS = [
@@ -183,17 +233,17 @@ def main(task, rows, seeds, out, profile, threads, **settings) -> None:
 def compare(task: str, rows, seeds, folder: Path, profile: str = "cpu", threads: int | None = None,
             **overrides) -> str:
     """Run (or find) every (row, seed) in ``folder``, write the table and the plot; returns the table."""
-    curves = {}
+    curves, raw = {}, {}
     for row in rows:
         runs = []
         for seed in seeds:
             run = folder / slug(row) / f"seed{seed}"
             run_row(task, row, run, seed, profile, threads, **overrides)
             runs.append(Curve.from_metrics(read_metrics(run / "metrics.jsonl"), run / "metrics.jsonl"))
-        curves[row] = SeedCurves.stack(runs)
+        curves[row], raw[row] = SeedCurves.stack(runs), runs
     table = curves_table(task, curves)
     (folder / "curves.md").write_text(table + "\n")
-    plot_curves(task, curves, folder / "curves.png")
+    plot_curves(task, curves, folder / "curves.png", raw)
     return table
 
 if __name__ == "__main__":

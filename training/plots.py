@@ -4,19 +4,65 @@
 for a run without RL, BC's per-epoch validation accuracy and loss against epochs, or DAgger's
 validation accuracy per iteration against labels bought. The final evaluation is named in the
 figure with its 95% Wilson interval. A run folder is one seed, and the title says so.
+
+Shared by every figure of the project (:mod:`training.compare`, :mod:`training.table`,
+:mod:`training.sweep`): :func:`count_axis` (ticks as plain counts, 1.5k, 2M: never an offset or a
+``1e6`` multiplier) and :func:`seeds_text` (how many seeds a figure shows, said the same way).
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import Formatter  # noqa: E402
 
 from cerl_deploy.stats import wilson_interval  # noqa: E402
 from training.run_files import read_metrics  # noqa: E402
+
+
+def format_count(x: float, step: float | None = None) -> str:
+    """``800``, ``1.5k``, ``2M``: a tick label for a count (env steps, labels, optimizer steps);
+    ``step`` (the tick spacing) sets the decimals, so that close ticks (1.002M, 1.004M) differ."""
+    for scale, suffix in ((1e6, "M"), (1e3, "k"), (1.0, "")):
+        if abs(x) >= scale or scale == 1.0:
+            if step is None or step <= 0:
+                return f"{x / scale:.3g}{suffix}"
+            decimals = max(0, math.ceil(-math.log10(step / scale) - 1e-9))
+            text = f"{x / scale:.{decimals}f}"
+            return (text.rstrip("0").rstrip(".") if "." in text else text) + suffix
+    raise AssertionError("unreachable")
+
+
+class CountFormatter(Formatter):
+    """Tick labels from :func:`format_count`, with the decimals the tick spacing needs."""
+
+    ticks: list[float] = []
+
+    def set_locs(self, locs) -> None:  # the axis hands over its tick positions before labelling them
+        self.ticks = sorted(float(v) for v in locs)
+
+    def __call__(self, x: float, pos: object = None) -> str:
+        steps = [b - a for a, b in zip(self.ticks, self.ticks[1:]) if b > a]
+        return format_count(x, min(steps) if steps else None)
+
+
+def count_axis(axis) -> None:
+    """Label ``axis`` (``ax.xaxis``) with plain counts, no offset or multiplier above the axis."""
+    axis.set_major_formatter(CountFormatter())
+
+
+def seeds_text(counts) -> str:
+    """``1 seed``, ``3 seeds`` or ``2-3 seeds`` for the seed counts behind a figure's parts."""
+    counts = sorted(set(int(c) for c in counts))
+    if not counts:
+        return "no seeds"
+    low, high = counts[0], counts[-1]
+    return f"{low} seed" + ("s" if high != 1 else "") if low == high else f"{low}-{high} seeds"
 
 
 def plot_learning_curve(metrics_path: str | Path, png_path: str | Path, title: str, seed: int | None = None) -> dict:
@@ -25,6 +71,14 @@ def plot_learning_curve(metrics_path: str | Path, png_path: str | Path, title: s
 
     ``title`` names the run (``"bc on numberline"``); ``seed`` is the run's seed.
     """
+    fig, drawn = learning_curve_figure(metrics_path, title, seed)
+    fig.savefig(png_path)
+    plt.close(fig)
+    return drawn
+
+
+def learning_curve_figure(metrics_path: str | Path, title: str, seed: int | None = None):
+    """The figure :func:`plot_learning_curve` saves, and what was drawn (the caller closes it)."""
     rows = read_metrics(metrics_path)
     runs = "1 seed" + (f" (seed {seed})" if seed is not None else "")
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
@@ -49,10 +103,9 @@ def plot_learning_curve(metrics_path: str | Path, png_path: str | Path, title: s
     ax.set_title(drawn["title"], fontsize=9)
     drawn["xlabel"], drawn["ylabel"] = ax.get_xlabel(), ax.get_ylabel()
     ax.grid(alpha=0.3)
+    count_axis(ax.xaxis)  # env steps, epochs or labels: plain counts
     fig.tight_layout(rect=(0, 0.07 if final else 0, 1, 1))
-    fig.savefig(png_path)
-    plt.close(fig)
-    return drawn
+    return fig, drawn
 
 
 def _rl_curve(ax, rl: list[dict], drawn: dict) -> None:

@@ -323,11 +323,21 @@ def markdown(summary: dict) -> str:
 
 
 def plot(summary: dict, path: Path) -> None:
-    """Per task: each seed's success (dots), our 95% interval (bar), the paper's value (red x); on
-    BlackJack also the exact win rates of the oracle tree and of the best policy (dashed lines)."""
-    import matplotlib
+    """Write :func:`sweep_figure` to ``path``."""
+    fig = sweep_figure(summary)
+    import matplotlib.pyplot as plt
 
-    matplotlib.use("Agg")
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def sweep_figure(summary: dict):
+    """Per task: each seed's success (dots), our 95% interval (bar), the paper's value (red x); on
+    BlackJack also the exact win rates of the oracle tree and of the best policy (dashed lines).
+    Each panel's title says how many seeds its rows have; a row of one seed is labelled so, as its
+    interval is then the Wilson one over that seed's episodes, not a spread over seeds."""
+    from training.plots import seeds_text  # first: it selects the headless backend
+
     import matplotlib.pyplot as plt
 
     tasks = list(dict.fromkeys(g["task"] for g in summary["rows"]))
@@ -351,14 +361,19 @@ def plot(summary: dict, path: Path) -> None:
             for (name, rate), style in zip(BLACKJACK_EXACT.items(), (":", "--")):
                 ax.axvline(100 * rate, color="0.4", ls=style, lw=1, label=f"{name} (exact) {100 * rate:.1f}%")
             ax.legend(loc="lower right", fontsize=7)
-        ax.set_title(task)
+        seeds = [len(g["seeds"]) for g in summary["rows"] if g["task"] == task]
+        ax.set_title(f"{task}: greedy success, {seeds_text(seeds)}", fontsize=10)
         ax.set_xlim(-3, 103)
-        ax.set_xlabel("success (%)")
+        ax.set_xlabel("evaluation success (%)")
         ax.grid(axis="x", alpha=0.3)
-    axes[0][0].set_yticks(range(len(rows)), rows)
+    labels = []
+    for row in rows:
+        counts = {len(g["seeds"]) for g in summary["rows"] if g["row"] == row}
+        labels.append(f"{row} (1 seed)" if counts == {1} else row)
+    axes[0][0].set_yticks(range(len(rows)), labels)
     axes[0][0].invert_yaxis()
-    fig.suptitle("dots: seeds; bar: 95% CI (wider of t over seeds, pooled Wilson); x: paper (faded: not reproduced)",
+    fig.suptitle("Table 1 rows: evaluation success (%). dots: seeds; bar: 95% CI (the wider of Student t over "
+                 "seeds and Wilson pooled over episodes; Wilson alone for 1 seed); x: paper (faded: not reproduced)",
                  fontsize=9)
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    return fig

@@ -91,32 +91,47 @@ def markdown_table(results: dict[str, dict[str, dict]]) -> str:
     return "\n".join(lines)
 
 
-def plot(results: dict[str, dict[str, dict]], path: Path) -> None:
-    import matplotlib
+def plot(results: dict[str, dict[str, dict]], path: Path, seed: int | None = None) -> None:
+    """Write :func:`table_figure` to ``path``."""
+    fig = table_figure(results, seed)
+    import matplotlib.pyplot as plt
 
-    matplotlib.use("Agg")
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def table_figure(results: dict[str, dict[str, dict]], seed: int | None = None):
+    """Horizontal bars per Table 1 row and task: success rate and decision accuracy (%), each bar
+    labelled with its value. Every run here is one seed, and the title says so (``seed``: which)."""
+    from training.plots import seeds_text  # first: it selects the headless backend
+
     import matplotlib.pyplot as plt
     import numpy as np
 
     tasks = list(results)
     rows = [r for r in ROWS if any(r in results[t] for t in tasks)]
-    fig, axes = plt.subplots(1, 2, figsize=(12, 0.45 * len(rows) * len(tasks) + 1.5), dpi=110, sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 0.45 * len(rows) * len(tasks) + 1.8), dpi=110, sharey=True)
     y = np.arange(len(rows))
     height = 0.8 / len(tasks)
     for k, task in enumerate(tasks):
         for ax, key in zip(axes, ("success_rate", "decision_accuracy")):
             values = [100 * results[task][r][key] if r in results[task] else np.nan for r in rows]
-            ax.barh(y + k * height, values, height, label=task)
-    for ax, title in zip(axes, ("success rate (%)", "decision accuracy (%)")):
-        ax.set_title(title)
-        ax.set_xlim(0, 100)
+            bars = ax.barh(y + k * height, values, height, label=task)
+            ax.bar_label(bars, labels=["" if v != v else f"{v:.1f}" for v in values], padding=2, fontsize=7)
+    episodes = sorted({int(r["eval_episodes"]) for t in tasks for r in results[t].values() if r.get("eval_episodes")})
+    over = f", {'/'.join(map(str, episodes))} evaluation episodes" if episodes else ""
+    for ax, what in zip(axes, ("greedy success rate", "decision accuracy vs the oracle")):
+        ax.set_title(f"{what} (%)", fontsize=10)
+        ax.set_xlabel(f"{what} (%)")
+        ax.set_xlim(0, 112)  # room for the value labels of full bars
         ax.grid(axis="x", alpha=0.3)
     axes[0].set_yticks(y + height * (len(tasks) - 1) / 2, rows)
     axes[0].invert_yaxis()
-    axes[1].legend(loc="lower right", fontsize=8)
+    axes[1].legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8, title="task")  # clear of the labels
+    which = f" (seed {seed})" if seed is not None else ""
+    fig.suptitle(f"Table 1 rows on {', '.join(tasks)}: {seeds_text([1])}{which} per run{over}", fontsize=11)
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    return fig
 
 
 OPTION_GROUPS = [
@@ -152,7 +167,7 @@ def main(tasks, rows, out, seed, profile, threads, **ppo) -> None:
                       for row in (rows or ROWS)} for task in tasks}
     table = markdown_table(results)
     (out / "table.md").write_text(table + "\n")
-    plot(results, out / "table.png")
+    plot(results, out / "table.png", seed)
     click.echo(table)
     click.echo(f"wrote {out / 'table.md'} and {out / 'table.png'}")
 
