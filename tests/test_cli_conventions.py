@@ -186,3 +186,43 @@ def test_shell_completion_source_is_produced():
                           capture_output=True, text=True, env=env, timeout=60, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr
     assert "_cerl_check_completion" in proc.stdout and "complete -o nosort -F" in proc.stdout
+
+
+def test_verify_bundle_json_holds_the_manifest_and_card(tmp_path):
+    from cerl_deploy.bundle import write_bundle
+    from cerl_deploy.tree import TreeSpec
+    from exporters.cli import main
+    from tests.helpers.toy_onnx import toy_model
+
+    spec = TreeSpec.load(TREES / "numberline.json")
+    path = tmp_path / "n.cerl"
+    model = toy_model(spec.vocabulary, 16, task="numberline", tree_sha256=spec.sha256).SerializeToString()
+    write_bundle(path, tree_json=spec.canonical_json(), vocabulary=list(spec.vocabulary), model_onnx=model,
+                 info={"precision": "fp32", "task": "numberline"})
+    result = CliRunner().invoke(main, ["--verify-bundle", str(path), "--json"])
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.stdout)
+    assert data["valid"] is True and data["queries"] == len(spec.vocabulary)
+    assert set(data["manifest"]["members"]) >= {"tree.json", "vocab.json", "model.onnx"}
+    assert "valid cerl bundle" in result.stderr
+
+
+def test_label_import_json_report(tmp_path):
+    pytest.importorskip("PIL")
+    import numpy as np
+    from PIL import Image
+
+    from training.label import main
+
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for i in range(2):
+        Image.fromarray(np.full((8, 8, 3), 60 * i, np.uint8)).save(frames / f"{i}.png")
+    spec_query = "Is current position less than target?"
+    labels = tmp_path / "l.csv"
+    labels.write_text(f"frame,query,answer\n0.png,{spec_query},yes\n1.png,{spec_query},no\n")
+    result = CliRunner().invoke(main, [str(frames), "--tree", str(TREES / "numberline.json"), "--labels", str(labels),
+                                       "-o", str(tmp_path / "out"), "--image-size", "8", "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert report["imported"] == 2 and report["labels_in_store"] == 2 and report["frames"] == 2

@@ -63,6 +63,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import sys
 import threading
 import time
 from pathlib import Path
@@ -167,7 +168,8 @@ def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool =
         tensorboard = cfg.tensorboard and tensorboard_available()
         if cfg.tensorboard and not tensorboard and progress:
             print("note: the tensorboard package is not installed, so no event files are written "
-                  "(pip install 'cerl-deploy[tensorboard]'); metrics.jsonl and metrics.csv are written as usual")
+                  "(pip install 'cerl-deploy[tensorboard]'); metrics.jsonl and metrics.csv are written as usual",
+                  file=sys.stderr)  # notes on stderr: stdout may carry --json
         log = MetricsLog(out / "metrics.jsonl", time.time(), tensorboard=tensorboard)
         resources.callback(log.close)
         if args.resume:
@@ -341,7 +343,7 @@ def _imitation_phase(cfg: ResolvedArgs, spec, model, session, log: MetricsLog, o
         if progress:
             print(f"expert labels: {session.spent} bought, {stats.pairs_kept} kept from "
                   f"{stats.successful_episodes}/{stats.episodes} successful episodes"
-                  + (" (the task has no more distinct pairs)" if stats.stopped_idle else ""))
+                  + (" (the task has no more distinct pairs)" if stats.stopped_idle else ""), file=sys.stderr)
         if fit and pairs is not None:
             _fit_bc(cfg, model, pairs, log, precision, progress)
     if dagger or fit:

@@ -203,3 +203,17 @@ def test_run_files_get_the_umask_mode(tmp_path):
             assert stat.S_IMODE((tmp_path / "run" / name).stat().st_mode) == 0o644, name
     finally:
         os.umask(before)
+
+
+def test_json_alone_prints_the_final_report_on_stdout_and_task_still_works(tmp_path):
+    """``--json``: one JSON document on stdout (the text report and notes go to stderr); the old
+    ``--task`` spelling still trains, with one deprecation line."""
+    result = CliRunner().invoke(main, ["--out", str(tmp_path / "r"), *TINY, "--task", "numberline", "--method", "bc",
+                                       "--budget", "10", "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert report["method"] == "bc" and report["task"] == "numberline" and report["labels_spent"] == 10
+    assert report == json.loads((tmp_path / "r" / "report.json").read_text())
+    assert "bc on numberline" in result.stderr
+    assert [l for l in result.stderr.splitlines() if l.startswith("deprecated:")] == [
+        "deprecated: --task is now --env (--task goes in the next release)"]
