@@ -295,13 +295,13 @@ def latency_mode(use_model: bool, mode: str, node_profile: bool) -> str:
     """How the latency was measured, for its heading: with per-node profiling (py_trees runs every
     tick, its cost included) or as an embedded runtime runs (the traversal cache on)."""
     if node_profile:
-        return "node profiling on: py_trees runs every tick, each condition timed"
+        return "with node profiling (--node-profile): py_trees runs every tick, each condition timed"
     if use_model and mode == "fused":
         return "as embedded: traversal cache on, no node profiling"
-    return "no node profiling"
+    return "without node profiling"
 
 
-def format_report(report: RunReport, oracle_mode: bool = True, measured: str = "no node profiling") -> str:
+def format_report(report: RunReport, oracle_mode: bool = True, measured: str = "without node profiling") -> str:
     low, high = success_interval(report)
     lines = [
         f"success rate       {100 * report.success_rate:7.2f} %   95% CI {format_percent_interval(low, high)} "
@@ -317,8 +317,9 @@ def format_report(report: RunReport, oracle_mode: bool = True, measured: str = "
         f"mean length        {report.mean_length:7.2f}",
         f"conditions / tick  {report.conditions_per_tick:7.2f}",
         "",
+        f"latency measured {measured}",
         format_latency_table(report.latency.summary(),
-                             "latency per tick (ms)" + (" [model = oracle]" if oracle_mode else "") + f" [{measured}]"),
+                             "latency per tick (ms)" + (" [model = oracle]" if oracle_mode else "")),
         "",
         format_latency_table(report.episode_latency_summary(), "mean tick per episode (ms)"),
         "",

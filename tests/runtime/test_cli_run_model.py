@@ -46,7 +46,7 @@ def test_model_mode_end_to_end(numberline_model, tmp_path):
     result = run("--tree", NUMBERLINE, "--model", numberline_model, "--episodes", 6, "--json", out, "--node-profile")
     assert result.exit_code == 0, result.output
     text = result.output
-    assert "[node profiling on: py_trees runs every tick" in text  # the latency says how it was measured
+    assert "latency measured with node profiling (--node-profile)" in text  # the latency says how it was measured
     assert text.startswith("numberline | tree ") and "(fused)" in text and "image 32x32" in text
     for row in ("success rate", "decision accuracy", "mean return", "mean length", "latency per tick (ms)",
                 "mean tick per episode (ms)", "condition node (us)"):
@@ -102,7 +102,7 @@ def test_latency_is_measured_as_embedded_by_default(numberline_model, tmp_path):
     out = tmp_path / "r.json"
     result = run("--tree", NUMBERLINE, "--model", numberline_model, "--episodes", 2, "--json", out)
     assert result.exit_code == 0, result.output
-    assert "latency per tick (ms) [as embedded: traversal cache on, no node profiling]" in result.output
+    assert "latency measured as embedded: traversal cache on, no node profiling\nlatency per tick (ms)" in result.output
     data = json.loads(out.read_text())
     assert data["node_profile"] is False
     assert all(n["latency_ms"].get("n", 0) == 0 for n in data["nodes"])
