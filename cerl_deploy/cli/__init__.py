@@ -76,14 +76,14 @@ class Command(click.Command):
             raise UserError(_one_line(exc.format_message())) from None
 
     def parse_args(self, ctx, args):
-        renamed = rename_flags(args, self.renamed)
         for old, new in self.renamed.items():
-            param = next((p for p in self.params if new in getattr(p, "opts", ())), None)
-            used = [a for a, r in zip(args, renamed) if a.partition("=")[0] in (old, new)]
-            if param is not None and not getattr(param, "multiple", False) and old in {u.partition("=")[0] for u in used} \
-                    and len(used) > 1:
+            # both spellings of a single-valued option: click would keep the last one silently
+            head = args[:args.index("--")] if "--" in args else args
+            flags = [a.partition("=")[0] for a in head]
+            option = next((p for p in self.params if new in getattr(p, "opts", ())), None)
+            if old in flags and flags.count(old) + flags.count(new) > 1 and not getattr(option, "multiple", False):
                 raise UserError(f"{old} is the old name of {new}: give {new} once")
-        return super().parse_args(ctx, renamed)
+        return super().parse_args(ctx, rename_flags(args, self.renamed))
 
     def invoke(self, ctx):
         try:

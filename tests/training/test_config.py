@@ -64,11 +64,11 @@ def test_cerl_train_options_are_the_trainargs_fields():
 
     from cerl_deploy.tasks.env_spec import env_options
 
-    # an own env's options (--env, --oracle, --action-map, ...) and --frames choose what TrainArgs.task is
+    # --env (a built-in task or an own env, with --oracle, --action-map, ...) and --frames choose TrainArgs.task
     own_env = {p.name for p in env_options(lambda **kw: None).__click_params__} | {"env", "frames_dir"}
-    not_fields = {"tree_path", "quiet", "help", "version"} | own_env
+    not_fields = {"tree_path", "quiet", "json_path", "help", "version"} | own_env
     params = {p.name: p for p in main.params if p.name not in not_fields and not p.name.startswith("vlm_")}
-    fields = {f.name: f for f in dataclasses.fields(TrainArgs) if f.name != "vlm"}
+    fields = {f.name: f for f in dataclasses.fields(TrainArgs) if f.name not in ("vlm", "task")}
     assert set(params) == set(fields)
     for name, param in params.items():
         default = fields[name].default
