@@ -13,7 +13,7 @@ from training.config import PROFILES, TrainArgs
 from training.device import resolve_device
 from training.run_files import read_metrics
 
-TINY = ["--task", "numberline", "--image-size", "16", "--num-envs", "2", "--rollout-steps", "16", "--eval-episodes", "3",
+TINY = ["--env", "numberline", "--image-size", "16", "--num-envs", "2", "--rollout-steps", "16", "--eval-episodes", "3",
         "--eval-interval", "1", "--precision", "fp32", "--quiet", "--no-tensorboard"]
 TIMINGS = ("wall_time_s", "sps", "eval/inference_s_per_episode")
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
