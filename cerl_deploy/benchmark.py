@@ -110,8 +110,8 @@ def load_observations(path: str | Path, model: ConditionModel) -> np.ndarray:
 def random_observations(runtime: Runtime, count: int, seed: int = 0) -> tuple[np.ndarray, str]:
     """Seeded random images of the model's size (when no env gives real ones)."""
     rng = np.random.default_rng(seed)
-    side = runtime.model.image_size
-    return rng.integers(0, 256, (count, side, side, 3), dtype=np.uint8), f"{count} random images"
+    h, w, _ = runtime.model.image_shape  # the graph's input (camera frames when it resizes itself)
+    return rng.integers(0, 256, (count, h, w, 3), dtype=np.uint8), f"{count} random images"
 
 
 def measure_cold_start(load_args: dict[str, Any], threads: int) -> dict[str, float]:

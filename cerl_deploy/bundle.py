@@ -1,6 +1,6 @@
 """The ``.cerl`` bundle: one zip file holding everything the runtime needs to run a tree.
 
-Members (these, flat, nothing else; ``probe.npz`` and ``card.json`` are optional)::
+Members (these, flat, nothing else; ``probe.npz``, ``card.json`` and ``env.json`` are optional)::
 
     manifest.json   {"format": "cerl-bundle", "format_version": 1,
                      "members": {"tree.json": sha256, "vocab.json": sha256, "model.onnx": sha256,
@@ -13,6 +13,11 @@ Members (these, flat, nothing else; ``probe.npz`` and ``card.json`` are optional
                     on the deployment machine (see :mod:`cerl_deploy.probe`)
     card.json       the model card: one JSON object of plain data, at most 256 KiB and nested at most
                     8 deep (see :mod:`cerl_deploy.model_card`, which renders it as Markdown)
+    env.json        an own env's options, recorded at training time (entry point or gymnasium id,
+                    env kwargs, obs key, image source, action map, success key, oracle, max steps):
+                    plain data that nothing here acts on. ``cerl-run --bundle`` plays that env when
+                    no ``--env`` is given (:func:`cerl_deploy.tasks.env_spec.recorded_spec` says when
+                    a recorded entry point is used)
 
 :func:`read_bundle` trusts nothing in the file: it refuses absolute paths, ``..`` (or ``.``,
 backslash, empty) path components, symlink and directory entries, encrypted entries, duplicate,
@@ -50,15 +55,16 @@ VOCAB = "vocab.json"
 MODEL = "model.onnx"
 PROBE = "probe.npz"
 CARD = "card.json"
+ENV = "env.json"
 MEMBERS = (TREE, VOCAB, MODEL)
 """The payload members every bundle has, each listed with its sha256 in the manifest."""
-OPTIONAL_MEMBERS = (PROBE, CARD)
+OPTIONAL_MEMBERS = (PROBE, CARD, ENV)
 """Payload members a bundle may have (listed in the manifest when present): see :mod:`cerl_deploy.probe`
 and :mod:`cerl_deploy.model_card`."""
 
 MiB = 1 << 20
 MAX_MEMBER_BYTES = {MANIFEST: 1 * MiB, TREE: 16 * MiB, VOCAB: 16 * MiB, MODEL: 1024 * MiB, PROBE: 64 * MiB,
-                    CARD: 256 * 1024}
+                    CARD: 256 * 1024, ENV: 64 * 1024}
 """Uncompressed size caps per member (the Table 3 network is about 26 MiB in fp32)."""
 MAX_VOCABULARY = 65_536
 """Queries of a vocabulary at most (a tree has tens; the model's output has one column per query)."""
@@ -87,6 +93,8 @@ class Bundle:
     probe_npz: bytes | None = field(default=None, repr=False)
     card: dict[str, Any] | None = None
     """The model card (``card.json``), when the bundle has one."""
+    env: dict[str, Any] | None = None
+    """The own env's recorded options (``env.json``), when the bundle has them."""
 
     @property
     def info(self) -> dict[str, Any]:
@@ -99,11 +107,13 @@ def sha256_hex(data: bytes) -> str:
 
 # --- writing -----------------------------------------------------------------------------------
 def write_bundle(path: str | Path, *, tree_json: str, vocabulary: list[str], model_onnx: bytes,
-                 info: dict | None = None, probe_npz: bytes | None = None, card: dict | None = None) -> None:
+                 info: dict | None = None, probe_npz: bytes | None = None, card: dict | None = None,
+                 env: dict | None = None) -> None:
     """Write a bundle atomically (a temp file in the same folder, then ``os.replace``).
 
     ``probe_npz``: the optional probe set (:meth:`cerl_deploy.probe.ProbeSet.to_bytes`);
-    ``card``: the optional model card, a dict of plain JSON data (:mod:`cerl_deploy.model_card`).
+    ``card``: the optional model card, a dict of plain JSON data (:mod:`cerl_deploy.model_card`);
+    ``env``: an own env's options (:class:`cerl_deploy.tasks.env_spec.EnvSpec` as a dict), plain data.
     """
     path = Path(path)
     source = str(path)
@@ -129,6 +139,9 @@ def write_bundle(path: str | Path, *, tree_json: str, vocabulary: list[str], mod
     if card is not None:
         check_card(card, f"{source}: {CARD}")
         payload[CARD] = json.dumps(card, ensure_ascii=False, indent=1, sort_keys=True).encode("utf-8")
+    if env is not None:
+        check_card(env, f"{source}: {ENV}", "an env record")
+        payload[ENV] = json.dumps(env, ensure_ascii=False, indent=1, sort_keys=True).encode("utf-8")
     manifest = {"format": FORMAT, "format_version": FORMAT_VERSION,
                 "members": {name: sha256_hex(data) for name, data in payload.items()}, "info": info}
     try:
@@ -205,8 +218,12 @@ def _read_verified(path: str | Path) -> tuple[Bundle, dict[str, bytes]]:
     if CARD in data:
         card = _parse_json(data[CARD], f"{source}: {CARD}")
         check_card(card, f"{source}: {CARD}")
+    env = None
+    if ENV in data:
+        env = _parse_json(data[ENV], f"{source}: {ENV}")
+        check_card(env, f"{source}: {ENV}", "an env record")
     bundle = Bundle(tree_json=tree_json, vocabulary=list(vocabulary), model_onnx=data[MODEL],
-                    manifest=manifest, source=source, probe_npz=data.get(PROBE), card=card)
+                    manifest=manifest, source=source, probe_npz=data.get(PROBE), card=card, env=env)
     return bundle, {MANIFEST: manifest_raw, **data}
 
 
@@ -410,11 +427,11 @@ def check_vocabulary(vocabulary: Any, where: str, error: type[CerlError] = Bundl
         raise error(f"{where}: the vocabulary lists the query {dup[:80]!r} twice")
 
 
-def check_card(card: Any, where: str) -> None:
-    """What a model card is: a JSON object of plain data (strings, finite numbers, booleans, null,
-    lists and objects with string keys), nested at most :data:`MAX_CARD_DEPTH` deep."""
+def check_card(card: Any, where: str, what: str = "a model card") -> None:
+    """What a model card (or an env record) is: a JSON object of plain data (strings, finite numbers,
+    booleans, null, lists and objects with string keys), nested at most :data:`MAX_CARD_DEPTH` deep."""
     if not isinstance(card, dict):
-        raise BundleError(f"{where}: a model card must be a JSON object, got {_json_type(card)}")
+        raise BundleError(f"{where}: {what} must be a JSON object, got {_json_type(card)}")
     stack = [(card, 1, "$")]
     while stack:  # iterative: a hostile card cannot exhaust the recursion limit here
         value, depth, path = stack.pop()
@@ -449,6 +466,6 @@ def _first_line(exc: BaseException) -> str:
     return lines[0][:300] if lines else type(exc).__name__
 
 
-__all__ = ["Bundle", "BundleError", "CARD", "FORMAT", "FORMAT_VERSION", "MANIFEST", "MAX_MEMBER_BYTES", "MEMBERS",
+__all__ = ["Bundle", "BundleError", "CARD", "ENV", "FORMAT", "FORMAT_VERSION", "MANIFEST", "MAX_MEMBER_BYTES", "MEMBERS",
            "MODEL", "OPTIONAL_MEMBERS", "PROBE", "TREE", "VOCAB", "check_card", "extract_bundle", "read_bundle", "sha256_hex",
            "write_bundle"]

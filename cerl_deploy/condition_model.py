@@ -16,6 +16,7 @@ and string metadata (``InferenceSession.get_modelmeta().custom_metadata_map``):
 | ``cerl.tree_sha256`` | :attr:`TreeSpec.sha256` of the training tree |
 | ``cerl.method``, ``cerl.parameter_count``, ``cerl.package_version``, ``cerl.export_time`` | provenance |
 | ``cerl.precision`` | ``"fp32"`` or ``"int8"`` |
+| ``cerl.resize`` | absent, or ``{"method": "area", "from": [H, W], "to": [S, S]}``: the graph takes H x W frames and resizes them itself (:class:`cerl_deploy.frames.GraphResize`) |
 
 :class:`ConditionModel` loads such a graph (from a path or bytes), validates its signature and
 metadata, runs it once (warm-up, and a check that ``probs`` has one column per query) and then
@@ -38,7 +39,7 @@ import onnxruntime as ort
 from cerl_deploy import MAX_IMAGE_SIZE, safe_json
 from cerl_deploy.bundle import check_vocabulary
 from cerl_deploy.errors import CerlError
-from cerl_deploy.frames import resize_frames
+from cerl_deploy.frames import GraphResize, resize_frames
 
 FORMAT_VERSION = "1"
 META_PREFIX = "cerl."
@@ -137,6 +138,8 @@ class ModelMetadata:
     package_version: str = ""
     export_time: str = ""
     precision: str = "fp32"
+    resize: GraphResize | None = None
+    """The resize inside the graph (``cerl.resize``), if it has one."""
     raw: Mapping[str, str] = field(default_factory=dict)
 
     @classmethod
@@ -166,18 +169,24 @@ class ModelMetadata:
             raise ModelError(f"{source}: cerl.image_size must be an integer from 1 to {MAX_IMAGE_SIZE}, "
                              f"got {get('image_size')[:40]!r}")
         count = get("parameter_count")
+        resize = None
+        if META_PREFIX + "resize" in meta:
+            try:
+                resize = GraphResize.parse(get("resize"), f"{source}: cerl.resize", image_size)
+            except CerlError as exc:
+                raise ModelError(str(exc)) from None
         return cls(format_version=version, vocabulary=tuple(vocabulary), image_size=image_size,
                    task=get("task"), tree_sha256=get("tree_sha256"), method=get("method"),
                    parameter_count=_bounded_int(count, 0, 10**15),
                    package_version=get("package_version"), export_time=get("export_time"),
-                   precision=get("precision", "fp32") or "fp32", raw=dict(meta))
+                   precision=get("precision", "fp32") or "fp32", resize=resize, raw=dict(meta))
 
     def to_dict(self) -> dict[str, Any]:
         return {"format_version": self.format_version, "vocabulary": list(self.vocabulary),
                 "image_size": self.image_size, "task": self.task, "tree_sha256": self.tree_sha256,
                 "method": self.method, "parameter_count": self.parameter_count,
                 "package_version": self.package_version, "export_time": self.export_time,
-                "precision": self.precision}
+                "precision": self.precision, **({"resize": self.resize.to_dict()} if self.resize else {})}
 
 
 class ConditionModel:
@@ -195,13 +204,17 @@ class ConditionModel:
         self.settings = settings
         self.vocabulary = metadata.vocabulary
         self.image_size = metadata.image_size
-        self.image_shape = (metadata.image_size, metadata.image_size, 3)
+        self.graph_resize = metadata.resize
+        """The resize inside the graph (``cerl-export --input-size``), or ``None``."""
+        self.image_shape = (*metadata.resize.source, 3) if metadata.resize else (metadata.image_size, metadata.image_size, 3)
+        """What the graph takes: ``(S, S, 3)``, or the camera's ``(H, W, 3)`` when it resizes itself."""
         self.input_name, self.output_name = _check_signature(session, metadata, source)
         self._outputs = [self.output_name]
         self._run = session.run
         self.resize = "none"
         """How :meth:`check_images` treats frames of another size: ``none`` (an :class:`ImageError`) or
-        ``area`` (resized by :func:`cerl_deploy.frames.resize_image`, as in training)."""
+        ``area`` (resized by :func:`cerl_deploy.frames.resize_image`, as in training). A graph that
+        resizes itself (:attr:`graph_resize`) is fed as it is: the numpy resize is skipped."""
 
     # --- construction --------------------------------------------------------------------------
     @classmethod
@@ -245,6 +258,15 @@ class ConditionModel:
             raise ModelError(f"{self.source}: 'probs' came out {out.dtype}{list(out.shape)} for one image; "
                              f"expected float32[1, {len(self.vocabulary)}] (one column per vocabulary query)")
 
+    def frame_side(self) -> int:
+        """The side of the square frames an env must render for this model: ``cerl.image_size``, or
+        the input side of a graph that resizes itself (an env then renders at the camera's size)."""
+        h, w, _ = self.image_shape
+        if h != w:
+            raise CerlError(f"{self.source}: the model takes {h}x{w} camera frames and the envs render square "
+                            f"ones; export it without --input-size (or with a square one) to play an env")
+        return h
+
     # --- inference -----------------------------------------------------------------------------
     def run(self, batch: np.ndarray) -> np.ndarray:
         """p(true) ``[B, V]`` for a checked uint8 batch ``[B, H, W, 3]`` (no checks: the hot path)."""
@@ -268,15 +290,16 @@ class ConditionModel:
                 raise ImageError(f"expected a numpy uint8 image of shape {self.image_shape}, "
                                  f"got {type(images).__name__}")
         shape = images.shape
-        if self.resize != "none" and shape[-3:] != self.image_shape and images.dtype == np.uint8:
+        if (self.resize != "none" and self.graph_resize is None and shape[-3:] != self.image_shape
+                and images.dtype == np.uint8):
             images = resize_frames(images, self.image_size, self.resize)  # any HxW frame (cerl_deploy.frames)
             shape = images.shape
         if images.dtype != np.uint8 or not (
                 (images.ndim == 3 and shape == self.image_shape)
                 or (images.ndim == 4 and shape[1:] == self.image_shape and shape[0] > 0)):
-            side = self.image_size
+            h, w, _ = self.image_shape
             raise ImageError(f"image of shape {tuple(shape)} and dtype {images.dtype}; the model takes uint8 "
-                             f"RGB images of shape ({side}, {side}, 3), or batches (N, {side}, {side}, 3)")
+                             f"RGB images of shape ({h}, {w}, 3), or batches (N, {h}, {w}, 3)")
         if images.ndim == 3:
             images = images[None]
         if not images.flags.c_contiguous:
@@ -284,8 +307,9 @@ class ConditionModel:
         return images
 
     def __repr__(self) -> str:
+        resize = f", {self.graph_resize.line()}" if self.graph_resize else ""
         return (f"ConditionModel({self.source!r}, {len(self.vocabulary)} queries, "
-                f"{self.image_size}x{self.image_size}, {self.metadata.precision})")
+                f"{self.image_size}x{self.image_size}{resize}, {self.metadata.precision})")
 
 
 def _session(model: str | bytes, settings: SessionSettings, source: str) -> ort.InferenceSession:
@@ -331,10 +355,12 @@ def _check_signature(session: ort.InferenceSession, metadata: ModelMetadata, sou
     channels = inp.shape[3] if len(inp.shape) == 4 else None
     if inp.type != "tensor(uint8)" or len(inp.shape) != 4 or (isinstance(channels, int) and channels != 3):
         raise ModelError(f"{source}: input {inp.name!r} is {inp.type}{inp.shape}; expected tensor(uint8)[batch, H, W, 3]")
+    side = metadata.image_size
+    expected, key = (metadata.resize.source, "cerl.resize's 'from'") if metadata.resize else ((side, side), "cerl.image_size")
     for axis in (1, 2):
-        if isinstance(inp.shape[axis], int) and inp.shape[axis] != metadata.image_size:
-            raise ModelError(f"{source}: input {inp.name!r} has shape {inp.shape} but cerl.image_size is "
-                             f"{metadata.image_size}")
+        if isinstance(inp.shape[axis], int) and inp.shape[axis] != expected[axis - 1]:
+            raise ModelError(f"{source}: input {inp.name!r} has shape {inp.shape} but {key} is "
+                             f"{list(expected) if metadata.resize else side}")
     by_name = {o.name: o for o in outputs}
     out = by_name.get(OUTPUT_NAME) or (outputs[0] if len(outputs) == 1 else None)
     if out is None:

@@ -36,6 +36,8 @@ CARD_VERSION = 1
 LICENSE = "MIT"
 RESIZE_POLICY = ("none: the model takes exactly {n}x{n} uint8 RGB images and does not resize; "
                  "render or resize frames to {n}x{n} before calling it (another size is refused)")
+GRAPH_RESIZE_POLICY = ("area inside the graph: the model takes {h}x{w} uint8 RGB camera frames and resizes them to "
+                       "{n}x{n} by area averaging itself (cerl.resize; the exact steps of cerl_deploy.frames.resize_image)")
 PARAMETER_DEFINITION = (
     "deployed parameters: the trained parameters of what the exported model computes (image encoder, "
     "query encoder, actor head), i.e. all but the critic, which only PPO training uses; the same number "

@@ -11,7 +11,7 @@ holding exactly two arrays:
 
 | array | dtype | shape |
 |---|---|---|
-| ``images`` | uint8 | ``[N, H, W, 3]``, H = W = the model's ``cerl.image_size`` |
+| ``images`` | uint8 | ``[N, H, W, 3]``, the model's input: H = W = ``cerl.image_size``, or ``cerl.resize``'s ``from`` |
 | ``probs`` | float32 | ``[N, V]``: the fp32 model's p(true), column = vocabulary position |
 
 The agreement threshold is the bundle's ``info.probe.min_agreement`` (the exporter's
@@ -60,10 +60,10 @@ class ProbeSet:
         return buf.getvalue()
 
     @classmethod
-    def from_bytes(cls, data: bytes, source: str, *, image_size: int, vocab_size: int) -> "ProbeSet":
+    def from_bytes(cls, data: bytes, source: str, *, image_size: int | tuple[int, int], vocab_size: int) -> "ProbeSet":
         """Parse and validate a ``probe.npz`` member; any problem is one :class:`ProbeError` line.
 
-        Each array's header is checked against the expected dtype and shape *before* its data is
+        ``image_size``: the side of the model's square input, or its ``(H, W)``. Each array's header is checked against the expected dtype and shape *before* its data is
         read, so a hostile header cannot make the reader allocate more than the shapes allow.
         """
         try:
@@ -71,7 +71,8 @@ class ProbeSet:
                 names = sorted(zf.namelist())
                 if names != sorted(a + ".npy" for a in ARRAYS):
                     raise ProbeError(f"{source}: holds {names}; expected exactly the arrays {list(ARRAYS)}")
-                images = _read_array(zf, "images", np.uint8, (None, image_size, image_size, 3), source)
+                h, w = (image_size, image_size) if isinstance(image_size, int) else image_size
+                images = _read_array(zf, "images", np.uint8, (None, h, w, 3), source)
                 probs = _read_array(zf, "probs", np.float32, (len(images), vocab_size), source)
         except ProbeError:
             raise

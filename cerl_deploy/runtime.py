@@ -119,6 +119,8 @@ class Runtime:
         self._nan_row = np.full(len(tree.vocabulary), np.nan, dtype=np.float32)
         self.probe_report: ProbeReport | None = None
         """The probe-set check made by :meth:`load` (``None``: no probe set, or ``probe="off"``)."""
+        self.env_record: dict[str, Any] | None = None
+        """A bundle's ``env.json`` (an own env's recorded options), as data: the runtime never acts on it."""
 
     # --- construction --------------------------------------------------------------------------
     @classmethod
@@ -136,8 +138,10 @@ class Runtime:
         source = b.source
         if tuple(b.vocabulary) != model.vocabulary:
             raise ModelError(f"{source}: the bundle's vocabulary differs from its model's cerl.vocabulary")
-        kwargs.setdefault("resize", b.info.get("resize", "none"))  # what cerl-export recorded
+        recorded = b.info.get("resize", "none")  # what cerl-export recorded; a dict: the graph resizes itself
+        kwargs.setdefault("resize", recorded if isinstance(recorded, str) else "none")
         runtime = cls(tree, model, **kwargs)
+        runtime.env_record = b.env
         if b.probe_npz is not None and probe != "off":
             runtime.probe_report = _check_bundle_probe(b, model, probe, probe_min_agreement)
         return runtime
@@ -379,7 +383,7 @@ def _check_bundle_probe(b: Any, model: ConditionModel, policy: str, min_agreemen
     from cerl_deploy.bundle import PROBE
 
     where = f"{b.source}: {PROBE}"
-    probe = ProbeSet.from_bytes(b.probe_npz, where, image_size=model.image_size, vocab_size=len(model.vocabulary))
+    probe = ProbeSet.from_bytes(b.probe_npz, where, image_size=model.image_shape[:2], vocab_size=len(model.vocabulary))
     threshold = min_agreement_of(b.info, b.source) if min_agreement is None else float(min_agreement)
     report = check_probe(model, probe, min_agreement=threshold)
     quantization = b.info.get("quantization")

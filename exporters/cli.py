@@ -43,9 +43,10 @@ from cerl_deploy.bundle import read_bundle, write_bundle
 from cerl_deploy.cli import Command, check_output_path, reports_errors, version_option
 from cerl_deploy.cpu import describe_cpu
 from cerl_deploy.errors import CerlError
-from cerl_deploy.frames import RESIZE
+from cerl_deploy.frames import RESIZE, GraphResize, parse_input_size, resize_batch
 from cerl_deploy.jsonio import write_json
 from cerl_deploy.model_card import card_text
+from cerl_deploy.tasks.env_spec import env_options, pop_options
 from cerl_deploy.probe import ProbeSet
 
 
@@ -93,7 +94,13 @@ def _needs_train_extra():
               help="Observations for the parity check (and the int8 comparison).")
 @click.option("--calibration-samples", type=click.IntRange(min=1), default=256, show_default=True,
               help="Observations for int8 calibration (disjoint from the parity ones).")
-@click.option("--env", "env_name", help="Task for the rollouts [default: the checkpoint's task].")
+@click.option("--input-size", metavar="HxW",
+              help="Camera frame size: put the area resize to the model's size inside the graph, which then "
+                   "takes uint8[batch, H, W, 3] (cerl.resize; see docs/formats.md).")
+@click.option("--env", "env_name",
+              help="Env for the rollouts: a built-in task, a gymnasium id or module:Class with the own-env options "
+                   "[default: the checkpoint's task, with the options it recorded].")
+@env_options
 @click.option("--no-label-store", is_flag=True, help="Use rollouts even if labels.sqlite sits next to the checkpoint.")
 @click.option("--atol", type=click.FloatRange(min=0), default=1e-5, show_default=True,
               help="Largest allowed |p_onnx - p_torch|.")
@@ -110,9 +117,9 @@ def _needs_train_extra():
               help="Only verify an existing .cerl bundle and print its manifest.")
 @reports_errors
 def main(checkpoint: str | None, output: str | None, quantize: str | None, bundle_path: str | None,
-         parity_samples: int, calibration_samples: int, env_name: str | None, no_label_store: bool,
-         atol: float, min_agreement: float, probe_samples: int, bench_repeats: int, threads: int,
-         json_path: str | None, verify_path: str | None) -> None:
+         parity_samples: int, calibration_samples: int, input_size: str | None, env_name: str | None,
+         no_label_store: bool, atol: float, min_agreement: float, probe_samples: int, bench_repeats: int,
+         threads: int, json_path: str | None, verify_path: str | None, **env_values) -> None:
     """Export a cerl checkpoint to a verified, self-contained ONNX model."""
     if verify_path is not None:
         if checkpoint is not None:
@@ -122,7 +129,9 @@ def main(checkpoint: str | None, output: str | None, quantize: str | None, bundl
     if checkpoint is None:
         raise CerlError("missing the checkpoint argument (cerl-export model.pt)")
     export(checkpoint, output=output, quantize=quantize, bundle_path=bundle_path,
-           parity_samples=parity_samples, calibration_samples=calibration_samples, env_name=env_name,
+           parity_samples=parity_samples, calibration_samples=calibration_samples,
+           input_size=parse_input_size(input_size) if input_size else None, env_name=env_name,
+           env_options=pop_options(env_values),
            use_label_store=not no_label_store, atol=atol, min_agreement=min_agreement,
            probe_samples=probe_samples, bench_repeats=bench_repeats, threads=threads, json_path=json_path,
            echo=click.echo)
@@ -132,15 +141,31 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
            bundle_path: str | Path | None = None, parity_samples: int = 256, calibration_samples: int = 256,
            env_name: str | None = None, use_label_store: bool = True, atol: float = 1e-5,
            min_agreement: float = 0.99, probe_samples: int = 32, bench_repeats: int = 300, threads: int = 1,
-           json_path: str | Path | None = None, echo=print) -> dict:
+           json_path: str | Path | None = None, input_size: tuple[int, int] | None = None,
+           env_options: dict | None = None, echo=print) -> dict:
     """The whole of ``cerl-export`` as a function; returns the report as plain data (and writes
-    it to ``json_path`` when given)."""
+    it to ``json_path`` when given). ``input_size``: ``(H, W)`` of the camera frames, to put the
+    area resize inside the graph (:mod:`exporters.resize_graph`); ``env_options``: the own-env
+    options of ``env_name`` (:func:`cerl_deploy.tasks.env_spec.pop_options`)."""
+    with contextlib.ExitStack() as temps:  # the plain models behind resizing graphs live until the end
+        return _export(checkpoint, output=output, quantize=quantize, bundle_path=bundle_path,
+                       parity_samples=parity_samples, calibration_samples=calibration_samples, env_name=env_name,
+                       use_label_store=use_label_store, atol=atol, min_agreement=min_agreement,
+                       probe_samples=probe_samples, bench_repeats=bench_repeats, threads=threads,
+                       json_path=json_path, input_size=input_size, env_options=env_options or {}, echo=echo,
+                       temps=temps)
+
+
+def _export(checkpoint, *, output, quantize, bundle_path, parity_samples, calibration_samples, env_name,
+            use_label_store, atol, min_agreement, probe_samples, bench_repeats, threads, json_path, input_size,
+            env_options, echo, temps: contextlib.ExitStack) -> dict:
     # Heavy imports here, so `--help` and argument errors stay instant.
     with _needs_train_extra():
         from exporters.observations import gather_observations
         from exporters.onnx_export import ExportError, export_onnx, read_metadata
-        from exporters.parity import check_parity, onnx_probs, session
+        from exporters.parity import check_parity, compare_probs, onnx_probs, session
         from exporters.quantize import QuantConfig, evaluate_int8, op_histogram, quantize_int8, record_check
+        from exporters.resize_graph import camera_frames, embed_resize
         from training.checkpoint import Checkpoint
 
     ckpt_path = Path(checkpoint)
@@ -159,11 +184,8 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
                                "--bundle": Path(bundle_path) if bundle_path else None,
                                "--json": Path(json_path) if json_path else None})
     size = ck.model.config.image_size
-    task = env_name or ck.task
-    if env_name:
-        from cerl_deploy.tasks import get_task
-
-        get_task(env_name)  # fail now on an unknown name, listing the built-in ones
+    resize = GraphResize(RESIZE, tuple(input_size), (size, size)) if input_size else None
+    task = _observation_env(ck, ckpt_path, env_name, env_options, echo)
     evaluation, calibration, notes = gather_observations(
         ckpt_path, task=task, image_size=size, vocabulary=ck.vocabulary, tree=ck.tree,
         parity_count=parity_samples, calibration_count=calibration_samples if quantize else 0,
@@ -177,23 +199,39 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
 
     # --- fp32: export, check, parity, then move into place -------------------------------------
     tmp = _temp_sibling(out)
+    plain = _temp_path(temps, out, ".plain.onnx") if resize else tmp  # the model before the resize
+    frames = (camera_frames(evaluation.images, resize.source, random=min(64, len(evaluation)))
+              if resize else None)
     try:
         t0 = time.perf_counter()
-        export_onnx(ck, tmp)
+        export_onnx(ck, plain)
         export_s = time.perf_counter() - t0
-        parity = check_parity(ck.model, tmp, evaluation.images, atol=atol)
+        parity = check_parity(ck.model, plain, evaluation.images, atol=atol)
         if not parity.passed:
             raise ExportError(f"{out}: parity check failed, model not written: {parity.line()}")
+        if resize:
+            embed_resize(plain, tmp, resize.source, vocab_size=len(ck.vocabulary))
+            # the graph on camera frames against torch on the same frames resized by cerl_deploy.frames
+            resize_parity = check_parity(ck.model, tmp, frames, atol=atol, torch_images=resize_batch(frames, size))
+            if not resize_parity.passed:
+                raise ExportError(f"{out}: the graph with the resize disagrees with the numpy resize + torch, "
+                                  f"model not written: {resize_parity.line()}")
         _runtime_accepts_model(tmp, ck.tree, shown=out)
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
     meta = read_metadata(out)
     echo(f"wrote {out} ({_size(out)}, fp32, opset {_opset(out)}, exported in {export_s:.1f} s)")
+    in_h, in_w = resize.source if resize else (size, size)
     echo("onnx.checker (full check): ok; one self-contained file, input images uint8[batch, "
-         f"{size}, {size}, 3] -> probs float32[batch, {len(ck.vocabulary)}]")
+         f"{in_h}, {in_w}, 3] -> probs float32[batch, {len(ck.vocabulary)}]")
     echo(parity.line())
     report["onnx"] = {"path": str(out), "bytes": out.stat().st_size, "metadata": meta, "parity": parity.to_dict()}
+    if resize:
+        echo(f"{resize.line()} (cerl.resize); {resize_parity.line().replace('observations', 'camera frames', 1)} "
+             f"(torch on the frames resized by cerl_deploy.frames; {len(evaluation)} real observations at "
+             f"{in_h}x{in_w}, {len(frames) - len(evaluation)} random frames)")
+        report["resize"] = {**resize.to_dict(), "parity": resize_parity.to_dict()}
     bundle_model, bundle_precision = out, "fp32"
 
     # --- int8 ----------------------------------------------------------------------------------
@@ -201,16 +239,24 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
         assert int8_out is not None and calibration is not None
         config = QuantConfig()
         tmp8 = _temp_sibling(int8_out)
+        plain8 = _temp_path(temps, int8_out, ".plain.onnx") if resize else tmp8
         try:
-            quantize_int8(out, tmp8, calibration.images, config=config, image_size=size,
+            quantize_int8(plain, plain8, calibration.images, config=config, image_size=size,
                           vocab_size=len(ck.vocabulary))
-            q = evaluate_int8(out, tmp8, evaluation.images, evaluation.labels, evaluation.mask, config=config,
+            q = evaluate_int8(plain, plain8, evaluation.images, evaluation.labels, evaluation.mask, config=config,
                               calibration_samples=len(calibration), bench_repeats=bench_repeats, threads=threads)
             if q.agreement_vs_fp32 < min_agreement:
                 raise ExportError(f"{int8_out}: int8 decisions agree with fp32 on only {100 * q.agreement_vs_fp32:.2f}%"
                                   f" ({q.agreeing}/{q.pairs}), below --min-agreement {100 * min_agreement:.2f}%; "
                                   "int8 model not written")
-            quantization = record_check(tmp8, q)
+            quantization = record_check(plain8, q)
+            if resize:
+                embed_resize(plain8, tmp8, resize.source, vocab_size=len(ck.vocabulary))
+                resize_parity8 = compare_probs(onnx_probs(session(plain8), resize_batch(frames, size)),
+                                               onnx_probs(session(tmp8), frames), atol, reference_name="int8 model + numpy resize")
+                if not resize_parity8.passed:
+                    raise ExportError(f"{int8_out}: the int8 graph with the resize disagrees with the numpy resize + "
+                                      f"the int8 model, not written: {resize_parity8.line()}")
             _runtime_accepts_model(tmp8, ck.tree, shown=int8_out)
             os.replace(tmp8, int8_out)
         finally:
@@ -220,6 +266,8 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
              f"observations from {calibration.source}; {ops.get('QuantizeLinear', 0)} QuantizeLinear nodes)")
         for line in q.lines():
             echo(line)
+        if resize:
+            echo(f"int8 with the {resize.line()}: {resize_parity8.line()}")
         echo(f"calibrated and checked on {describe_cpu()}; recorded in the model's cerl.quantization")
         if evaluation.source.startswith("label store"):
             echo("note: these are label-store images, i.e. the model's training data: the accuracies are "
@@ -235,7 +283,8 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
         info = {"precision": bundle_precision, "task": ck.task, "method": ck.method, "image_size": size,
                 "tree_sha256": ck.tree.sha256, "package_version": model_meta.get("cerl.package_version", ""),
                 "export_time": model_meta.get("cerl.export_time", ""), "checkpoint": ckpt_path.name,
-                "resize": RESIZE}  # Runtime.load resizes frames of another size this way (cerl_deploy.frames)
+                # Runtime.load resizes frames of another size this way (cerl_deploy.frames), or the graph does
+                "resize": resize.to_dict() if resize else RESIZE}
         if quantize:
             info["quantization"] = quantization
         probe_npz = None
@@ -243,24 +292,29 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
             # Calibration images for int8 (the issue's "what the model was tuned on"), else held-out ones.
             pool = calibration.images if quantize else evaluation.images
             images = pool[:probe_samples]
+            if resize:  # the model takes camera frames
+                images = camera_frames(images, resize.source)
             probe_npz = ProbeSet(images, onnx_probs(session(out), images)).to_bytes()
             info["probe"] = {"samples": len(images), "min_agreement": min_agreement, "reference": "fp32"}
         from exporters.model_card import build_card
 
         card, card_notes = build_card(ck, ckpt_path, precision=bundle_precision,
-                                      int8_agreement=q.agreement_vs_fp32 if quantize else None)
+                                      int8_agreement=q.agreement_vs_fp32 if quantize else None,
+                                      input_hw=resize.source if resize else None)
         for note in card_notes:
             echo(f"note: {note}")
         tmpb = _temp_sibling(bundle, ".tmp")
         try:
             write_bundle(tmpb, tree_json=ck.tree.canonical_json(), vocabulary=list(ck.vocabulary),
-                         model_onnx=bundle_model.read_bytes(), info=info, probe_npz=probe_npz, card=card)
+                         model_onnx=bundle_model.read_bytes(), info=info, probe_npz=probe_npz, card=card,
+                         env=ck.env_record())
             b = read_bundle(tmpb)  # verify what was written: hashes, members, sizes
             runtime = _runtime_accepts_bundle(tmpb, shown=bundle)
             os.replace(tmpb, bundle)
         finally:
             tmpb.unlink(missing_ok=True)
-        members = "manifest.json, tree.json, vocab.json, model.onnx" + (", probe.npz" if probe_npz else "") + ", card.json"
+        members = ("manifest.json, tree.json, vocab.json, model.onnx" + (", probe.npz" if probe_npz else "") + ", card.json"
+                   + (", env.json" if b.env is not None else ""))
         echo(f"wrote {bundle} ({_size(bundle)}: {members} [{bundle_precision}]); read back and verified")
         report["bundle"] = {"path": str(bundle), "bytes": bundle.stat().st_size, "manifest": b.manifest, "card": b.card}
         if runtime.probe_report is not None:
@@ -270,6 +324,30 @@ def export(checkpoint: str | Path, *, output: str | Path | None = None, quantize
         write_json(json_path, report)
         echo(f"wrote {json_path}")
     return report
+
+
+def _observation_env(ck, path: Path, env_name: str | None, values: dict, echo) -> str:
+    """The env of the rollouts: ``--env`` with its options, else the checkpoint's task with the options
+    it recorded (an own env; ``""`` for a model trained on recorded frames)."""
+    from cerl_deploy.tasks.env_spec import recorded_spec, resolve_env
+
+    name = env_name or ck.task
+    if not name:
+        resolve_env(None, values)  # own-env options without --env are an error
+        return ""
+    try:
+        recorded = recorded_spec(ck.env_record(), f"{path}: env", explicit=env_name)
+    except CerlError as exc:  # needed only for rollouts: a label store may make them unnecessary
+        echo(f"note: the checkpoint's env options are not used ({exc})")
+        recorded = None
+    return resolve_env(name, values, recorded) or ""
+
+
+def _temp_path(temps: contextlib.ExitStack, beside: Path, suffix: str) -> Path:
+    """A temporary file next to ``beside``, removed when ``temps`` closes."""
+    path = _temp_sibling(beside, suffix)
+    temps.callback(path.unlink, missing_ok=True)
+    return path
 
 
 def _check_vocabulary(ck, path: Path) -> None:

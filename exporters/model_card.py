@@ -17,7 +17,7 @@ from typing import Any
 
 from cerl_deploy.tasks.episodes import EVAL_SEED_BASE
 from cerl_deploy.errors import CerlError
-from cerl_deploy.model_card import (CARD_VERSION, LICENSE, OUT_OF_SCOPE, PARAMETER_DEFINITION, RESIZE_POLICY,
+from cerl_deploy.model_card import (CARD_VERSION, GRAPH_RESIZE_POLICY, LICENSE, OUT_OF_SCOPE, PARAMETER_DEFINITION, RESIZE_POLICY,
                                     intended_use)
 from cerl_deploy.stats import wilson_interval
 from training.model import deployed_parameter_count, parameter_count
@@ -33,8 +33,10 @@ _NESTED_OPTIONS = {"ppo": ("rl", ("epochs", "minibatch_size", "num_minibatches",
                    "dagger": ("dagger", ("quota", "beta0", "alpha"))}
 
 
-def build_card(ck, checkpoint_path: Path, *, precision: str, int8_agreement: float | None = None) -> tuple[dict, list[str]]:
-    """(card, notes) for the model of ``ck`` (a :class:`training.checkpoint.Checkpoint`) as bundled."""
+def build_card(ck, checkpoint_path: Path, *, precision: str, int8_agreement: float | None = None,
+               input_hw: tuple[int, int] | None = None) -> tuple[dict, list[str]]:
+    """(card, notes) for the model of ``ck`` (a :class:`training.checkpoint.Checkpoint`) as bundled;
+    ``input_hw``: the camera size of a graph that resizes itself (``cerl-export --input-size``)."""
     run, notes = _run_folder(ck, checkpoint_path.parent)
     config, report, rows = run.get("config", {}), run.get("report") or ck.metrics, run.get("metrics", [])
     size = ck.model.config.image_size
@@ -50,8 +52,7 @@ def build_card(ck, checkpoint_path: Path, *, precision: str, int8_agreement: flo
         "evaluation": _evaluation(report),
         "deployed_model": {"precision": precision,
                            **({"int8_agreement_vs_fp32": int8_agreement} if int8_agreement is not None else {})},
-        "input": {"image_size": size, "shape": f"uint8 RGB [batch, {size}, {size}, 3]",
-                  "resize_policy": RESIZE_POLICY.format(n=size)},
+        "input": _input(size, input_hw),
         "parameters": {"deployed": deployed, "critic_training_only": parameter_count(ck.model) - deployed,
                        "definition": PARAMETER_DEFINITION},
         "license": LICENSE,
@@ -60,6 +61,15 @@ def build_card(ck, checkpoint_path: Path, *, precision: str, int8_agreement: flo
         "sources": [checkpoint_path.name, *sorted(run.get("sources", []))],
     }
     return _plain(card), notes
+
+
+def _input(size: int, input_hw: tuple[int, int] | None) -> dict:
+    if input_hw is None:
+        return {"image_size": size, "shape": f"uint8 RGB [batch, {size}, {size}, 3]",
+                "resize_policy": RESIZE_POLICY.format(n=size)}
+    h, w = input_hw
+    return {"image_size": size, "shape": f"uint8 RGB [batch, {h}, {w}, 3]",
+            "resize_policy": GRAPH_RESIZE_POLICY.format(h=h, w=w, n=size)}
 
 
 def _run_folder(ck, folder: Path) -> tuple[dict, list[str]]:

@@ -125,8 +125,10 @@ def load_onnx(path_or_bytes: str | Path | bytes, source: str | None = None) -> o
     return model
 
 
-def check_onnx(path: str | Path, *, image_size: int | None = None, vocab_size: int | None = None) -> onnx.ModelProto:
-    """``onnx.checker`` (full check) plus the cerl signature; the model must be one file."""
+def check_onnx(path: str | Path, *, image_size: int | None = None, vocab_size: int | None = None,
+               input_hw: tuple[int, int] | None = None) -> onnx.ModelProto:
+    """``onnx.checker`` (full check) plus the cerl signature; the model must be one file.
+    ``input_hw``: the graph's input H, W when it resizes itself (default: ``image_size`` square)."""
     source = str(path)
     model = load_onnx(path)
     external = [t.name for t in _all_tensors(model) if t.data_location == onnx.TensorProto.EXTERNAL]
@@ -137,7 +139,7 @@ def check_onnx(path: str | Path, *, image_size: int | None = None, vocab_size: i
         onnx.checker.check_model(model, full_check=True)
     except Exception as exc:
         raise ExportError(f"{source}: onnx.checker failed: {first_line(exc)}") from None
-    _check_signature(model, source, image_size, vocab_size)
+    _check_signature(model, source, image_size, vocab_size, input_hw)
     return model
 
 
@@ -201,7 +203,8 @@ def _name_batch_axis(model: onnx.ModelProto) -> None:
             dims[0].dim_param = BATCH_DIM
 
 
-def _check_signature(model: onnx.ModelProto, source: str, image_size: int | None, vocab_size: int | None) -> None:
+def _check_signature(model: onnx.ModelProto, source: str, image_size: int | None, vocab_size: int | None,
+                     input_hw: tuple[int, int] | None = None) -> None:
     graph = model.graph
     initializers = {t.name for t in graph.initializer}
     inputs = [i for i in graph.input if i.name not in initializers]
@@ -211,11 +214,11 @@ def _check_signature(model: onnx.ModelProto, source: str, image_size: int | None
         raise ExportError(f"{source}: expected one output {OUTPUT_NAME!r}, got {[o.name for o in graph.output]}")
     inp, out = inputs[0].type.tensor_type, graph.output[0].type.tensor_type
     in_dims, out_dims = _dims(inp), _dims(out)
-    want_in = [BATCH_DIM, image_size, image_size, 3] if image_size else None
+    want_h, want_w = input_hw or (image_size, image_size)
     if (inp.elem_type != onnx.TensorProto.UINT8 or len(in_dims) != 4 or not isinstance(in_dims[0], str)
-            or in_dims[3] != 3 or (want_in and in_dims[1:] != want_in[1:])):
+            or in_dims[3] != 3 or (want_h and in_dims[1:3] != [want_h, want_w])):
         raise ExportError(f"{source}: input {INPUT_NAME!r} is {onnx.TensorProto.DataType.Name(inp.elem_type)}"
-                          f"{in_dims}; expected UINT8[batch, {image_size or 'H'}, {image_size or 'W'}, 3] "
+                          f"{in_dims}; expected UINT8[batch, {want_h or 'H'}, {want_w or 'W'}, 3] "
                           "with a dynamic batch")
     if (out.elem_type != onnx.TensorProto.FLOAT or len(out_dims) != 2 or not isinstance(out_dims[0], str)
             or (vocab_size and out_dims[1] != vocab_size)):

@@ -106,9 +106,12 @@ class ParityReport:
 
     near_threshold: int = 0
     """Flipped decisions whose torch p(true) lies within ``atol`` of the threshold (ties)."""
+    reference: str = "torch"
+    """What the ONNX model was compared with (torch, or the model before the resize was put in front)."""
 
     def line(self) -> str:
-        text = (f"parity vs torch on {self.samples} observations: max |p_onnx - p_torch| {self.max_abs_diff:.2e} "
+        ref = "p_torch" if self.reference == "torch" else "p_ref"
+        text = (f"parity vs {self.reference} on {self.samples} observations: max |p_onnx - {ref}| {self.max_abs_diff:.2e} "
                 f"(limit {self.atol:.0e}), greedy decisions identical {100 * self.decision_agreement:.2f}% "
                 f"({self.agreeing}/{self.pairs})")
         if self.near_threshold:
@@ -121,12 +124,19 @@ class ParityReport:
 
 
 def check_parity(model: ConditionClassifier, onnx_model: str | Path | bytes, images: np.ndarray, *,
-                 atol: float = PARITY_ATOL, batch_size: int = 64) -> ParityReport:
-    """Compare onnxruntime against torch on ``images``; the caller decides what failing means."""
+                 atol: float = PARITY_ATOL, batch_size: int = 64, torch_images: np.ndarray | None = None) -> ParityReport:
+    """Compare onnxruntime on ``images`` against torch on ``torch_images`` (default: the same images;
+    the area-resized frames for a graph that resizes itself); the caller decides what failing means."""
     if len(images) == 0:
         raise ExportError("parity needs at least one observation")
-    reference = torch_probs(model, images, batch_size)
+    reference = torch_probs(model, images if torch_images is None else torch_images, batch_size)
     got = onnx_probs(session(onnx_model), images, batch_size)
+    return compare_probs(reference, got, atol)
+
+
+def compare_probs(reference: np.ndarray, got: np.ndarray, atol: float = PARITY_ATOL, *,
+                  reference_name: str = "torch") -> ParityReport:
+    """The parity figures of ``got`` against ``reference`` (both ``[N, V]`` p(true))."""
     if got.shape != reference.shape or got.dtype != np.float32:
         raise ExportError(f"the ONNX model returned {got.dtype}{list(got.shape)}, torch {list(reference.shape)}")
     frac, agreeing, pairs = agreement(reference, got)
@@ -135,8 +145,8 @@ def check_parity(model: ConditionClassifier, onnx_model: str | Path | bytes, ima
         diff = float("inf")
     flipped = decisions(reference) != decisions(got)
     near = int((flipped & (np.abs(reference - THRESHOLD) <= atol)).sum())
-    return ParityReport(samples=len(images), pairs=pairs, max_abs_diff=diff, decision_agreement=frac,
-                        agreeing=agreeing, atol=atol, near_threshold=near)
+    return ParityReport(samples=len(got), pairs=pairs, max_abs_diff=diff, decision_agreement=frac,
+                        agreeing=agreeing, atol=atol, near_threshold=near, reference=reference_name)
 
 
 def single_image_latency(models: Sequence[str | Path | bytes], images: np.ndarray, *, threads: int = 1,

@@ -12,7 +12,12 @@ cannot run code). Contents::
       "task": "frozenlake-4x4", "method": "cerl",
       "metrics": {name: number},             # final report (success_rate, decision_accuracy, ...)
       "extra": {...},                        # optional plain data: training state for --resume
+      "env": {...} | None,                   # an own env's options (EnvSpec.to_dict); None for a built-in task
     }
+
+``env`` is what ``cerl-export`` puts into a bundle's ``env.json`` so that ``cerl-run --bundle`` plays
+the same env without its options repeated; it is data (strings and numbers), read back by
+:meth:`cerl_deploy.tasks.env_spec.EnvSpec.from_dict`.
 """
 
 from __future__ import annotations
@@ -48,6 +53,17 @@ class Checkpoint:
     method: str
     metrics: dict[str, float] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
+    env: dict[str, Any] | None = None
+    """An own env's options; ``None``: the options this process registered for ``task``, if it is
+    an own env (what training used), else none."""
+
+    def env_record(self) -> dict[str, Any] | None:
+        """The own-env options saved with the checkpoint (``None`` for a built-in task or frames)."""
+        if self.env is not None:
+            return dict(self.env)
+        from cerl_deploy.tasks.env_spec import env_config
+
+        return env_config(self.task).get("env")
 
     def to_payload(self) -> dict[str, Any]:
         return {
@@ -61,6 +77,7 @@ class Checkpoint:
             "method": self.method,
             "metrics": dict(self.metrics),
             "extra": self.extra,
+            "env": self.env_record(),
         }
 
     def save(self, path: str | Path) -> None:
@@ -126,5 +143,8 @@ class Checkpoint:
                 raise CheckpointError(f"{source}: damaged cerl checkpoint: {name!r} must be "
                                       f"{'a string' if kind is str else 'a dict'}, got {type(value).__name__}")
             fields[name] = kind(value)
+        env = payload.get("env")
+        if env is not None and not isinstance(env, dict):
+            raise CheckpointError(f"{source}: damaged cerl checkpoint: 'env' must be a dict, got {type(env).__name__}")
         model.eval()
-        return cls(model=model, vocabulary=vocabulary, tree=tree, **fields)
+        return cls(model=model, vocabulary=vocabulary, tree=tree, env=env, **fields)

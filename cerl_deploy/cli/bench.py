@@ -18,6 +18,7 @@ import numpy as np
 from cerl_deploy.cli import Command, check_output_path, load_bundle, probe_option, reports_errors, version_option
 from cerl_deploy.cpu import cpu_info, describe_cpu
 from cerl_deploy.jsonio import write_json
+from cerl_deploy.tasks.env_spec import env_options
 from cerl_deploy.errors import CerlError
 
 
@@ -41,7 +42,10 @@ def _batch_sizes(ctx, param, value: str) -> tuple[int, ...]:
               help="The model.pt the ONNX was exported from: adds torch eager (needs torch).")
 @click.option("--observations", "obs_path", type=click.Path(dir_okay=False),
               help="Recorded observations: .npy uint8 [N,H,W,3] or .npz with 'images'.")
-@click.option("--env", "env_name", help="Generate observations from this env (default: the model's cerl.task).")
+@click.option("--env", "env_name",
+              help="Generate observations from this env: a built-in task, a gymnasium id or module:Class with the "
+                   "own-env options (default: the model's cerl.task, with a bundle's recorded env options).")
+@env_options
 @click.option("--frames", type=click.IntRange(min=1), default=256, show_default=True,
               help="How many observations to generate.")
 @click.option("--save-observations", "save_obs", type=click.Path(dir_okay=False),
@@ -60,12 +64,13 @@ def _batch_sizes(ctx, param, value: str) -> tuple[int, ...]:
 @probe_option
 @reports_errors
 def main(bundle_path, tree_path, model_path, int8_path, checkpoint, obs_path, env_name, frames, save_obs,
-         threads, all_threads, batch_sizes, rounds, round_time, cold_start, json_path, probe_policy) -> None:
+         threads, all_threads, batch_sizes, rounds, round_time, cold_start, json_path, probe_policy,
+         **env_values) -> None:
     """Benchmark a model and tree on recorded or generated observations."""
     from cerl_deploy.benchmark import (format_benchmark, load_observations, measure_cold_start, random_observations,
                                        run_benchmark)
     from cerl_deploy.condition_model import ConditionModel, SessionSettings
-    from cerl_deploy.tasks.registry import get_task
+    from cerl_deploy.tasks.env_spec import pop_options, recorded_spec, resolve_env
     from cerl_deploy.runtime import Runtime
 
     check_output_path(json_path, "--json")  # before any work: not after the benchmark ran
@@ -103,7 +108,10 @@ def main(bundle_path, tree_path, model_path, int8_path, checkpoint, obs_path, en
         if task:
             from cerl_deploy.tasks.episodes import oracle_observations
 
-            generated = oracle_observations(runtime.tree, get_task(task).name, frames, runtime.model.image_size)
+            recorded = recorded_spec(runtime.env_record, f"{bundle_path}: env.json", explicit=env_name) \
+                if bundle_path else None
+            generated = oracle_observations(runtime.tree, resolve_env(task, pop_options(env_values), recorded), frames,
+                                            runtime.model.frame_side())
         obs, obs_desc = generated or random_observations(runtime, frames)
     if save_obs:
         Path(save_obs).parent.mkdir(parents=True, exist_ok=True)

@@ -19,7 +19,7 @@ from cerl_deploy.checker import check_tree
 from cerl_deploy.cli import (Command, Interrupted, check_output_path, interrupt_on_sigterm, load_bundle, probe_option,
                              reports_errors, signal_name, version_option)
 from cerl_deploy.tasks import TASKS, make_env, vlm_template
-from cerl_deploy.tasks.env_spec import env_options, pop_options, resolve_env
+from cerl_deploy.tasks.env_spec import env_options, pop_options, recorded_spec, resolve_env
 from cerl_deploy.tasks.episodes import EVAL_SEED_BASE, AnswererStepper, RunReport, run_episodes
 from cerl_deploy.errors import CerlError, ExpertUnavailable, TreeCheckError
 from cerl_deploy.jsonio import write_json
@@ -109,11 +109,14 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
     if not use_model and tree_path is None:
         raise CerlError("give --tree (with --env for the oracle, or with --model), or --bundle")
 
+    explicit_env, recorded = env_name, None
     if use_model:
         runtime, spec, env_name, image_size = _load_model(tree_path, model_path, bundle_path, probe_policy, env_name,
                                                           image_size, mode, threads, threshold, node_profile,
                                                           nan_policy)
         decider, who = runtime, f"model {bundle_path or model_path} ({mode})"
+        # an own env's options recorded in the bundle (env.json); options given here override them
+        recorded = recorded_spec(runtime.env_record, f"{bundle_path}: env.json", explicit=explicit_env)
     else:
         expert = expert or "oracle"
         if env_name is None:
@@ -121,7 +124,7 @@ def main(tree_path: str | None, model_path: str | None, bundle_path: str | None,
         spec = TreeSpec.load(tree_path)
         image_size = image_size or DEFAULT_IMAGE_SIZE
         runtime, decider, who = None, None, f"expert {expert}"
-    env_name = resolve_env(env_name, own_env)  # a built-in name, or an own env with its options
+    env_name = resolve_env(env_name, own_env, recorded)  # a built-in name, or an own env with its options
 
     if not no_check:
         _check_tree(spec)  # a tree that can dead-end fails here, not with a TickError mid-run
@@ -258,10 +261,11 @@ def _load_model(tree_path, model_path, bundle_path, probe_policy, env_name, imag
         if not meta.task:
             raise CerlError(f"{runtime.model.source}: the model's metadata names no task (cerl.task); pass --env")
         env_name = meta.task
-    if image_size is not None and image_size != meta.image_size:
+    side = runtime.model.frame_side()  # the camera's side when the graph resizes itself (cerl.resize)
+    if image_size is not None and image_size != side:
         raise CerlError(f"--image-size {image_size} does not match the model, which takes "
-                        f"{meta.image_size}x{meta.image_size} images")
-    return runtime, runtime.tree, env_name, meta.image_size
+                        f"{side}x{side} images")
+    return runtime, runtime.tree, env_name, side
 
 
 def success_interval(report: RunReport) -> tuple[float, float]:

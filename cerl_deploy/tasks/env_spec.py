@@ -11,7 +11,7 @@ The options of a run are held in a process-wide registry under the ``--env`` str
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -53,7 +53,32 @@ class EnvSpec:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    @classmethod
+    def from_dict(cls, data: Any, where: str) -> "EnvSpec":
+        """An env record (a checkpoint's ``env``, a bundle's ``env.json``) back as a spec; plain data
+        only, checked field by field (one :class:`CerlError` line naming the field)."""
+        if not isinstance(data, dict):
+            raise CerlError(f"{where}: $: expected an object of env options, got {type(data).__name__}")
+        unknown = sorted(set(data) - set(_FIELD_TYPES))
+        if unknown:
+            raise CerlError(f"{where}: $.{unknown[0]}: unknown env option (expected {', '.join(_FIELD_TYPES)})")
+        for key, kinds in _FIELD_TYPES.items():
+            value = data.get(key)
+            if (key == "env" and not isinstance(value, str)) or (value is not None and (
+                    isinstance(value, bool) or not isinstance(value, kinds))):
+                raise CerlError(f"{where}: $.{key}: expected {_FIELD_NAMES[key]}, got {value!r:.60}")
+        action_map = data.get("action_map")
+        if action_map is not None and not all(type(v) is int for v in action_map.values()):
+            raise CerlError(f"{where}: $.action_map: expected label: integer action pairs")
+        values = {k: v for k, v in data.items() if v is not None}
+        return cls(**values)
 
+
+_FIELD_TYPES: dict[str, Any] = {"env": str, "env_kwargs": dict, "obs_key": str, "image_from": str,
+                                 "action_map": dict, "success_key": str, "oracle": str, "max_steps": int}
+_FIELD_NAMES = {"env": "a string", "env_kwargs": "an object", "obs_key": "a string or null", "image_from": "a string",
+                "action_map": "an object or null", "success_key": "a string", "oracle": "a string or null",
+                "max_steps": "an integer or null"}
 _REGISTRY: dict[str, EnvSpec] = {}
 
 
@@ -102,9 +127,12 @@ def pop_options(options: dict[str, Any]) -> dict[str, Any]:
     return {k: options.pop(k, None) for k in OPTION_KEYS}
 
 
-def resolve_env(name: str | None, values: dict[str, Any]) -> str | None:
+def resolve_env(name: str | None, values: dict[str, Any], recorded: EnvSpec | None = None) -> str | None:
     """The task name for ``--env NAME`` and the own-env options: a built-in task's CLI name, or
-    ``NAME`` registered with its options. Own-env options with a built-in task are an error."""
+    ``NAME`` registered with its options. Own-env options with a built-in task are an error.
+
+    ``recorded``: the options a checkpoint or bundle recorded for ``NAME`` (:func:`recorded_spec`);
+    the options given here override them one by one, the rest are taken from it."""
     given = [k for k in OPTION_KEYS if values.get(k) is not None]
     if name is None:
         if given:
@@ -116,11 +144,58 @@ def resolve_env(name: str | None, values: dict[str, Any]) -> str | None:
         if given:
             raise CerlError(f"--{given[0].replace('_', '-')} is for own envs; {name!r} is a built-in task")
         return get_task(name).name
-    spec = EnvSpec(env=name, env_kwargs=_parse_kwargs(values.get("env_kwargs")), obs_key=values.get("obs_key"),
-                   image_from=values.get("image_from") or "obs", action_map=parse_action_map(values.get("action_map")),
-                   success_key=values.get("success_key") or "success", oracle=values.get("oracle"),
-                   max_steps=values.get("max_steps"))
-    return register(spec)
+    base = recorded if recorded is not None and recorded.env == name else EnvSpec(env=name)
+    parsed = {"env_kwargs": _parse_kwargs(values.get("env_kwargs")), "action_map": parse_action_map(values.get("action_map"))}
+    given = {k: parsed.get(k, values.get(k)) for k in OPTION_KEYS if values.get(k) not in (None, "")}
+    return register(replace(base, **given))
+
+
+def recorded_spec(record: Any, where: str, *, explicit: str | None = None) -> EnvSpec | None:
+    """The env options a checkpoint or bundle recorded (plain data, ``None`` if none), to be used
+    for its task when no other ``--env`` (``explicit``) is named.
+
+    Using them makes an env: an entry point's module is imported and called. So a recorded entry
+    point (of the env or the oracle) is used only when its module lives in the working folder or
+    on ``PYTHONPATH``, the places an own env is run from, never one of the standard library or of
+    installed packages (a bundle from elsewhere cannot make ``cerl-run`` call ``os:system``); a
+    registered gymnasium id is used as it is. Otherwise the line says to pass ``--env``.
+    """
+    if record is None:
+        return None
+    spec = EnvSpec.from_dict(record, where)
+    if explicit is not None and explicit != spec.env:
+        return None
+    for what, reference in (("env", spec.env), ("oracle", spec.oracle)):
+        if reference and ":" in reference:
+            _check_local_module(reference, f"{where}: $.{what}")
+    return spec
+
+
+def _check_local_module(reference: str, where: str) -> None:
+    """A recorded ``module:attr`` whose module is found under the working folder or a PYTHONPATH
+    entry (found, not imported: ``find_spec`` of a top-level module runs none of its code)."""
+    import importlib.util
+    import os
+    import sys
+
+    top = reference.partition(":")[0].split(".")[0]
+    if "" not in sys.path and "." not in sys.path:
+        sys.path.insert(0, "")  # the working folder, as import_object has it
+    try:
+        found = importlib.util.find_spec(top) if top.isidentifier() else None
+    except (ImportError, ValueError):
+        found = None
+    if found is None:
+        raise CerlError(f"{where}: {reference!r}: module {top!r} is not importable here; run from the folder "
+                        f"that holds it (or put it on PYTHONPATH), or pass --env and its options")
+    origin = found.origin if found.origin not in (None, "built-in", "frozen") else None
+    locations = [origin] if origin else list(found.submodule_search_locations or [])
+    roots = [Path.cwd(), *(Path(p) for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p)]
+    resolved = [Path(p).resolve() for p in locations]
+    if not resolved or not all(any(r.is_relative_to(root.resolve()) for root in roots) for r in resolved):
+        raise CerlError(f"{where}: {reference!r}: module {top!r} is not in the working folder or on PYTHONPATH "
+                        f"(found at {locations[0] if locations else 'a built-in module'}); a recorded entry point "
+                        f"is only used from there: pass --env {reference} (and its options) to use it anyway")
 
 
 def _parse_kwargs(text: str | None) -> dict[str, Any]:
