@@ -220,6 +220,8 @@ def _export(checkpoint, *, output, quantize, bundle_path, parity_samples, calibr
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
+    if not resize:
+        plain = out  # the written fp32 model is the plain one (int8 is quantized from it)
     meta = read_metadata(out)
     echo(f"wrote {out} ({_size(out)}, fp32, opset {_opset(out)}, exported in {export_s:.1f} s)")
     in_h, in_w = resize.source if resize else (size, size)
