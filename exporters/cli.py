@@ -17,6 +17,13 @@ Steps, each of which must pass before the next runs and before anything is repor
    checkpoint and the run folder beside it (:mod:`exporters.model_card`), read back and verified
    before it is moved into place.
 
+``--input-size HxW`` puts the area resize to the model's size in front of both graphs
+(:mod:`exporters.resize_graph`): each takes ``[batch, H, W, 3]`` camera frames, is checked against
+the numpy resize + torch (fp32) or + the int8 model (int8) on camera frames before it is written,
+and records ``cerl.resize`` (the bundle: ``info.resize``; its probe images are then H x W). A model
+trained on an own env puts that env's options (the checkpoint's ``env``) into the bundle as
+``env.json``.
+
 The int8 model records in ``cerl.quantization`` (and the bundle in ``info.quantization``) its
 configuration, the CPU it was calibrated on, and the CPU and figures of the agreement check.
 
