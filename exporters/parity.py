@@ -135,10 +135,14 @@ class ParityReport:
     """Flipped decisions whose torch p(true) lies within ``atol`` of the threshold (ties)."""
     torch_device: str = "cpu"
     """Where the torch reference ran."""
+    reference: str = "torch"
+    """What the ONNX model was compared with (torch, or the model before the resize was put in front)."""
 
     def line(self) -> str:
         where = "" if self.torch_device == "cpu" else f" ({self.torch_device})"
-        text = (f"parity vs torch{where} on {self.samples} observations: max |p_onnx - p_torch| {self.max_abs_diff:.2e} "
+        ref = "p_torch" if self.reference == "torch" else "p_ref"
+        text = (f"parity vs {self.reference}{where} on {self.samples} observations: max |p_onnx - {ref}| "
+                f"{self.max_abs_diff:.2e} "
                 f"(limit {self.atol:.0e}), greedy decisions identical {100 * self.decision_agreement:.2f}% "
                 f"({self.agreeing}/{self.pairs})")
         if self.near_threshold:
@@ -151,12 +155,21 @@ class ParityReport:
 
 
 def check_parity(model: ConditionClassifier, onnx_model: str | Path | bytes, images: np.ndarray, *,
-                 atol: float = PARITY_ATOL, batch_size: int = 64, device: torch.device | str = "cpu") -> ParityReport:
-    """Compare onnxruntime against torch (on ``device``) on ``images``; the caller decides what failing means."""
+                 atol: float = PARITY_ATOL, batch_size: int = 64, torch_images: np.ndarray | None = None,
+                 device: torch.device | str = "cpu") -> ParityReport:
+    """Compare onnxruntime on ``images`` against torch (on ``device``) on ``torch_images`` (default:
+    the same images; the area-resized frames for a graph that resizes itself); the caller decides
+    what failing means."""
     if len(images) == 0:
         raise ExportError("parity needs at least one observation")
-    reference = torch_probs(model, images, batch_size, device)
+    reference = torch_probs(model, images if torch_images is None else torch_images, batch_size, device)
     got = onnx_probs(session(onnx_model), images, batch_size)
+    return compare_probs(reference, got, atol, torch_device=str(torch.device(device)))
+
+
+def compare_probs(reference: np.ndarray, got: np.ndarray, atol: float = PARITY_ATOL, *,
+                  reference_name: str = "torch", torch_device: str = "cpu") -> ParityReport:
+    """The parity figures of ``got`` against ``reference`` (both ``[N, V]`` p(true))."""
     if got.shape != reference.shape or got.dtype != np.float32:
         raise ExportError(f"the ONNX model returned {got.dtype}{list(got.shape)}, torch {list(reference.shape)}")
     frac, agreeing, pairs = agreement(reference, got)
@@ -165,8 +178,9 @@ def check_parity(model: ConditionClassifier, onnx_model: str | Path | bytes, ima
         diff = float("inf")
     flipped = decisions(reference) != decisions(got)
     near = int((flipped & (np.abs(reference - THRESHOLD) <= atol)).sum())
-    return ParityReport(samples=len(images), pairs=pairs, max_abs_diff=diff, decision_agreement=frac,
-                        agreeing=agreeing, atol=atol, near_threshold=near, torch_device=str(torch.device(device)))
+    return ParityReport(samples=len(got), pairs=pairs, max_abs_diff=diff, decision_agreement=frac,
+                        agreeing=agreeing, atol=atol, near_threshold=near, torch_device=torch_device,
+                        reference=reference_name)
 
 
 def single_image_latency(models: Sequence[str | Path | bytes], images: np.ndarray, *, threads: int = 1,
