@@ -25,7 +25,7 @@ import numpy as np
 
 from cerl_deploy.condition_model import ConditionModel, SessionSettings
 from cerl_deploy.errors import CerlError
-from cerl_deploy.executor import Executor, greedy
+from cerl_deploy.executor import Executor, decisions, greedy
 from cerl_deploy.runtime import Runtime
 
 TARGETS = {
@@ -217,7 +217,7 @@ def run_benchmark(runtime: Runtime, obs: np.ndarray, *, int8: ConditionModel | N
                                 lambda i: run8(None, {name8: singles[i]})))
         variants.append(Variant(f"fused tick, {int8.metadata.precision} model", lambda i: int8_rt.step(frames[i])))
         p32, p8 = model.run(batch_obs), int8.run(batch_obs)
-        int8_agreement = float(((p32 >= 0.5) == (p8 >= 0.5)).mean())
+        int8_agreement = float((decisions(p32) == decisions(p8)).mean())
     for b in batch_sizes:
         batches = [np.ascontiguousarray(batch_obs[np.arange(i, i + b) % n]) for i in range(0, n, max(1, n // 16))]
         nb = len(batches)

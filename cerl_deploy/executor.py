@@ -21,11 +21,28 @@ from cerl_deploy.tree import Node, TreeSpec
 Decide = Callable[[int], bool]
 
 
-def greedy(probs: Any, thresholds: Any = 0.5) -> list:
+DEFAULT_THRESHOLD = 0.5
+"""The greedy rule's default: a condition is true when p(true) >= 0.5."""
+
+
+def decisions(probs: Any, thresholds: Any = DEFAULT_THRESHOLD) -> np.ndarray:
+    """The greedy decisions as a bool array (for agreement counts); :func:`greedy` for ticking."""
+    return np.asarray(probs) >= thresholds
+
+
+def greedy(probs: Any, thresholds: Any = DEFAULT_THRESHOLD, *, nan_answer: bool = False) -> list:
     """The greedy decisions: a query is true when its p(true) >= its threshold. ``probs`` is one
-    row ``[V]`` or a batch ``[B, V]``; ``thresholds`` a scalar or one per query. Plain lists of
-    bools come back (what :meth:`Executor.tick_row` reads fastest)."""
-    return (np.asarray(probs) >= thresholds).tolist()
+    row ``[V]`` or a batch ``[B, V]``; ``thresholds`` a scalar or one per query. A NaN reads as
+    ``nan_answer`` (``p >= t`` alone would read it as False). Plain lists of bools come back (what
+    :meth:`Executor.tick_row` reads fastest).
+
+    This is the one thresholding rule of the project: the runtime, training's evaluation, the
+    episode harness and the benchmarks all decide through it (with :meth:`Executor.tick_probs`)."""
+    p = np.asarray(probs)
+    answers = decisions(p, thresholds)
+    if nan_answer:
+        answers |= np.isnan(p)
+    return answers.tolist()
 
 
 @dataclass(frozen=True, slots=True)
@@ -155,9 +172,15 @@ class Executor:
         """Tick with every query's decision known up front: ``row[query_id]``."""
         return self.tick(row.__getitem__)
 
-    def tick_probs(self, probs: Any, thresholds: Any = 0.5) -> TickResult:
+    def tick_probs(self, probs: Any, thresholds: Any = DEFAULT_THRESHOLD) -> TickResult:
         """Threshold one row of p(true) (:func:`greedy`) and tick: the greedy policy's tick."""
         return self.tick_row(greedy(probs, thresholds))
+
+    def tick_rows(self, rows: Sequence[Sequence[bool]]) -> list[TickResult]:
+        """One tick per row of decisions (a batch of images, a vector of envs): the tree is
+        reactive and keeps no state between ticks, so one executor serves every row in turn."""
+        tick = self.tick
+        return [tick(row.__getitem__) for row in rows]
 
     def describe_invalid(self, t: Traversal) -> str:
         """Why a traversal is not a valid tick, naming the nodes involved."""

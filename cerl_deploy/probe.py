@@ -33,6 +33,7 @@ import numpy as np
 from cerl_deploy.condition_model import ConditionModel, ModelError
 from cerl_deploy.cpu import cpu_info, describe_cpu
 from cerl_deploy.errors import CerlError
+from cerl_deploy.executor import decisions
 
 POLICIES = ("refuse", "warn", "off")
 DEFAULT_MIN_AGREEMENT = 0.99
@@ -142,7 +143,7 @@ def check_probe(model: ConditionModel, probe: ProbeSet, *, min_agreement: float)
     t0 = perf_counter()
     p = model.run(np.ascontiguousarray(probe.images))
     ms = 1000 * (perf_counter() - t0)
-    agreeing = int(((p >= 0.5) == (probe.probs >= 0.5)).sum())
+    agreeing = int((decisions(p) == decisions(probe.probs)).sum())
     diff = np.abs(p - probe.probs)
     return ProbeReport(samples=len(probe.images), pairs=int(p.size), agreeing=agreeing,
                        max_abs_diff=float(np.nanmax(diff)) if diff.size else 0.0, min_agreement=min_agreement,

@@ -67,14 +67,13 @@ from cerl_deploy.condition_model import ConditionModel, ImageError, ModelError, 
 from cerl_deploy.cpu import describe_cpu
 from cerl_deploy.decision import Decision, TickLatency
 from cerl_deploy.errors import CerlError, UnknownQueryError
-from cerl_deploy.executor import Executor, TickResult
+from cerl_deploy.executor import DEFAULT_THRESHOLD, Executor, TickResult, greedy
 from cerl_deploy.frames import check_resize
 from cerl_deploy.probe import ProbeReport, ProbeSet, check_policy, check_probe, enforce, min_agreement_of
 from cerl_deploy.tree import TreeSpec
 
 MODES = ("fused", "lazy")
 NAN_POLICIES = ("raise", "false", "true")
-DEFAULT_THRESHOLD = 0.5
 CACHE_LIMIT = 1 << 16
 """At most this many distinct rows of answers are remembered (then new rows run py_trees uncached)."""
 
@@ -201,40 +200,103 @@ class Runtime:
         """One greedy tick: the action, the visited conditions and the latency split."""
         if self.mode == "lazy":
             return self._step_lazy(image)
+        return self._step_fused(image, single=True)[0]
+
+    def step_batch(self, images: Any) -> list[Decision]:
+        """One decision per image of a batch ``[N, H, W, 3]`` (fused: one model call for all N).
+
+        Every decision of the batch carries the batch's :class:`TickLatency` (``batch=N``).
+        """
+        if self.mode == "lazy":
+            return [self._step_lazy(image) for image in self._check(images)]
+        return self._step_fused(images, single=False)
+
+    def act_batch(self, images: Any) -> list[str]:
+        """Action labels for a batch of images ``[N, H, W, 3]`` (many agents, a vector env)."""
+        return [d.action for d in self.step_batch(images)]
+
+    # --- the two ways of ticking: fused (one model call, then the tree) and lazy ----------------
+    def _step_fused(self, images: Any, single: bool) -> list[Decision]:
+        """One model call for the batch, then one tick per image on its thresholded row
+        (remembered traversals when caching; per-node times when profiling)."""
+        t0 = perf_counter()
+        batch = self._check(images)
+        if single and batch.shape[0] != 1:
+            raise _one_image_error(batch)
+        t1 = perf_counter()
+        p = self._run(batch)
+        t2 = perf_counter()
+        if not self._identity:
+            p = p[:, self.columns]
+        rows = greedy(p, self.thresholds, nan_answer=self.nan_policy == "true")
+        t3 = perf_counter()
+        if self.profile_nodes:
+            timed = [self._tick_timed(row.__getitem__) for row in rows]
+            results, node_times = [r for r, _ in timed], [tuple(times) for _, times in timed]
+        else:
+            results, node_times = [self._tick_row(row) for row in rows], [None] * len(rows)
+        t4 = perf_counter()
+        if np.isnan(p).any():
+            for probs, result in zip(p, results):
+                self._check_nan(probs, result)
+        latency = TickLatency(t0, t4 - t0, t2 - t1, t4 - t3, (t1 - t0) + (t3 - t2), 1, len(results))
+        return [Decision(r.action, r, latency, p[i], node_times[i]) for i, r in enumerate(results)]
+
+    def _step_lazy(self, image: np.ndarray) -> Decision:
+        """One model call per visited condition; its time counts as ``model``, not ``tree``."""
         t0 = perf_counter()
         batch = self._check(image)
         if batch.shape[0] != 1:
             raise _one_image_error(batch)
-        t1 = perf_counter()
-        p = self._run(batch)[0]
-        t2 = perf_counter()
-        if not self._identity:
-            p = p[self.columns]
-        row = self._answers(p)
-        if self.profile_nodes:
-            decision = self._tick_profiled(row.__getitem__, t0, t1, t2, p)
-            self._check_nan(p, decision.trace)
-            return decision
-        t3 = perf_counter()
-        if self.cache:
-            key = tuple(row)
-            result = self._cache.get(key)
-            if result is None:
-                result = self._remember(key, row)
-        else:
-            result = self._executor.tick_row(row)
-        t4 = perf_counter()
-        self._check_nan(p, result)
-        latency = TickLatency(t0, t4 - t0, t2 - t1, t4 - t3, (t1 - t0) + (t3 - t2), 1, 1)
-        return Decision(result.action, result, latency, p)
+        probs = self._nan_row.copy()
+        run, columns, thresholds = self._run, self._columns_list, self._thresholds_list
+        model_time = 0.0
+        calls = 0
+        nan_answer = self.nan_policy == "true"
 
-    def _answers(self, p: np.ndarray) -> list:
-        """The thresholded answers of a row ``[V]`` or rows ``[N, V]``; NaN reads per ``nan_policy``
-        (as False for "raise": :meth:`_check_nan` then raises if a visited one was NaN)."""
-        answers = p >= self.thresholds
-        if self.nan_policy == "true":
-            answers |= np.isnan(p)
-        return answers.tolist()
+        def answer(query_id: int) -> bool:
+            nonlocal model_time, calls
+            s = perf_counter()
+            p = float(run(batch)[0, columns[query_id]])
+            model_time += perf_counter() - s
+            calls += 1
+            probs[query_id] = p
+            # greedy()'s rule for one query; "raise" raises after the tick, not inside py_trees
+            return nan_answer if p != p else p >= thresholds[query_id]
+
+        t1 = perf_counter()
+        result, times = self._tick_timed(answer) if self.profile_nodes else (self._executor.tick(answer), None)
+        t2 = perf_counter()
+        self._check_nan(probs, result)
+        latency = TickLatency(t0, t2 - t0, model_time, (t2 - t1) - model_time, t1 - t0, calls, 1)
+        return Decision(result.action, result, latency, probs, tuple(times) if times is not None else None)
+
+    def _tick_row(self, row: list[bool]) -> TickResult:
+        """Tick on a row of answers, reusing the traversal remembered for that row (see "Traversal
+        cache" in the module docstring)."""
+        if not self.cache:
+            return self._executor.tick_row(row)
+        key = tuple(row)
+        result = self._cache.get(key)
+        if result is None:
+            result = self._executor.tick_row(row)
+            if len(self._cache) < CACHE_LIMIT:
+                self._cache[key] = result
+        return result
+
+    def _tick_timed(self, answer) -> tuple[TickResult, list[float]]:
+        """Tick with ``answer(query_id)``, recording the (start, end) of each answer (never cached:
+        the times are what is measured)."""
+        times: list[float] = []
+        add = times.append
+
+        def decide(query_id: int) -> bool:
+            add(perf_counter())
+            decision = answer(query_id)
+            add(perf_counter())
+            return decision
+
+        return self._executor.tick(decide), times
 
     def _check_nan(self, p: np.ndarray, result: TickResult) -> None:
         """Apply ``nan_policy`` to the conditions ``result`` visited (``p``: the tick's row)."""
@@ -250,113 +312,9 @@ class Runtime:
         with self._nan_lock:
             self.nan_ticks += 1
 
-    def _remember(self, key: tuple[bool, ...], row: list[bool]) -> TickResult:
-        result = self._executor.tick_row(row)
-        if len(self._cache) < CACHE_LIMIT:
-            self._cache[key] = result
-        return result
-
-    def _traverse_rows(self, p: np.ndarray) -> list[TickResult]:
-        rows = self._answers(p)
-        if not self.cache:
-            tick = self._executor.tick
-            out = [tick(row.__getitem__) for row in rows]
-        else:
-            get, remember = self._cache.get, self._remember
-            out = []
-            for row in rows:
-                key = tuple(row)
-                result = get(key)
-                out.append(result if result is not None else remember(key, row))
-        if np.isnan(p).any():
-            for probs, result in zip(p, out):
-                self._check_nan(probs, result)
-        return out
-
     def clear_cache(self) -> None:
         """Forget the remembered traversals (the next ticks run py_trees again)."""
         self._cache.clear()
-
-    def _tick_profiled(self, lookup, t0: float, t1: float, t2: float, p: np.ndarray) -> Decision:
-        times: list[float] = []
-        add = times.append
-
-        def decide(query_id: int) -> bool:
-            add(perf_counter())
-            answer = lookup(query_id)
-            add(perf_counter())
-            return answer
-
-        t3 = perf_counter()
-        result = self._executor.tick(decide)
-        t4 = perf_counter()
-        latency = TickLatency(t0, t4 - t0, t2 - t1, t4 - t3, (t1 - t0) + (t3 - t2), 1, 1)
-        return Decision(result.action, result, latency, p, tuple(times))
-
-    def _step_lazy(self, image: np.ndarray) -> Decision:
-        t0 = perf_counter()
-        batch = self._check(image)
-        if batch.shape[0] != 1:
-            raise _one_image_error(batch)
-        probs = self._nan_row.copy()
-        run, columns, thresholds = self._run, self._columns_list, self._thresholds_list
-        model_time = 0.0
-        calls = 0
-        times: list[float] | None = [] if self.profile_nodes else None
-        nan_answer = self.nan_policy == "true"
-
-        def decide(query_id: int) -> bool:
-            nonlocal model_time, calls
-            s = perf_counter()
-            p = float(run(batch)[0, columns[query_id]])
-            e = perf_counter()
-            model_time += e - s
-            calls += 1
-            probs[query_id] = p
-            if times is not None:
-                times.append(s)
-                times.append(e)
-            if p != p:  # NaN: answered per nan_policy; "raise" raises after the tick, not inside py_trees
-                return nan_answer
-            return p >= thresholds[query_id]
-
-        t1 = perf_counter()
-        result = self._executor.tick(decide)
-        t2 = perf_counter()
-        self._check_nan(probs, result)
-        latency = TickLatency(t0, t2 - t0, model_time, (t2 - t1) - model_time, t1 - t0, calls, 1)
-        return Decision(result.action, result, latency, probs, tuple(times) if times is not None else None)
-
-    def step_batch(self, images: Any) -> list[Decision]:
-        """One decision per image of a batch ``[N, H, W, 3]`` (fused: one model call for all N).
-
-        Every decision of the batch carries the batch's :class:`TickLatency` (``batch=N``).
-        """
-        batch = self._check(images)
-        if self.mode == "lazy":
-            return [self._step_lazy(image) for image in batch]
-        t0 = perf_counter()
-        t1 = perf_counter()
-        p = self._run(batch)
-        t2 = perf_counter()
-        if not self._identity:
-            p = p[:, self.columns]
-        t3 = perf_counter()
-        results = self._traverse_rows(p)
-        t4 = perf_counter()
-        n = len(results)
-        latency = TickLatency(t0, t4 - t0, t2 - t1, t4 - t3, (t1 - t0) + (t3 - t2), 1, n)
-        return [Decision(r.action, r, latency, p[i]) for i, r in enumerate(results)]
-
-    def act_batch(self, images: Any) -> list[str]:
-        """Action labels for a batch of images ``[N, H, W, 3]`` (many agents, a vector env)."""
-        batch = self._check(images)
-        if self.mode == "lazy":
-            return [self._step_lazy(image).action for image in batch]
-        p = self._run(batch)
-        if not self._identity:
-            p = p[:, self.columns]
-        return [r.action for r in self._traverse_rows(p)]
 
     def __repr__(self) -> str:
         return (f"Runtime({self.tree.source!r}, {self.model.source!r}, mode={self.mode!r}, "

@@ -17,16 +17,13 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
+from cerl_deploy.executor import DEFAULT_THRESHOLD, decisions
 from exporters.onnx_export import INPUT_NAME, ExportError, first_line
 from training.model import ConditionClassifier
 
-THRESHOLD = 0.5
-"""The runtime's default greedy rule: a condition is true when p(true) >= 0.5."""
+THRESHOLD = DEFAULT_THRESHOLD
+"""The runtime's default greedy rule (:func:`cerl_deploy.executor.decisions`): p(true) >= 0.5."""
 PARITY_ATOL = 1e-5
-
-
-def decisions(probs: np.ndarray, threshold: float = THRESHOLD) -> np.ndarray:
-    return probs >= threshold
 
 
 def session(model: str | Path | bytes, *, threads: int = 1, optimize: bool = True) -> ort.InferenceSession:

@@ -38,11 +38,11 @@ def make_vector_env(task: str, num_envs: int, image_size: int) -> gym.vector.Syn
 
 
 class TreeDriver:
-    """One executor per env and the label -> action index map; ticks all envs from a decision matrix."""
+    """The tree's executor and the label -> action index map; ticks all envs from a decision matrix."""
 
     def __init__(self, spec: TreeSpec, env: gym.Env, num_envs: int):
         self.spec = spec
-        self.executors = [Executor(spec) for _ in range(num_envs)]
+        self.executor = Executor(spec)  # the tree keeps no state between ticks: one serves every env
         self.action_index = {label: env.unwrapped.action_index(label) for label in spec.actions}
         # The first leaf is ticked first on every tick: RL_b bootstraps truncations with V(s, q_first).
         first_leaf = next(n for n in spec.nodes if not n.children)
@@ -50,7 +50,7 @@ class TreeDriver:
 
     def tick_all(self, decisions: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[TickResult]]:
         """``decisions [N, V] bool`` -> actions ``[N]``, visited mask ``[N, V]`` and the tick results."""
-        results = [ex.tick_row(row) for ex, row in zip(self.executors, decisions)]
+        results = self.executor.tick_rows(decisions.tolist())
         visited = np.zeros(decisions.shape, dtype=bool)
         for i, result in enumerate(results):
             for v in result.visits:
