@@ -1,11 +1,14 @@
 """Greedy episodes of a tree on a built-in env, with per-tick latency split into its parts.
 
 Evaluation episodes are a fixed list: episode ``i`` is reset with seed ``EVAL_SEED_BASE + i``.
-Training never draws seeds from ``[EVAL_SEED_BASE, EVAL_SEED_BASE + 10**6)``.
+Training never draws seeds from ``[EVAL_SEED_BASE, EVAL_SEED_BASE + 10**6)``. :func:`run_episodes`
+is the one episode loop: ``cerl-run`` and training's evaluation (``training.evaluate``) both play
+through it, one env or a pool of envs, and grade with :class:`DecisionGrader`.
 
 Two kinds of deciders play the episodes:
 
-- a *stepper*, anything with ``step(obs) -> Decision`` (a :class:`~cerl_deploy.runtime.Runtime`);
+- a *stepper*, anything with ``step(obs) -> Decision`` (a :class:`~cerl_deploy.runtime.Runtime`,
+  or training's :class:`~training.evaluate.TorchPolicy`), and ``step_batch`` for a pool of envs;
 - an :class:`Answerer` (``begin_tick(obs) -> decide``), e.g. an expert behind
   :class:`~cerl_deploy.experts.answerer.ExpertAnswerer`, which
   :class:`AnswererStepper` wraps into a stepper with the same latency split.
@@ -50,7 +53,11 @@ class Answerer(Protocol):
 
 
 class Stepper(Protocol):
-    """Decides one tick from an observation (a :class:`~cerl_deploy.runtime.Runtime` is one)."""
+    """Decides one tick from an observation (a :class:`~cerl_deploy.runtime.Runtime` is one).
+
+    A stepper may also have ``step_batch(observations [N, H, W, 3]) -> list[Decision]`` (one model
+    call for N envs): :func:`run_episodes` uses it when it plays a pool of envs.
+    """
 
     def step(self, obs: np.ndarray) -> Decision: ...
 
@@ -153,6 +160,8 @@ class RunReport:
     node_agreed: dict[int, int] = field(default_factory=lambda: defaultdict(int))
     pair_agreed: dict[tuple[bytes, int], bool] = field(default_factory=dict)  # per distinct (image, query)
     spec: TreeSpec | None = None
+    decide_s: float = 0.0
+    """Wall seconds spent deciding (the deciders' calls: model and tree), summed over the ticks."""
 
     @property
     def success_rate(self) -> float:
@@ -269,7 +278,7 @@ class DecisionGrader:
         return sum(self.pairs.values()) / len(self.pairs) if self.pairs else float("nan")
 
 
-def run_episodes(env: CerlEnv, spec: TreeSpec, decider: Answerer | Stepper, episodes: int,
+def run_episodes(env: CerlEnv | Sequence[CerlEnv], spec: TreeSpec, decider: Answerer | Stepper, episodes: int,
                  seed_base: int = EVAL_SEED_BASE, executor: Executor | None = None, *,
                  check_oracle: bool = False, hooks: Iterable[TickHook] = (),
                  into: RunReport | None = None) -> RunReport:
@@ -281,48 +290,104 @@ def run_episodes(env: CerlEnv, spec: TreeSpec, decider: Answerer | Stepper, epis
     fill instead of a new one: when the decider fails part-way (an expert that stops answering),
     the caller still holds the finished episodes (its per-tick figures, latency and the node table,
     also count the ticks of the episode cut short).
+
+    ``env`` may be a list of envs, a pool that plays the episodes together: one
+    ``decider.step_batch(observations)`` call (one model call) per step of the pool, each env
+    taking the next episode of the list when its own ends. An episode's seed, and so its play, does
+    not depend on the pool's size; ``report.episodes`` is in episode order. With a pool, each tick
+    records the latency of its batch (``TickLatency.batch``).
     """
     stepper: Stepper = decider if hasattr(decider, "step") else AnswererStepper(spec, decider, executor)  # type: ignore[arg-type]
-    action_index = {label: env.action_index(label) for label in spec.actions}
+    envs = list(env) if isinstance(env, (list, tuple)) else [env]
+    envs = envs[:max(1, min(len(envs), episodes))]
+    decide_all = _batch_decider(stepper) if len(envs) > 1 else (lambda observations: [stepper.step(observations[0])])
+    action_index = {label: envs[0].action_index(label) for label in spec.actions}
     hooks = tuple(hooks)
     report = into if into is not None else RunReport(spec=spec)
     calls, node_latency = report.node_calls, report.node_latency
     grader = DecisionGrader(spec.vocabulary, report.node_checked, report.node_agreed, report.pair_agreed)
     pc = time.perf_counter
     tick_index = 0
-    for i in range(episodes):
-        obs, _ = env.reset(seed=seed_base + i)
-        done, total, length, conditions, info = False, 0.0, 0, 0, {}
-        checked_before, agreed_before = grader.checked, grader.agreed
-        episode_log = LatencyLog()
-        while not done:
-            decision = stepper.step(obs)
+    first_result = len(report.episodes)
+    playing: list[_Episode | None] = [None] * len(envs)
+    next_episode = 0
+
+    def start(slot: int) -> None:
+        nonlocal next_episode
+        obs, _ = envs[slot].reset(seed=seed_base + next_episode)
+        playing[slot] = _Episode(next_episode, obs)
+        next_episode += 1
+
+    for slot in range(len(envs)):
+        if next_episode < episodes:
+            start(slot)
+    while True:
+        active = [slot for slot, episode in enumerate(playing) if episode is not None]
+        if not active:
+            break
+        d0 = pc()
+        decisions = decide_all([playing[slot].obs for slot in active])  # type: ignore[union-attr]
+        report.decide_s += pc() - d0
+        for slot, decision in zip(active, decisions):
+            ep, slot_env = playing[slot], envs[slot]
+            assert ep is not None
+            obs = ep.obs
             visits = decision.trace.visits
-            oracle = grader.grade(env, obs, visits) if check_oracle else None
+            oracle = grader.grade(slot_env, obs, visits) if check_oracle else None
+            if oracle is not None:
+                ep.checked += len(visits)
+                ep.agreed += sum(v.decision == truth for v, truth in zip(visits, oracle))
             times = decision.node_times
             for k, v in enumerate(visits):
                 calls[v.node_id] += 1
                 if times is not None:
                     node_latency[v.node_id].append(times[2 * k + 1] - times[2 * k])
             e0 = pc()
-            next_obs, reward, terminated, truncated, info = env.step(action_index[decision.action])
+            next_obs, reward, terminated, truncated, info = slot_env.step(action_index[decision.action])
             env_time = pc() - e0
             lat = decision.latency
             segments = dict(total=lat.total, model=lat.model, tree=lat.tree, rest=lat.rest, env_step=env_time)
             report.latency.add(**segments)
-            episode_log.add(**segments)
+            ep.log.add(**segments)
             for hook in hooks:
-                hook(TickRecord(i, length, tick_index, obs, decision, oracle, e0, env_time, float(reward)))
-            obs = next_obs
-            done = terminated or truncated
-            total += reward
-            length += 1
+                hook(TickRecord(ep.index, ep.length, tick_index, obs, decision, oracle, e0, env_time, float(reward)))
+            ep.obs = next_obs
+            ep.total += reward
+            ep.length += 1
+            ep.conditions += len(visits)
             tick_index += 1
-            conditions += len(visits)
-        report.episodes.append(EpisodeResult(seed_base + i, bool(info.get("success")), total, length, conditions,
-                                             grader.checked - checked_before, grader.agreed - agreed_before,
-                                             episode_log.summary()))
+            if terminated or truncated:
+                report.episodes.append(EpisodeResult(seed_base + ep.index, bool(info.get("success")), ep.total,
+                                                     ep.length, ep.conditions, ep.checked, ep.agreed,
+                                                     ep.log.summary()))
+                playing[slot] = None
+                if next_episode < episodes:
+                    start(slot)
+    report.episodes[first_result:] = sorted(report.episodes[first_result:], key=lambda e: e.seed)
     return report
+
+
+@dataclass
+class _Episode:
+    """One env's episode in progress (see :func:`run_episodes`)."""
+
+    index: int
+    obs: np.ndarray
+    total: float = 0.0
+    length: int = 0
+    conditions: int = 0
+    checked: int = 0
+    agreed: int = 0
+    log: LatencyLog = field(default_factory=LatencyLog)
+
+
+def _batch_decider(stepper: Stepper) -> Callable[[list[np.ndarray]], Sequence[Decision]]:
+    """One call for a pool's observations: ``step_batch`` where the stepper has one (a Runtime,
+    training's policy), else one ``step`` per observation (an expert)."""
+    step_batch = getattr(stepper, "step_batch", None)
+    if step_batch is not None:
+        return lambda observations: step_batch(np.stack(observations))
+    return lambda observations: [stepper.step(obs) for obs in observations]
 
 
 def oracle_observations(spec: TreeSpec, env_name: str, count: int, image_size: int,

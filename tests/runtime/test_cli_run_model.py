@@ -209,6 +209,26 @@ def test_run_episodes_accepts_a_runtime_directly(numberline_model):
     assert report.decision_accuracy is not None and 0 <= report.decision_accuracy <= 1
 
 
+def test_a_pool_of_envs_plays_the_same_episodes_as_one_env(numberline_model):
+    # one step_batch call per step of the pool; each episode keeps its seed, so its play
+    spec = TreeSpec.load(NUMBERLINE)
+    rt = Runtime.from_files(tree=spec, model=numberline_model)
+    one = run_episodes(make_env("numberline", image_size=SIDE), spec, rt, 7, check_oracle=True)
+    pool = [make_env("numberline", image_size=SIDE) for _ in range(3)]
+    batches = []
+    step_batch = rt.step_batch
+    rt.step_batch = lambda images: batches.append(len(images)) or step_batch(images)
+    seen = []
+    pooled = run_episodes(pool, spec, rt, 7, check_oracle=True, hooks=[seen.append])
+    fields = lambda r: [(e.seed, e.success, e.episode_return, e.length, e.conditions, e.decisions_checked,
+                         e.decisions_agreed) for e in r.episodes]  # noqa: E731
+    assert fields(pooled) == fields(one) and [e.seed for e in pooled.episodes] == sorted(e.seed for e in one.episodes)
+    assert dict(pooled.node_calls) == dict(one.node_calls) and pooled.pair_agreed == one.pair_agreed
+    assert pooled.decision_accuracy == one.decision_accuracy
+    assert max(batches) == 3 and sum(batches) == sum(e.length for e in one.episodes) == len(seen)
+    assert pooled.decide_s > 0
+
+
 # --- the tree is checked before the first episode; what cerl-run opens, it closes --------------
 DEAD_END = {"type": "selector", "name": "Root", "children": [
     {"type": "sequence", "name": "Right", "children": [

@@ -22,6 +22,9 @@ class ConstantAnswers(torch.nn.Module):
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         return self.logits.expand(len(images), -1, -1)
 
+    def probs(self, images: torch.Tensor) -> torch.Tensor:
+        return torch.softmax(self(images), dim=-1)[..., 1]
+
 
 def replay(answers: np.ndarray, episodes: int) -> tuple[float, float, float]:
     """Decision accuracy over all visits and over distinct pairs, and mean length, by a plain loop."""
