@@ -20,7 +20,7 @@ CPU (smaller images, shorter rollouts, a larger learning rate, fewer iterations)
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 
 from cerl_deploy.experts import EXPERTS
 from cerl_deploy.experts.noise import LabelNoise
@@ -35,111 +35,63 @@ INITS = ("none", "bc", "dagger")
 
 
 @dataclass(frozen=True)
-class Profile:
-    """Everything a profile fixes. The per-task values (label budget, DAgger quota, PPO iterations)
-    are data in each task's ``task.json`` under the profile's name: :meth:`budget`, :meth:`dagger`
-    and :meth:`rl_iterations` read them. Why each value is what it is: docs/results.md."""
-
-    name: str
-    """``paper`` or ``cpu``: also the key of the per-task values in each ``task.json``."""
-    image_size: int
-    """Side of the square observation."""
-    rollout_steps: int
-    """Env steps per PPO iteration (T), across all envs."""
-    num_envs: int
-    """Envs stepped together (one batched forward per vector step)."""
-    lr: float
-    """PPO learning rate (Adam), linearly annealed to 0 when ``anneal_lr``."""
-    anneal_lr: bool
-    """Anneal the PPO learning rate linearly to 0 over the iterations."""
-    eval_interval: int
-    """Greedy evaluation every this many PPO iterations."""
-    eval_episodes: int
-    """Fixed evaluation episodes per evaluation (seeds ``EVAL_SEED_BASE + i``)."""
-    ppo: PPOConfig
-    """PPO's epochs, minibatches, clipping and loss weights."""
-    supervised: SupervisedConfig
-    """BC's (and DAgger's) supervised fitting: batch size, epochs, patience, learning rate."""
-    gamma: float = 0.99
-    """Discount factor."""
-    gae_lambda: float = 0.95
-    """GAE's lambda."""
-    normalize_rewards: bool = False
-    """Divide PPO rewards by the running std of the discounted return (gymnasium's NormalizeReward)."""
-
-    def budget(self, task: str) -> int:
-        return task_values(task, self.name).budget
-
-    def dagger(self, task: str) -> DaggerConfig:
-        return DaggerConfig(quota=task_values(task, self.name).dagger_quota)
-
-    def rl_iterations(self, task: str) -> int:
-        return task_values(task, self.name).rl_iterations
-
-
-PROFILES = {
-    "paper": Profile(
-        name="paper", image_size=128, rollout_steps=2000,
-        num_envs=8, lr=5e-5, anneal_lr=True, eval_interval=10, eval_episodes=100,
-        ppo=PPOConfig(epochs=4, minibatch_size=256, clip=0.2, value_coef=0.5, entropy_coef=0.05),
-        supervised=SupervisedConfig(batch_size=64, epochs=100, patience=30, lr=1e-4),
-    ),
-    # The cpu profile's values were chosen by measurement: see docs/results.md.
-    "cpu": Profile(
-        name="cpu", image_size=64, rollout_steps=1024,
-        num_envs=16, lr=2.5e-4, anneal_lr=True, eval_interval=5, eval_episodes=100,
-        ppo=PPOConfig(epochs=4, minibatch_size=256, clip=0.2, value_coef=0.5, entropy_coef=0.05, value_loss="huber"),
-        supervised=SupervisedConfig(batch_size=64, epochs=100, patience=30, lr=1e-3),
-    ),
-}
-
-
-@dataclass
 class TrainArgs:
-    """One training run (``cerl-train``); ``None`` fields take the profile's per-task value."""
+    """Every setting of one training run (``cerl-train``), declared once.
 
-    task: str
-    """Built-in task name, e.g. ``frozenlake-4x4``."""
+    A user's instance leaves ``None`` where the profile decides; a profile (:data:`PROFILES`) is a
+    partial instance of the same class; :meth:`resolved` applies the user's settings over the
+    profile with :func:`dataclasses.replace`, then the task's per-profile values (``task.json``)
+    and the method's implications, and gives the full instance that ``config.json`` records.
+    """
+
+    task: str = ""
+    """Built-in task name, e.g. ``frozenlake-4x4`` (or an own env's id)."""
     method: str = "cerl"
-    """``bc``, ``dagger``, ``rl_f``, ``rl_b`` or ``cerl`` (= ``rl_f`` + ``--init bc`` + ``--er-coef 0.1``)."""
+    """``bc``, ``dagger``, ``rl_f``, ``rl_b`` or ``cerl`` (= ``rl_f`` + ``--init bc`` + ``--er-coef 0.1``);
+    resolved: the algorithm that runs (``cerl`` resolves to ``rl_f``)."""
+    requested_method: str | None = None
+    """Set by :meth:`resolved`: the method as asked for (``cerl`` stays ``cerl``)."""
     init: str | None = None
     """Initialisation before RL: ``none``, ``bc`` or ``dagger`` (RL methods only)."""
     er_coef: float | None = None
     """lambda_ER, the weight of the expert cross-entropy in every PPO update (RL methods only)."""
     budget: int | None = None
-    """Expert labels to buy (exactly; fewer only if the task has fewer distinct pairs)."""
+    """Expert labels to buy (exactly; fewer only if the task has fewer distinct pairs). Default: the task's
+    value for the profile."""
     seed: int = 0
     """Seeds torch, numpy and the training episodes (never the evaluation episodes)."""
     out: str = "runs/run"
     """Run folder: labels, metrics, checkpoints, plot, report."""
     profile: str = "cpu"
-    """``cpu`` or ``paper`` (Table 5)."""
+    """``cpu`` or ``paper`` (Table 5): the :data:`PROFILES` entry that fills the unset settings."""
     iterations: int | None = None
-    """PPO iterations."""
+    """PPO iterations. Default: the task's value for the profile."""
     rollout_steps: int | None = None
-    """Env steps per PPO iteration."""
+    """Env steps per PPO iteration (T), across all envs."""
     num_envs: int | None = None
     """Vectorized envs (one batched forward per vector step)."""
     image_size: int | None = None
     """Side of the square observation in pixels."""
-    lr: float | None = None
-    """PPO learning rate (annealed linearly to 0 when the profile anneals)."""
-    minibatch_size: int | None = None
-    """PPO transitions per gradient step (RL_f: env steps; RL_b: decisions)."""
-    num_minibatches: int | None = None
-    """Split each rollout into this many minibatches instead of using ``minibatch_size``."""
-    normalize_rewards: bool | None = None
-    """Scale PPO rewards by the running std of the discounted return (see :class:`Profile`)."""
-    value_loss: str | None = None
-    """``mse`` or ``huber`` (:class:`~training.ppo.PPOConfig`)."""
-    target_kl: float | None = None
-    """Stop an iteration's PPO minibatches past 1.5x this approx-KL (:class:`~training.ppo.PPOConfig`)."""
     eval_interval: int | None = None
     """PPO iterations between greedy evaluations."""
     eval_episodes: int | None = None
-    """Fixed evaluation episodes per evaluation."""
-    sup_epochs: int | None = None
-    """Maximum supervised epochs (BC, DAgger updates)."""
+    """Fixed evaluation episodes per evaluation (seeds ``EVAL_SEED_BASE + i``)."""
+    lr: float | None = None
+    """PPO learning rate (Adam), annealed linearly to 0 when ``anneal_lr``."""
+    anneal_lr: bool | None = None
+    """Anneal the PPO learning rate linearly to 0 over the iterations (set by the profile)."""
+    gamma: float | None = None
+    """Discount factor (set by the profile)."""
+    gae_lambda: float | None = None
+    """GAE's lambda (set by the profile)."""
+    normalize_rewards: bool | None = None
+    """Divide PPO rewards by the running std of the discounted return (gymnasium's NormalizeReward)."""
+    ppo: PPOConfig | None = None
+    """PPO's epochs, minibatches, clipping and loss weights (the profile's, with the options below applied)."""
+    supervised: SupervisedConfig | None = None
+    """BC's (and DAgger's) supervised fitting: batch size, epochs, patience, learning rate (the profile's)."""
+    dagger: DaggerConfig | None = None
+    """DAgger's label quota per iteration. Default: the task's value for the profile."""
     precision: str = "auto"
     """``auto`` (bf16 where the CPU runs it natively), ``bf16`` or ``fp32``."""
     threads: int | None = None
@@ -152,15 +104,27 @@ class TrainArgs:
     """Per-query flip probabilities of the oracle, overriding ``expert_noise`` for those queries."""
     vlm: VLMConfig | None = None
     """The VLM expert's server and settings (``expert == "vlm"``); holds no API key."""
-    resume: bool = False
-    """Continue the run in ``out`` from its last checkpoint (labels already bought are reused)."""
     tensorboard: bool = True
     """Also write TensorBoard event files (``out/tensorboard``) when the tensorboard package is installed."""
+    minibatch_size: int | None = None
+    """PPO transitions per gradient step (RL_f: env steps; RL_b: decisions): sets ``ppo.minibatch_size``."""
+    num_minibatches: int | None = None
+    """Split each rollout into this many minibatches instead of using ``minibatch_size``: sets ``ppo``'s."""
+    value_loss: str | None = None
+    """``mse`` or ``huber`` (:class:`~training.ppo.PPOConfig`): sets ``ppo.value_loss``."""
+    target_kl: float | None = None
+    """Stop an iteration's PPO minibatches past 1.5x this approx-KL: sets ``ppo.target_kl``."""
+    sup_epochs: int | None = None
+    """Maximum supervised epochs (BC, DAgger updates): sets ``supervised.epochs``."""
+    resume: bool = False
+    """Continue the run in ``out`` from its last checkpoint (labels already bought are reused)."""
 
-    def resolved(self) -> "ResolvedArgs":
+    def resolved(self) -> "TrainArgs":
+        """The full settings: this instance's over its profile's, then the task's and the method's."""
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
-        profile = PROFILES[self.profile]
+        if self.profile not in PROFILES:
+            raise ValueError(f"profile must be one of {tuple(PROFILES)}, got {self.profile!r}")
         method, init, er = self.method, self.init, self.er_coef
         if method == "cerl":
             method, init, er = "rl_f", init or "bc", 0.1 if er is None else er
@@ -181,63 +145,20 @@ class TrainArgs:
             raise ValueError("--expert-noise and --expert-noise-query apply to --expert oracle")
         if self.minibatch_size is not None and self.num_minibatches is not None:
             raise ValueError("give --minibatch-size or --minibatches, not both")
-        pick = lambda mine, default: default if mine is None else mine  # noqa: E731
-        sup = replace(profile.supervised, epochs=pick(self.sup_epochs, profile.supervised.epochs))
-        return ResolvedArgs(
-            task=self.task, method=method, requested_method=self.method, init=init, er_coef=er,
-            budget=pick(self.budget, profile.budget(self.task)), seed=self.seed, out=self.out, profile=profile.name,
-            iterations=pick(self.iterations, profile.rl_iterations(self.task)),
-            rollout_steps=pick(self.rollout_steps, profile.rollout_steps), num_envs=pick(self.num_envs, profile.num_envs),
-            image_size=pick(self.image_size, profile.image_size),
-            eval_interval=pick(self.eval_interval, profile.eval_interval),
-            eval_episodes=pick(self.eval_episodes, profile.eval_episodes), lr=pick(self.lr, profile.lr), anneal_lr=profile.anneal_lr,
-            gamma=profile.gamma, gae_lambda=profile.gae_lambda,
-            normalize_rewards=pick(self.normalize_rewards, profile.normalize_rewards),
-            ppo=replace(profile.ppo, er_coef=er, minibatch_size=pick(self.minibatch_size, profile.ppo.minibatch_size),
-                        num_minibatches=pick(self.num_minibatches, profile.ppo.num_minibatches),
-                        target_kl=pick(self.target_kl, profile.ppo.target_kl),
-                        value_loss=pick(self.value_loss, profile.ppo.value_loss)),
-            supervised=sup, dagger=profile.dagger(self.task), precision=self.precision, threads=self.threads,
-            expert=self.expert, expert_noise=self.expert_noise,
-            expert_noise_query=tuple((str(q), float(r)) for q, r in self.expert_noise_query), vlm=self.vlm,
-            tensorboard=self.tensorboard,
-        )
-
-
-@dataclass(frozen=True)
-class ResolvedArgs:
-    """Every setting of a run, with the profile applied; written to ``config.json``."""
-
-    task: str
-    method: str
-    requested_method: str
-    init: str
-    er_coef: float
-    budget: int
-    seed: int
-    out: str
-    profile: str
-    iterations: int
-    rollout_steps: int
-    num_envs: int
-    image_size: int
-    eval_interval: int
-    eval_episodes: int
-    lr: float
-    anneal_lr: bool
-    gamma: float
-    gae_lambda: float
-    normalize_rewards: bool
-    ppo: PPOConfig
-    supervised: SupervisedConfig
-    dagger: DaggerConfig
-    precision: str
-    threads: int | None
-    expert: str
-    expert_noise: float
-    expert_noise_query: tuple[tuple[str, float], ...] = ()
-    vlm: VLMConfig | None = None
-    tensorboard: bool = True
+        given = {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
+        merged = replace(PROFILES[self.profile], **given)
+        values = task_values(self.task, self.profile)
+        ppo = replace(merged.ppo, er_coef=er, **_given(minibatch_size=self.minibatch_size,
+                                                       num_minibatches=self.num_minibatches,
+                                                       target_kl=self.target_kl, value_loss=self.value_loss))
+        supervised = replace(merged.supervised, **_given(epochs=self.sup_epochs))
+        return replace(
+            merged, method=method, requested_method=self.requested_method or self.method, init=init, er_coef=er,
+            budget=_pick(self.budget, values.budget), iterations=_pick(self.iterations, values.rl_iterations),
+            dagger=_pick(self.dagger, DaggerConfig(quota=values.dagger_quota)), ppo=ppo, supervised=supervised,
+            expert_noise_query=tuple((str(q), float(r)) for q, r in self.expert_noise_query),
+            minibatch_size=ppo.minibatch_size, num_minibatches=ppo.num_minibatches, value_loss=ppo.value_loss,
+            target_kl=ppo.target_kl, sup_epochs=supervised.epochs)
 
     @property
     def label_noise(self) -> LabelNoise:
@@ -252,4 +173,41 @@ class ResolvedArgs:
         return not self.uses_rl or self.init != "none" or self.er_coef > 0
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """What ``config.json`` records: every setting, the CLI's shorthands for nested ones
+        (:data:`NESTED_SHORTHANDS`, recorded inside ``ppo`` and ``supervised``) left out."""
+        return {k: v for k, v in asdict(self).items() if k not in NESTED_SHORTHANDS}
+
+
+NESTED_SHORTHANDS = ("minibatch_size", "num_minibatches", "value_loss", "target_kl", "sup_epochs", "resume")
+"""Fields that set a nested setting (or how to run, ``resume``): not keys of ``config.json``."""
+NOT_OPTIONS = ("requested_method", "anneal_lr", "gamma", "gae_lambda", "ppo", "supervised", "dagger", "vlm")
+"""Fields no ``cerl-train`` option sets: the profile's or the resolution's (``vlm``: built from
+the ``--vlm-*`` options, which :class:`~cerl_deploy.experts.vlm.config.VLMConfig` declares)."""
+
+
+def _pick(mine, default):
+    return default if mine is None else mine
+
+
+def _given(**settings) -> dict:
+    return {k: v for k, v in settings.items() if v is not None}
+
+
+PROFILES = {
+    "paper": TrainArgs(
+        profile="paper", image_size=128, rollout_steps=2000, num_envs=8, lr=5e-5, anneal_lr=True,
+        eval_interval=10, eval_episodes=100, gamma=0.99, gae_lambda=0.95, normalize_rewards=False,
+        ppo=PPOConfig(epochs=4, minibatch_size=256, clip=0.2, value_coef=0.5, entropy_coef=0.05),
+        supervised=SupervisedConfig(batch_size=64, epochs=100, patience=30, lr=1e-4),
+    ),
+    # The cpu profile's values were chosen by measurement: see docs/results.md.
+    "cpu": TrainArgs(
+        profile="cpu", image_size=64, rollout_steps=1024, num_envs=16, lr=2.5e-4, anneal_lr=True,
+        eval_interval=5, eval_episodes=100, gamma=0.99, gae_lambda=0.95, normalize_rewards=False,
+        ppo=PPOConfig(epochs=4, minibatch_size=256, clip=0.2, value_coef=0.5, entropy_coef=0.05, value_loss="huber"),
+        supervised=SupervisedConfig(batch_size=64, epochs=100, patience=30, lr=1e-3),
+    ),
+}
+"""The profiles, partial :class:`TrainArgs` (the per-task values are data in each ``task.json``
+under the profile's name). ``paper`` is Table 5; ``cpu`` trains each task in minutes on a 2-core
+CPU. Why each value is what it is: docs/results.md."""

@@ -78,7 +78,7 @@ from cerl_deploy.tasks.env_spec import env_config
 from cerl_deploy.errors import CerlError, ExpertUnavailable
 from cerl_deploy.tree import TreeSpec
 from training.checkpoint import Checkpoint
-from training.config import ResolvedArgs, TrainArgs
+from training.config import TrainArgs
 from training.evaluate import EvalResult, evaluate
 from cerl_deploy import experts
 from cerl_deploy.experts import Expert
@@ -129,12 +129,12 @@ def _differs(before: dict, now: dict, key: str) -> bool:
     return before[key] != now[key]
 
 
-def run_config(cfg: ResolvedArgs, tree: TreeSpec) -> dict:
+def run_config(cfg: TrainArgs, tree: TreeSpec) -> dict:
     """What ``config.json`` holds: every resolved setting and the tree's hash."""
     return {**cfg.to_dict(), "tree_sha256": tree.sha256, **env_config(cfg.task)}
 
 
-def _write_config(cfg: ResolvedArgs, tree: TreeSpec, out: Path, resume: bool) -> None:
+def _write_config(cfg: TrainArgs, tree: TreeSpec, out: Path, resume: bool) -> None:
     config = run_config(cfg, tree)
     path = out / "config.json"
     if resume and path.exists():
@@ -199,7 +199,7 @@ def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool =
     return report
 
 
-def _check_labels_kept(out: Path, cfg: ResolvedArgs) -> None:
+def _check_labels_kept(out: Path, cfg: TrainArgs) -> None:
     """On --resume: refuse a run folder whose labels were bought but whose label store is gone or
     emptied (resuming would silently buy every label again)."""
     if not cfg.needs_labels:
@@ -240,7 +240,7 @@ def rl_env_seed(seed: int, iteration: int, num_envs: int) -> int:
     return base
 
 
-def run_expert(cfg: ResolvedArgs, spec: TreeSpec) -> Expert:
+def run_expert(cfg: TrainArgs, spec: TreeSpec) -> Expert:
     """The run's expert: the (optionally noisy) oracle, or the VLM behind ``cfg.vlm``."""
     template = vlm_template(cfg.task, cfg.vlm) if cfg.expert == "vlm" else None
     if cfg.expert == "oracle":
@@ -286,7 +286,7 @@ class _ExpertUsage:
                 "expert_prices_per_1m_tokens": {"input": cfg.price_input, "output": cfg.price_output}}
 
 
-def _final_report(cfg: ResolvedArgs, model, result: EvalResult, session: LabelingSession) -> dict:
+def _final_report(cfg: TrainArgs, model, result: EvalResult, session: LabelingSession) -> dict:
     return {"task": cfg.task, "method": cfg.requested_method, "init": cfg.init, "er_coef": cfg.er_coef,
             "seed": cfg.seed, "profile": cfg.profile, "success_rate": result.success_rate,
             "success_ci95": list(result.success_interval),
@@ -299,7 +299,7 @@ def _final_report(cfg: ResolvedArgs, model, result: EvalResult, session: Labelin
 
 
 # --- imitation: buy labels, BC or DAgger --------------------------------------------------------
-def _imitation_phase(cfg: ResolvedArgs, spec, model, session, log: MetricsLog, out: Path, precision: str,
+def _imitation_phase(cfg: TrainArgs, spec, model, session, log: MetricsLog, out: Path, precision: str,
                      progress: bool) -> LabeledPairs | None:
     """Buy the labels; BC or DAgger trains ``model`` on them. Returns D_sup (for ER)."""
     init_path, dsup_path = out / "init.pt", out / "dsup.npz"
@@ -377,7 +377,7 @@ def _load_pairs(path: Path, vocab_size: int | None = None) -> LabeledPairs:
     return LabeledPairs(images, query_ids.astype(np.int64), labels.astype(bool))
 
 
-def _fit_bc(cfg: ResolvedArgs, model, pairs: LabeledPairs, log: MetricsLog, precision: str, progress: bool) -> None:
+def _fit_bc(cfg: TrainArgs, model, pairs: LabeledPairs, log: MetricsLog, precision: str, progress: bool) -> None:
     bar = tqdm(total=cfg.supervised.epochs, desc="bc epochs", disable=not progress)
 
     def on_epoch(row: dict) -> None:
@@ -399,7 +399,7 @@ def _store_pairs(session: LabelingSession, spec: TreeSpec) -> LabeledPairs | Non
 
 
 # --- RL: PPO over the factorized policy (rl_f) or the expanded baseline (rl_b) ----------------------
-def _rl_phase(cfg: ResolvedArgs, spec, model, expert_pairs, session, log: MetricsLog, out: Path, precision: str,
+def _rl_phase(cfg: TrainArgs, spec, model, expert_pairs, session, log: MetricsLog, out: Path, precision: str,
               progress: bool, resume: bool) -> None:
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, eps=1e-5)
     start, env_steps = 0, 0

@@ -45,22 +45,44 @@ def attribute_docstrings(cls) -> dict[str, str]:
     return docs
 
 
-@pytest.mark.parametrize("cls", ["Profile", "TrainArgs"])
-def test_every_setting_has_a_docstring(cls):
+def test_every_setting_has_a_docstring():
     import dataclasses
 
-    import training.config
+    assert {f.name for f in dataclasses.fields(TrainArgs)} == set(attribute_docstrings(TrainArgs))
 
-    cls = getattr(training.config, cls)
-    assert {f.name for f in dataclasses.fields(cls)} == set(attribute_docstrings(cls))
+
+def test_profiles_are_partial_trainargs_and_the_user_wins():
+    import dataclasses
+
+    for name, profile in PROFILES.items():
+        assert isinstance(profile, TrainArgs) and profile.profile == name
+    cfg = TrainArgs(task="numberline", profile="paper", lr=1e-3, minibatch_size=32, sup_epochs=2).resolved()
+    paper = PROFILES["paper"]
+    assert (cfg.lr, cfg.ppo.minibatch_size, cfg.supervised.epochs) == (1e-3, 32, 2)
+    assert (cfg.image_size, cfg.rollout_steps, cfg.ppo.clip) == (paper.image_size, paper.rollout_steps, paper.ppo.clip)
+    # resolved settings are complete, and resolving them again changes nothing
+    assert all(getattr(cfg, f.name) is not None for f in dataclasses.fields(cfg) if f.name not in ("threads", "vlm", "num_minibatches", "target_kl"))  # None: off
+    assert cfg.resolved() == cfg
+
+
+def test_config_json_keys_are_the_settings_less_the_nested_shorthands():
+    import dataclasses
+
+    from training.config import NESTED_SHORTHANDS
+
+    keys = list(TrainArgs(task="frozenlake-4x4").resolved().to_dict())
+    assert keys == [f.name for f in dataclasses.fields(TrainArgs) if f.name not in NESTED_SHORTHANDS]
+    assert {"ppo", "supervised", "dagger", "requested_method"} <= set(keys)
 
 
 def test_cerl_train_options_are_the_trainargs_fields():
     """Each option of cerl-train is a TrainArgs field of the same name and default (None: the
-    profile's), and each field is an option; the VLM options build ``TrainArgs.vlm``."""
+    profile's), and each field but the listed NOT_OPTIONS is an option; the VLM options build
+    ``TrainArgs.vlm``."""
     import dataclasses
 
     from training.cli import main
+    from training.config import NOT_OPTIONS
 
     from cerl_deploy.tasks.env_spec import env_options
 
@@ -68,8 +90,8 @@ def test_cerl_train_options_are_the_trainargs_fields():
     own_env = {p.name for p in env_options(lambda **kw: None).__click_params__} | {"env", "frames_dir"}
     not_fields = {"tree_path", "quiet", "help", "version"} | own_env
     params = {p.name: p for p in main.params if p.name not in not_fields and not p.name.startswith("vlm_")}
-    fields = {f.name: f for f in dataclasses.fields(TrainArgs) if f.name != "vlm"}
-    assert set(params) == set(fields)
+    fields = {f.name: f for f in dataclasses.fields(TrainArgs) if f.name not in NOT_OPTIONS}
+    assert set(params) == set(fields) and not set(params) & set(NOT_OPTIONS)
     for name, param in params.items():
         default = fields[name].default
         if default is dataclasses.MISSING or param.multiple or param.required:
