@@ -91,3 +91,24 @@ def test_tick_probs_is_threshold_then_tick():
     for probs, thresholds in [([0.9, 0.1], 0.5), ([0.4, 0.6], 0.5), ([0.4, 0.6], [0.3, 0.7])]:
         row = [p >= t for p, t in zip(probs, thresholds if isinstance(thresholds, list) else [thresholds] * 2)]
         assert ex.tick_probs(probs, thresholds) == ex.tick(row.__getitem__) == ex.tick_row(row)
+
+
+def test_greedy_is_p_at_least_the_threshold_and_nan_reads_as_asked():
+    import numpy as np
+
+    from cerl_deploy.executor import decisions, greedy
+
+    p = np.array([[0.5, 0.4999, np.nan], [1.0, 0.0, 0.7]], dtype=np.float32)
+    assert greedy(p) == [[True, False, False], [True, False, True]]
+    assert greedy(p, nan_answer=True)[0] == [True, False, True]
+    assert greedy(p, np.array([0.6, 0.0, 0.8]))[1] == [True, True, False]  # one threshold per query
+    assert greedy(p[1]) == [True, False, True] and decisions(p).tolist() == greedy(p)
+
+
+def test_tick_rows_is_one_tick_per_row():
+    import itertools
+
+    spec = TreeSpec.load(TREES / "frozenlake.json")
+    rows = [list(r) for r in itertools.product([False, True], repeat=len(spec.vocabulary))]
+    ex = Executor(spec)
+    assert ex.tick_rows(rows) == [Executor(spec).tick_row(r) for r in rows]

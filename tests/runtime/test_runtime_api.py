@@ -122,6 +122,9 @@ def test_latency_split_and_node_profile(frozen):
         assert all(t >= 0 for t in d.node_durations())
         assert lat.start <= d.node_times[0] <= d.node_times[-1] <= lat.start + lat.total
     assert Runtime.from_files(tree=spec, model=path).step(images(1)[0]).node_times is None
+    batch = rt.step_batch(images(3))  # a profiled batch times each image's visits too
+    assert all(len(d.node_times) == 2 * len(d.visits) for d in batch)
+    assert [d.trace for d in batch] == [rt.fork(profile_nodes=False).step(i).trace for i in images(3)]
 
 
 @pytest.mark.parametrize("bad,what", [
