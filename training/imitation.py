@@ -224,10 +224,10 @@ def dagger_beta(cfg: DaggerConfig, iteration: int) -> float:
 
 
 @torch.no_grad()
-def _learner_decisions(model: ConditionClassifier, obs: np.ndarray) -> np.ndarray:
+def _learner_probs(model: ConditionClassifier, obs: np.ndarray) -> np.ndarray:
+    """The learner's p(true) for every query on one observation (fp32, as deployed)."""
     model.eval()
-    logits = model(torch.from_numpy(obs[None]))[0]
-    return (logits[:, 1] >= logits[:, 0]).numpy()
+    return model.probs(torch.from_numpy(obs[None]))[0].numpy()
 
 
 def run_dagger(model: ConditionClassifier, task: str, spec: TreeSpec, session: LabelingSession, cfg: DaggerConfig,
@@ -291,7 +291,7 @@ def _dagger_episode(env, executor, action_index, labeler: _EpisodeLabeler, model
             if rng.random() < beta:  # the expert's answers drive this tick
                 result = executor.tick(lambda q, obs=obs, step=step: labeler.label(obs, q, step))
             else:  # the learner drives; the expert labels every query it visited
-                result = executor.tick_row(_learner_decisions(model, obs))
+                result = executor.tick_probs(_learner_probs(model, obs))  # the runtime's greedy rule
                 for v in result.visits:
                     labeler.label(obs, v.query_id, step)
             obs, _, terminated, truncated, _ = env.step(action_index[result.action])
