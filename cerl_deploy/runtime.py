@@ -94,6 +94,7 @@ class Runtime:
         if nan_policy not in NAN_POLICIES:
             raise CerlError(f"unknown nan_policy {nan_policy!r}; expected one of {', '.join(NAN_POLICIES)}")
         self.nan_policy = nan_policy
+        self._nan_answer = nan_policy == "true"  # how greedy() reads a NaN (see _check_nan for "raise")
         self.nan_ticks = 0
         """Ticks in which a visited condition's p(true) was NaN (read per ``nan_policy``)."""
         self.tree = tree
@@ -218,7 +219,8 @@ class Runtime:
     # --- the two ways of ticking: fused (one model call, then the tree) and lazy ----------------
     def _step_fused(self, images: Any, single: bool) -> list[Decision]:
         """One model call for the batch, then one tick per image on its thresholded row
-        (remembered traversals when caching; per-node times when profiling)."""
+        (remembered traversals when caching; per-node times when profiling). ``single``: one
+        image, handled as one row ``[V]`` (the per-tick path, kept free of per-batch work)."""
         t0 = perf_counter()
         batch = self._check(images)
         if single and batch.shape[0] != 1:
@@ -226,21 +228,26 @@ class Runtime:
         t1 = perf_counter()
         p = self._run(batch)
         t2 = perf_counter()
+        if single:
+            p = p[0]
         if not self._identity:
-            p = p[:, self.columns]
-        rows = greedy(p, self.thresholds, nan_answer=self.nan_policy == "true")
+            p = p[..., self.columns]
+        answers = greedy(p, self.thresholds, nan_answer=self._nan_answer)
+        rows = [answers] if single else answers
         t3 = perf_counter()
         if self.profile_nodes:
             timed = [self._tick_timed(row.__getitem__) for row in rows]
             results, node_times = [r for r, _ in timed], [tuple(times) for _, times in timed]
         else:
-            results, node_times = [self._tick_row(row) for row in rows], [None] * len(rows)
+            tick = self._tick_row
+            results, node_times = [tick(answers)] if single else [tick(row) for row in rows], None
         t4 = perf_counter()
+        probs = [p] if single else p
         if np.isnan(p).any():
-            for probs, result in zip(p, results):
-                self._check_nan(probs, result)
+            for row_probs, result in zip(probs, results):
+                self._check_nan(row_probs, result)
         latency = TickLatency(t0, t4 - t0, t2 - t1, t4 - t3, (t1 - t0) + (t3 - t2), 1, len(results))
-        return [Decision(r.action, r, latency, p[i], node_times[i]) for i, r in enumerate(results)]
+        return [Decision(r.action, r, latency, probs[i], node_times and node_times[i]) for i, r in enumerate(results)]
 
     def _step_lazy(self, image: np.ndarray) -> Decision:
         """One model call per visited condition; its time counts as ``model``, not ``tree``."""
@@ -252,7 +259,7 @@ class Runtime:
         run, columns, thresholds = self._run, self._columns_list, self._thresholds_list
         model_time = 0.0
         calls = 0
-        nan_answer = self.nan_policy == "true"
+        nan_answer = self._nan_answer
 
         def answer(query_id: int) -> bool:
             nonlocal model_time, calls
