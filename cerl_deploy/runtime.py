@@ -214,13 +214,21 @@ class Runtime:
 
     def act_batch(self, images: Any) -> list[str]:
         """Action labels for a batch of images ``[N, H, W, 3]`` (many agents, a vector env)."""
-        return [d.action for d in self.step_batch(images)]
+        if self.mode == "lazy":
+            return [self._step_lazy(image).action for image in self._check(images)]
+        return [r.action for r in self._tick_fused(images, single=False)[1]]
 
     # --- the two ways of ticking: fused (one model call, then the tree) and lazy ----------------
     def _step_fused(self, images: Any, single: bool) -> list[Decision]:
+        """:meth:`_tick_fused`'s ticks as decisions."""
+        probs, results, node_times, latency = self._tick_fused(images, single)
+        return [Decision(r.action, r, latency, probs[i], node_times and node_times[i]) for i, r in enumerate(results)]
+
+    def _tick_fused(self, images: Any, single: bool):
         """One model call for the batch, then one tick per image on its thresholded row
         (remembered traversals when caching; per-node times when profiling). ``single``: one
-        image, handled as one row ``[V]`` (the per-tick path, kept free of per-batch work)."""
+        image, handled as one row ``[V]`` (the per-tick path, kept free of per-batch work).
+        Returns the rows of p(true), the tick results, the node times (or None) and the latency."""
         t0 = perf_counter()
         batch = self._check(images)
         if single and batch.shape[0] != 1:
@@ -247,7 +255,7 @@ class Runtime:
             for row_probs, result in zip(probs, results):
                 self._check_nan(row_probs, result)
         latency = TickLatency(t0, t4 - t0, t2 - t1, t4 - t3, (t1 - t0) + (t3 - t2), 1, len(results))
-        return [Decision(r.action, r, latency, probs[i], node_times and node_times[i]) for i, r in enumerate(results)]
+        return probs, results, node_times, latency
 
     def _step_lazy(self, image: np.ndarray) -> Decision:
         """One model call per visited condition; its time counts as ``model``, not ``tree``."""
