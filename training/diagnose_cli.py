@@ -1,0 +1,66 @@
+"""``cerl-diagnose``: per-query accuracy, confusion, labels bought and repetition of a run folder."""
+
+from __future__ import annotations
+
+import click
+
+from cerl_deploy.extras import exit_unless_installed
+
+exit_unless_installed("train", "cerl-diagnose")  # one line, even for --help, before torch is imported below
+
+from cerl_deploy.cli import Command, check_output_path, reports_errors, version_option, write_json  # noqa: E402
+
+
+@click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]})
+@version_option("cerl-diagnose")
+@click.argument("run_dir", type=click.Path(file_okay=False))
+@click.option("--episodes", type=click.IntRange(min=1), default=None,
+              help="Evaluation episodes to play per driver (default: the run's --eval-episodes).")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None,
+              help="Also write the figures as JSON.")
+@click.option("--quiet", is_flag=True, help="Print only the paths written.")
+@reports_errors
+def main(run_dir: str, episodes: int | None, json_path: str | None, quiet: bool) -> None:
+    """Diagnose RUN_DIR (a finished cerl-train run folder) on its fixed evaluation episodes.
+
+    Plays them driven by the expert and by the learner, grades every query on every state
+    against the oracle, and writes RUN_DIR/diagnosis.md and RUN_DIR/diagnosis.png: accuracy with
+    95% Wilson intervals and confusion per query, split by expert- and learner-visited states;
+    the labels of each answer the budget bought; how many wrong decisions repeat one the agent
+    already made on the same image (loops) against first-visit errors.
+
+    \b
+    Examples:
+      cerl-diagnose runs/pickup-bc
+      cerl-diagnose runs/pickup-bc --episodes 20 --json runs/pickup-bc/diagnosis.json
+    """
+    check_output_path(json_path, "--json")
+    from training.diagnose import diagnose  # torch loads here, after the arguments are checked
+    from training.diagnosis_report import write_report
+
+    diagnosis = diagnose(run_dir, episodes)
+    md, png = write_report(diagnosis, run_dir)
+    if json_path:
+        write_json(json_path, diagnosis.to_dict())
+    if not quiet:
+        rep = diagnosis.repetition
+        click.echo(f"{diagnosis.method} on {diagnosis.task}: decision accuracy "
+                   f"{_pct(diagnosis.decision_accuracy('learner'))} learner-driven, "
+                   f"{_pct(diagnosis.decision_accuracy('expert'))} on the expert's states; "
+                   f"{rep.wrong_repeats} of {rep.wrong} wrong decisions are repeats")
+        worst = sorted(range(len(diagnosis.names)),
+                       key=lambda i: diagnosis.visited["learner"][i].accuracy if diagnosis.visited["learner"][i].n else 2)
+        for i in worst[:3]:
+            c = diagnosis.visited["learner"][i]
+            if c.n:
+                click.echo(f"  {diagnosis.names[i]}: {_pct(c.accuracy)} of {c.n} learner decisions "
+                           f"(FP {c.fp}, FN {c.fn})")
+    click.echo(f"wrote {md}, {png}" + (f", {json_path}" if json_path else ""))
+
+
+def _pct(value: float | None) -> str:
+    return "-" if value is None else f"{100 * value:.2f}%"
+
+
+if __name__ == "__main__":
+    main()
