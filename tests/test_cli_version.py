@@ -10,7 +10,7 @@ import cerl_deploy
 TOOLS = {
     "cerl-check": "cerl_deploy.cli.check", "cerl-run": "cerl_deploy.cli.run", "cerl-bench": "cerl_deploy.cli.bench",
     "cerl-tree": "cerl_deploy.cli.tree", "cerl-export": "exporters.cli", "cerl-train": "training.cli",
-    "cerl-label": "training.label", "cerl-sweep": "training.sweep_cli",
+    "cerl-label": "training.label", "cerl-sweep": "training.sweep_cli", "cerl-diagnose": "training.diagnose_cli",
 }
 
 
