@@ -18,7 +18,8 @@ from cerl_deploy.tasks.env_spec import env_options, pop_options, resolve_task  #
 from cerl_deploy.experts import EXPERTS  # noqa: E402
 from cerl_deploy.experts.vlm.options import noise_from_options, noise_options, pop_vlm_config, vlm_options  # noqa: E402
 from training import options  # noqa: E402
-from training.config import INITS, METHODS, TrainArgs  # noqa: E402
+from training.config import BC_LABELS, INITS, METHODS, TrainArgs  # noqa: E402
+from training.supervised import AUGMENTS, CLASS_WEIGHTS  # noqa: E402
 from training.precision import PRECISIONS  # noqa: E402
 
 
@@ -53,6 +54,12 @@ from training.precision import PRECISIONS  # noqa: E402
 @options.eval_interval
 @click.option("--eval-episodes", type=click.IntRange(min=1), default=None)
 @click.option("--sup-epochs", type=click.IntRange(min=1), default=None, help="Maximum supervised epochs.")
+@click.option("--sup-class-weight", type=click.Choice(CLASS_WEIGHTS), default="none", show_default=True,
+              help="balanced: weigh both answers of every query alike in the BC / DAgger loss.")
+@click.option("--sup-augment", type=click.Choice(AUGMENTS), default="none", show_default=True,
+              help="rot90: turn BC / DAgger training images by random multiples of 90 degrees (BabyAI, own tasks).")
+@click.option("--bc-labels", type=click.Choice(BC_LABELS), default="visited", show_default=True,
+              help="What BC's expert episodes label: the visited queries, or all queries of each state (each a label).")
 @click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True)
 @options.threads
 @click.option("--expert", type=click.Choice(EXPERTS), default="oracle", show_default=True,

@@ -24,13 +24,15 @@ from dataclasses import asdict, dataclass, replace
 
 from cerl_deploy.experts import EXPERTS
 from cerl_deploy.experts.noise import LabelNoise
+from cerl_deploy.tasks import is_builtin
 from cerl_deploy.tasks.registry import task_values
 from cerl_deploy.experts.vlm.config import VLMConfig
 from training.imitation import DaggerConfig
 from training.ppo import PPOConfig
-from training.supervised import SupervisedConfig
+from training.supervised import AUGMENTS, CLASS_WEIGHTS, ROTATION_INVARIANT_TASKS, SupervisedConfig
 
 METHODS = ("bc", "dagger", "rl_f", "rl_b", "cerl")
+BC_LABELS = ("visited", "all")
 INITS = ("none", "bc", "dagger")
 
 
@@ -140,6 +142,13 @@ class TrainArgs:
     """Fixed evaluation episodes per evaluation."""
     sup_epochs: int | None = None
     """Maximum supervised epochs (BC, DAgger updates)."""
+    sup_class_weight: str = "none"
+    """``none`` or ``balanced`` (:attr:`~training.supervised.SupervisedConfig.class_weight`)."""
+    sup_augment: str = "none"
+    """``none`` or ``rot90`` (:attr:`~training.supervised.SupervisedConfig.augment`; BabyAI and own tasks)."""
+    bc_labels: str = "visited"
+    """What BC's expert episodes label: ``visited`` (the queries the expert's traversal visits, the
+    paper's D_sup) or ``all`` (every query of the tree on each of those states; each is a label)."""
     precision: str = "auto"
     """``auto`` (bf16 where the CPU runs it natively), ``bf16`` or ``fp32``."""
     threads: int | None = None
@@ -182,7 +191,17 @@ class TrainArgs:
         if self.minibatch_size is not None and self.num_minibatches is not None:
             raise ValueError("give --minibatch-size or --minibatches, not both")
         pick = lambda mine, default: default if mine is None else mine  # noqa: E731
-        sup = replace(profile.supervised, epochs=pick(self.sup_epochs, profile.supervised.epochs))
+        if self.bc_labels not in BC_LABELS:
+            raise ValueError(f"bc_labels must be one of {BC_LABELS}, got {self.bc_labels!r}")
+        if self.sup_class_weight not in CLASS_WEIGHTS:
+            raise ValueError(f"sup_class_weight must be one of {CLASS_WEIGHTS}, got {self.sup_class_weight!r}")
+        if self.sup_augment not in AUGMENTS:
+            raise ValueError(f"sup_augment must be one of {AUGMENTS}, got {self.sup_augment!r}")
+        if self.sup_augment == "rot90" and is_builtin(self.task) and self.task not in ROTATION_INVARIANT_TASKS:
+            raise ValueError(f"--sup-augment rot90 changes the answers of {self.task}'s queries; it applies to "
+                             f"{', '.join(ROTATION_INVARIANT_TASKS)} and own tasks")
+        sup = replace(profile.supervised, epochs=pick(self.sup_epochs, profile.supervised.epochs),
+                      class_weight=self.sup_class_weight, augment=self.sup_augment)
         return ResolvedArgs(
             task=self.task, method=method, requested_method=self.method, init=init, er_coef=er,
             budget=pick(self.budget, profile.budget(self.task)), seed=self.seed, out=self.out, profile=profile.name,
@@ -200,7 +219,7 @@ class TrainArgs:
             supervised=sup, dagger=profile.dagger(self.task), precision=self.precision, threads=self.threads,
             expert=self.expert, expert_noise=self.expert_noise,
             expert_noise_query=tuple((str(q), float(r)) for q, r in self.expert_noise_query), vlm=self.vlm,
-            tensorboard=self.tensorboard,
+            tensorboard=self.tensorboard, bc_labels=self.bc_labels,
         )
 
 
@@ -238,6 +257,7 @@ class ResolvedArgs:
     expert_noise_query: tuple[tuple[str, float], ...] = ()
     vlm: VLMConfig | None = None
     tensorboard: bool = True
+    bc_labels: str = "visited"
 
     @property
     def label_noise(self) -> LabelNoise:

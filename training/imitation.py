@@ -89,10 +89,11 @@ class _Unanswered(Exception):
 class _ExpertEpisode:
     """One env playing expert-driven episodes; a tick is replayed until every label it needs is known."""
 
-    def __init__(self, task: str, spec: TreeSpec, image_size: int):
+    def __init__(self, task: str, spec: TreeSpec, image_size: int, label_all: bool = False):
         self.env = make_env(task, image_size=image_size)
         self.executor = Executor(spec)
         self.vocabulary = spec.vocabulary
+        self.label_all = label_all  # every query of the vocabulary on each state, not only the visited ones
 
     def start(self, episode: int, seed: int) -> None:
         self.episode, self.step, self.done, self.success = episode, 0, False, False
@@ -111,11 +112,18 @@ class _ExpertEpisode:
     def advance(self, action_index: dict[str, int]) -> int | None:
         """Tick and act until the episode ends (``None``) or a tick needs a label not known yet (its query id)."""
         while not self.done:
+            if self.label_all:
+                unlabelled = [q for q in range(len(self.vocabulary)) if q not in self.answers]
+                if unlabelled:
+                    return unlabelled[0]
             try:
                 result = self.executor.tick(self._answer)
             except _Unanswered as missing:
                 return missing.query_id
-            self.rows += [(self.obs, v.query_id, v.decision) for v in result.visits]
+            if self.label_all:
+                self.rows += [(self.obs, q, label) for q, label in sorted(self.answers.items())]
+            else:
+                self.rows += [(self.obs, v.query_id, v.decision) for v in result.visits]
             self.obs, _, terminated, truncated, info = self.env.step(action_index[result.action])
             self.answers, self.step = {}, self.step + 1
             self.done, self.success = terminated or truncated, bool(info.get("success"))
@@ -141,8 +149,13 @@ def _episodes_at_once(parallel: int, left: int, asked: int, finished: int) -> in
 
 
 def collect_expert_episodes(task: str, spec: TreeSpec, session: LabelingSession, image_size: int, seed: int,
-                            max_idle_episodes: int = 50, parallel: int = 1) -> tuple[LabeledPairs | None, CollectStats]:
+                            max_idle_episodes: int = 50, parallel: int = 1,
+                            label_all: bool = False) -> tuple[LabeledPairs | None, CollectStats]:
     """BC data: expert-driven episodes until the budget is spent; only successful episodes are kept.
+
+    ``label_all``: the expert answers every query of the tree on each state the traversal passes
+    through, not only the ones it visits (each answer is a label of the budget): the queries the
+    expert's own path rarely reaches, and their rare answers, are then labelled too, on fewer states.
 
     Up to ``parallel`` episodes run in lockstep, so that an expert answering concurrently (a VLM)
     gets their pending queries in one call: each round, every episode plays until a tick reaches a
@@ -156,7 +169,7 @@ def collect_expert_episodes(task: str, spec: TreeSpec, session: LabelingSession,
     after ``max_idle_episodes`` finished episodes in a row that asked nothing new.
     """
     seeds = _episode_seeds(seed)
-    players = [_ExpertEpisode(task, spec, image_size) for _ in range(max(1, parallel))]
+    players = [_ExpertEpisode(task, spec, image_size, label_all) for _ in range(max(1, parallel))]
     action_index = {label: players[0].env.action_index(label) for label in spec.actions}
     stats, kept, idle, seen, spent_before = CollectStats(), [], 0, set(), session.spent
     asked: set[tuple[str, int]] = set()  # distinct (image, query) pairs asked for so far

@@ -65,9 +65,29 @@ class SupervisedConfig:
     rising on confident mistakes while the accuracy is still improving (BabyAI GoTo, 10,000
     labels: the lowest loss at epoch 4 with 82.9% accuracy, 88.0% by epoch 18)."""
 
+    class_weight: str = "none"
+    """``none`` (the paper's mean cross-entropy) or ``balanced``: each training row weighted by
+    ``n_q / (2 n_{q,y})`` over the training rows of its query ``q`` with its label ``y``, so that
+    both answers of every query weigh alike (a query whose expert answer is nearly always True
+    otherwise learns "True"). Validation and early stopping stay unweighted."""
+    augment: str = "none"
+    """``none`` or ``rot90``: each training image turned by a random multiple of 90 degrees. Only
+    for tasks whose every answer survives that turn (BabyAI's top-down room: offsets relative to
+    the agent's heading turn with it; not FrozenLake, whose queries name screen directions)."""
+
     def __post_init__(self) -> None:
         if self.select not in ("accuracy", "loss"):
             raise ValueError(f"select must be 'accuracy' or 'loss', got {self.select!r}")
+        if self.class_weight not in CLASS_WEIGHTS:
+            raise ValueError(f"class_weight must be one of {CLASS_WEIGHTS}, got {self.class_weight!r}")
+        if self.augment not in AUGMENTS:
+            raise ValueError(f"augment must be one of {AUGMENTS}, got {self.augment!r}")
+
+
+CLASS_WEIGHTS = ("none", "balanced")
+AUGMENTS = ("none", "rot90")
+ROTATION_INVARIANT_TASKS = ("babyai-goto", "babyai-pickup")
+"""Built-in tasks whose answers all survive a 90-degree turn of the image (``augment="rot90"``)."""
 
 
 def pair_logits(model: ConditionClassifier, images: np.ndarray | torch.Tensor, query_ids: np.ndarray | torch.Tensor) -> torch.Tensor:
@@ -76,9 +96,36 @@ def pair_logits(model: ConditionClassifier, images: np.ndarray | torch.Tensor, q
     return logits.float()
 
 
-def pair_cross_entropy(model: ConditionClassifier, pairs: LabeledPairs) -> torch.Tensor:
-    """Mean cross-entropy against the expert labels (the L_ER term of CERL, and BC's loss)."""
-    return F.cross_entropy(pair_logits(model, pairs.images, pairs.query_ids), torch.as_tensor(pairs.labels).long())
+def pair_cross_entropy(model: ConditionClassifier, pairs: LabeledPairs, weights: np.ndarray | None = None) -> torch.Tensor:
+    """Mean cross-entropy against the expert labels (the L_ER term of CERL, and BC's loss);
+    ``weights [V, 2]`` weighs each row by its (query, label) (:func:`balanced_weights`)."""
+    logits, labels = pair_logits(model, pairs.images, pairs.query_ids), torch.as_tensor(pairs.labels).long()
+    if weights is None:
+        return F.cross_entropy(logits, labels)
+    row_weights = torch.as_tensor(weights[pairs.query_ids, pairs.labels.astype(np.int64)], dtype=torch.float32)
+    return (F.cross_entropy(logits, labels, reduction="none") * row_weights).sum() / row_weights.sum()
+
+
+def balanced_weights(pairs: LabeledPairs, vocab_size: int) -> np.ndarray:
+    """``[V, 2]``: ``n_q / (2 n_{q,y})`` per query and label (1 where a query has one answer only)."""
+    counts = np.zeros((vocab_size, 2))
+    np.add.at(counts, (pairs.query_ids, pairs.labels.astype(np.int64)), 1)
+    totals = counts.sum(axis=1, keepdims=True)
+    weights = np.where(counts > 0, totals / (2 * np.maximum(counts, 1)), 0.0)
+    one_answer = (counts > 0).sum(axis=1) < 2
+    weights[one_answer] = np.where(counts[one_answer] > 0, 1.0, 0.0)
+    return weights
+
+
+def rotated(pairs: LabeledPairs, rng: np.random.Generator) -> LabeledPairs:
+    """``pairs`` with each image turned by a random multiple of 90 degrees (square images)."""
+    turns = rng.integers(0, 4, len(pairs))
+    images = pairs.images.copy()
+    for k in (1, 2, 3):
+        index = np.flatnonzero(turns == k)
+        if len(index):
+            images[index] = np.rot90(pairs.images[index], k, axes=(1, 2))
+    return LabeledPairs(images, pairs.query_ids, pairs.labels)
 
 
 def split_811(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -159,14 +206,18 @@ def fit_supervised(model: ConditionClassifier, pairs: LabeledPairs, cfg: Supervi
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     stopper = EarlyStopping(cfg.patience, cfg.select)
     best_loss, best_state, history = float("inf"), copy.deepcopy(model.state_dict()), []
+    vocab_size = model.config.vocab_size
+    weights = balanced_weights(train, vocab_size) if cfg.class_weight == "balanced" else None
     epoch = 0
     for epoch in range(1, cfg.epochs + 1):
         model.train()
         order = rng.permutation(len(train))
         for start in range(0, len(train), cfg.batch_size):
             batch = train.take(order[start:start + cfg.batch_size])
+            if cfg.augment == "rot90":
+                batch = rotated(batch, rng)
             with autocast(precision):
-                loss = pair_cross_entropy(model, batch)
+                loss = pair_cross_entropy(model, batch, weights)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()

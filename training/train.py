@@ -116,7 +116,8 @@ def changed_settings(before: dict, now: dict) -> list[str]:
 
 
 # Settings added after run folders were first written, with the behaviour of the versions before.
-_BEFORE_ADDED = {"normalize_rewards": False, "value_loss": "mse"}
+_BEFORE_ADDED = {"normalize_rewards": False, "value_loss": "mse", "bc_labels": "visited", "class_weight": "none",
+                 "augment": "none"}
 
 
 def _differs(before: dict, now: dict, key: str) -> bool:
@@ -325,7 +326,8 @@ def _imitation_phase(cfg: ResolvedArgs, spec, model, session, log: MetricsLog, o
     else:
         # a VLM answers up to its concurrency at once: that many expert episodes run in lockstep
         parallel = cfg.vlm.concurrency if cfg.vlm is not None else 1
-        pairs, stats = collect_expert_episodes(cfg.task, spec, session, cfg.image_size, cfg.seed, parallel=parallel)
+        pairs, stats = collect_expert_episodes(cfg.task, spec, session, cfg.image_size, cfg.seed, parallel=parallel,
+                                               label_all=cfg.bc_labels == "all")
         log.write(phase="bc", labels_spent=session.spent, collect_episodes=stats.episodes,
                   collect_successful_episodes=stats.successful_episodes, pairs_kept=stats.pairs_kept,
                   stopped_idle=stats.stopped_idle)

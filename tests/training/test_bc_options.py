@@ -1,0 +1,114 @@
+"""BC's options against issue 21: --bc-labels all, --sup-class-weight balanced, --sup-augment rot90."""
+
+import numpy as np
+import pytest
+import torch
+
+from cerl_deploy.tasks import make_env
+from cerl_deploy.tree import TreeSpec
+from training.config import TrainArgs
+from training.experts import LabelingSession
+from training.imitation import collect_expert_episodes
+from training.label_store import LabelStore
+from training.model import ClassifierConfig, ConditionClassifier
+from training.supervised import (LabeledPairs, SupervisedConfig, balanced_weights, fit_supervised, pair_cross_entropy,
+                                 rotated)
+from training.train import default_tree
+from cerl_deploy import experts
+
+
+def _session(tmp_path, budget):
+    store = LabelStore.open(tmp_path / "labels.sqlite")
+    return LabelingSession(experts.make_expert("oracle"), store, budget), store
+
+
+@pytest.mark.parametrize("label_all", [False, True])
+def test_bc_labels_all_answers_every_query_of_each_state(tmp_path, label_all):
+    spec = TreeSpec.load(default_tree("frozenlake-4x4"))
+    session, store = _session(tmp_path, 60)
+    pairs, stats = collect_expert_episodes("frozenlake-4x4", spec, session, 16, seed=0, label_all=label_all)
+    assert session.spent == 60 and stats.pairs_kept == len(pairs)
+    keys = [LabelStore.image_key(img) for img in pairs.images]
+    per_state = {}
+    for key, q in zip(keys, pairs.query_ids):
+        per_state.setdefault(key, set()).add(int(q))
+    full = sum(len(qs) == len(spec.vocabulary) for qs in per_state.values())
+    if label_all:
+        assert full == len(per_state)  # every kept state carries every query
+    else:
+        assert full < len(per_state)  # the traversal rarely asks all four on one state
+    store.close()
+
+
+def test_balanced_weights_make_both_answers_of_a_query_weigh_alike():
+    pairs = LabeledPairs(np.zeros((6, 8, 8, 3), np.uint8), np.array([0, 0, 0, 0, 1, 1]),
+                         np.array([True, True, True, False, True, True]))
+    w = balanced_weights(pairs, 3)
+    assert w[0, 1] * 3 == pytest.approx(w[0, 0] * 1) == pytest.approx(2.0)  # 3 True and 1 False weigh 2 each
+    assert w[1].tolist() == [0.0, 1.0]  # a query with one answer keeps weight 1
+    assert w[2].tolist() == [0.0, 0.0]
+
+
+def test_weighted_cross_entropy_with_unit_weights_is_the_plain_one():
+    torch.manual_seed(0)
+    model = ConditionClassifier(ClassifierConfig(vocab_size=2, image_size=12))
+    rng = np.random.default_rng(0)
+    pairs = LabeledPairs(rng.integers(0, 255, (5, 12, 12, 3), dtype=np.uint8), np.array([0, 1, 0, 1, 0]),
+                         np.array([True, False, False, True, True]))
+    plain = pair_cross_entropy(model, pairs)
+    assert pair_cross_entropy(model, pairs, np.ones((2, 2))).item() == pytest.approx(plain.item(), rel=1e-6)
+
+
+def test_rotated_turns_images_by_quarter_turns_and_keeps_labels():
+    rng = np.random.default_rng(1)
+    pairs = LabeledPairs(rng.integers(0, 255, (16, 8, 8, 3), dtype=np.uint8), np.arange(16) % 3, np.arange(16) % 2 == 0)
+    out = rotated(pairs, np.random.default_rng(2))
+    assert np.array_equal(out.labels, pairs.labels) and np.array_equal(out.query_ids, pairs.query_ids)
+    for a, b in zip(pairs.images, out.images):
+        assert any(np.array_equal(np.rot90(a, k, axes=(0, 1)), b) for k in range(4))
+    assert not np.array_equal(out.images, pairs.images)
+
+
+@pytest.mark.parametrize("task", ["babyai-goto", "babyai-pickup"])
+def test_a_quarter_turn_of_the_babyai_room_keeps_every_answer(task):
+    """What makes rot90 answer-preserving: turning the room (agent, heading and object) by 90
+    degrees leaves every oracle answer as it was."""
+    env = make_env(task, image_size=64)
+    level = env.unwrapped.level
+    vocabulary = list(env.unwrapped.ORACLE)
+    for seed in range(20):
+        env.reset(seed=seed)
+        before = [env.answer(q) for q in vocabulary]
+        (tx, ty), (ax, ay) = level.target.cur_pos, level.agent_pos
+        turn = lambda x, y: (7 - y, x)  # noqa: E731  (clockwise on the 8x8 grid, y pointing down)
+        level.grid.set(tx, ty, None)
+        level.grid.set(*turn(tx, ty), level.target)
+        level.target.cur_pos = turn(tx, ty)
+        level.agent_pos, level.agent_dir = turn(ax, ay), (level.agent_dir + 1) % 4
+        env.unwrapped._plans = (None, {})
+        assert [env.answer(q) for q in vocabulary] == before, seed
+
+
+def test_fit_with_the_options_learns_a_separable_query():
+    # the label is whether the image is bright: all options still fit it
+    rng = np.random.default_rng(0)
+    bright = rng.random(120) < 0.2  # a rare answer
+    images = np.where(bright[:, None, None, None], 200, 20).astype(np.uint8) * np.ones((120, 12, 12, 3), np.uint8)
+    pairs = LabeledPairs(images, np.zeros(120, np.int64), bright)
+    torch.manual_seed(0)
+    model = ConditionClassifier(ClassifierConfig(vocab_size=1, image_size=12))
+    cfg = SupervisedConfig(epochs=15, patience=15, lr=1e-3, class_weight="balanced", augment="rot90")
+    result = fit_supervised(model, pairs, cfg, np.random.default_rng(0), "fp32")
+    assert result.val_accuracy == 1.0
+
+
+def test_the_options_are_validated_and_resolved():
+    cfg = TrainArgs(task="babyai-pickup", method="bc", bc_labels="all", sup_class_weight="balanced",
+                    sup_augment="rot90").resolved()
+    assert (cfg.bc_labels, cfg.supervised.class_weight, cfg.supervised.augment) == ("all", "balanced", "rot90")
+    default = TrainArgs(task="babyai-pickup").resolved()
+    assert (default.bc_labels, default.supervised.class_weight, default.supervised.augment) == ("visited", "none", "none")
+    with pytest.raises(ValueError, match="changes the answers of frozenlake-4x4"):
+        TrainArgs(task="frozenlake-4x4", sup_augment="rot90").resolved()
+    with pytest.raises(ValueError, match="bc_labels"):
+        TrainArgs(task="numberline", bc_labels="some").resolved()
