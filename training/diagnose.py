@@ -273,7 +273,7 @@ class Diagnosis:
     repetition: Repetition
     labels: list[LabelCount] | None
     label_total: int = 0
-    notes: list[str] = field(default_factory=list)
+    settings: dict = field(default_factory=dict)  # the run's training settings that shape the labels and the fit
 
     def decision_accuracy(self, split: str) -> float | None:
         total = sum(c.n for c in self.visited[split])
@@ -292,7 +292,7 @@ class Diagnosis:
                 "episodes": self.episodes, "success_rate": self.success_rate,
                 "decision_accuracy": {s: self.decision_accuracy(s) for s in SPLITS},
                 "repetition": self.repetition.to_dict(), "label_total": self.label_total,
-                "queries": per_query, "notes": self.notes}
+                "settings": self.settings, "queries": per_query}
 
 
 def query_names(spec: TreeSpec) -> tuple[str, ...]:
@@ -351,6 +351,17 @@ def diagnose(run_dir: str | Path, episodes: int | None = None, make: Callable = 
     config, checkpoint = load_run(run_dir)
     episodes = int(episodes or config.get("eval_episodes") or 100)
     env = make(config["task"], image_size=checkpoint.model.config.image_size)
-    return diagnose_with(env, checkpoint.tree, ModelPredictor(checkpoint.model), episodes, run_dir=str(run_dir),
+    diagnosis = diagnose_with(env, checkpoint.tree, ModelPredictor(checkpoint.model), episodes, run_dir=str(run_dir),
                          task=config["task"], method=str(config.get("requested_method", checkpoint.method)),
                          budget=config.get("budget"), store_path=Path(run_dir) / "labels.sqlite")
+    diagnosis.settings = run_settings(config, checkpoint.model.config.image_size)
+    return diagnosis
+
+
+def run_settings(config: dict, image_size: int) -> dict:
+    """What of ``config.json`` shapes the labels and the fit (absent keys: the defaults of older runs)."""
+    supervised = config.get("supervised") if isinstance(config.get("supervised"), dict) else {}
+    return {"seed": config.get("seed"), "image_size": image_size, "bc_labels": config.get("bc_labels", "visited"),
+            "sup_epochs": supervised.get("epochs"), "sup_class_weight": supervised.get("class_weight", "none"),
+            "sup_augment": supervised.get("augment", "none"), "er_coef": config.get("er_coef"),
+            "init": config.get("init")}

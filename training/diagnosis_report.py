@@ -40,6 +40,7 @@ def markdown(d: Diagnosis) -> str:
         "(the oracle's answers) and once by the learner (the model, greedy). On every state the oracle labels "
         "every query and the model answers every query. Intervals: 95% Wilson.",
         "",
+        *([f"Settings: {', '.join(f'{k} {v}' for k, v in d.settings.items())}.", ""] if d.settings else []),
         "| | expert-driven | learner-driven |",
         "|---|---|---|",
         f"| success rate | {_pct(d.success_rate['expert'])} | {_pct(d.success_rate['learner'])} |",
@@ -83,8 +84,6 @@ def markdown(d: Diagnosis) -> str:
             lines.append(f"| {name} | {count.true} | {count.false} | {_pct(share)} | {_pct(count.expert_true_share)} "
                          f"| {', '.join(count.flags) or '-'} |")
     lines += ["", "## Queries", ""] + [f"- **{n}**: {q}" for n, q in zip(d.names, d.vocabulary)]
-    if d.notes:
-        lines += ["", "## Notes", ""] + [f"- {n}" for n in d.notes]
     return "\n".join(lines) + "\n"
 
 
