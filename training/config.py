@@ -24,13 +24,15 @@ from dataclasses import asdict, dataclass, fields, replace
 
 from cerl_deploy.experts import EXPERTS
 from cerl_deploy.experts.noise import LabelNoise
+from cerl_deploy.tasks import is_builtin
 from cerl_deploy.tasks.registry import task_values
 from cerl_deploy.experts.vlm.config import VLMConfig
 from training.imitation import DaggerConfig
 from training.ppo import PPOConfig
-from training.supervised import SupervisedConfig
+from training.supervised import AUGMENTS, CLASS_WEIGHTS, ROTATION_INVARIANT_TASKS, SupervisedConfig
 
 METHODS = ("bc", "dagger", "rl_f", "rl_b", "cerl")
+BC_LABELS = ("visited", "all")
 INITS = ("none", "bc", "dagger")
 
 
@@ -92,6 +94,14 @@ class TrainArgs:
     """BC's (and DAgger's) supervised fitting: batch size, epochs, patience, learning rate (the profile's)."""
     dagger: DaggerConfig | None = None
     """DAgger's label quota per iteration. Default: the task's value for the profile."""
+    sup_class_weight: str = "none"
+    """``none`` or ``balanced`` (:attr:`~training.supervised.SupervisedConfig.class_weight`): sets ``supervised.class_weight``."""
+    sup_augment: str = "none"
+    """``none`` or ``rot90`` (:attr:`~training.supervised.SupervisedConfig.augment`; BabyAI and own tasks): sets
+    ``supervised.augment``."""
+    bc_labels: str = "visited"
+    """What BC's expert episodes label: ``visited`` (the queries the expert's traversal visits, the
+    paper's D_sup) or ``all`` (every query of the tree on each of those states; each is a label)."""
     precision: str = "auto"
     """``auto`` (bf16 where the CPU runs it natively), ``bf16`` or ``fp32``."""
     threads: int | None = None
@@ -158,11 +168,13 @@ class TrainArgs:
         merged = replace(PROFILES[self.profile], **given)
         if self.requested_method is None:  # the user's settings (a resolved instance was checked already)
             _check_stopping(method, merged)
+        _check_bc_options(self)
         values = task_values(self.task, self.profile)
         ppo = replace(merged.ppo, er_coef=er, **_given(minibatch_size=self.minibatch_size,
                                                        num_minibatches=self.num_minibatches,
                                                        target_kl=self.target_kl, value_loss=self.value_loss))
-        supervised = replace(merged.supervised, **_given(epochs=self.sup_epochs))
+        supervised = replace(merged.supervised, class_weight=self.sup_class_weight, augment=self.sup_augment,
+                             **_given(epochs=self.sup_epochs))
         return replace(
             merged, method=method, requested_method=self.requested_method or self.method, init=init, er_coef=er,
             budget=_pick(self.budget, values.budget), iterations=_pick(self.iterations, values.rl_iterations),
@@ -189,7 +201,8 @@ class TrainArgs:
         return {k: v for k, v in asdict(self).items() if k not in NESTED_SHORTHANDS}
 
 
-NESTED_SHORTHANDS = ("minibatch_size", "num_minibatches", "value_loss", "target_kl", "sup_epochs", "resume")
+NESTED_SHORTHANDS = ("minibatch_size", "num_minibatches", "value_loss", "target_kl", "sup_epochs", "sup_class_weight",
+                     "sup_augment", "resume")
 """Fields that set a nested setting (or how to run, ``resume``): not keys of ``config.json``."""
 NOT_OPTIONS = ("requested_method", "anneal_lr", "gamma", "gae_lambda", "ppo", "supervised", "dagger", "vlm")
 """Fields no ``cerl-train`` option sets: the profile's or the resolution's (``vlm``: built from
@@ -204,6 +217,19 @@ def _check_stopping(method: str, merged: TrainArgs) -> None:
         raise ValueError("--stop-evals needs --stop-at-success")
     if merged.stop_at_success is not None and not 0 <= merged.stop_at_success <= 100:
         raise ValueError(f"--stop-at-success is a percentage from 0 to 100, got {merged.stop_at_success}")
+
+
+def _check_bc_options(args: TrainArgs) -> None:
+    """BC's label and fit options (issue 21's measured options; the paper's settings by default)."""
+    if args.bc_labels not in BC_LABELS:
+        raise ValueError(f"bc_labels must be one of {BC_LABELS}, got {args.bc_labels!r}")
+    if args.sup_class_weight not in CLASS_WEIGHTS:
+        raise ValueError(f"sup_class_weight must be one of {CLASS_WEIGHTS}, got {args.sup_class_weight!r}")
+    if args.sup_augment not in AUGMENTS:
+        raise ValueError(f"sup_augment must be one of {AUGMENTS}, got {args.sup_augment!r}")
+    if args.sup_augment == "rot90" and is_builtin(args.task) and args.task not in ROTATION_INVARIANT_TASKS:
+        raise ValueError(f"--sup-augment rot90 changes the answers of {args.task}'s queries; it applies to "
+                         f"{', '.join(ROTATION_INVARIANT_TASKS)} and own tasks")
 
 
 def _pick(mine, default):

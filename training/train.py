@@ -123,7 +123,8 @@ def changed_settings(before: dict, now: dict) -> list[str]:
 
 
 # Settings added after run folders were first written, with the behaviour of the versions before.
-_BEFORE_ADDED = {"normalize_rewards": False, "value_loss": "mse", "stop_evals": 1, "device": "auto"}
+_BEFORE_ADDED = {"normalize_rewards": False, "value_loss": "mse", "stop_evals": 1, "device": "auto",
+                 "bc_labels": "visited", "class_weight": "none", "augment": "none"}
 
 
 def _differs(before: dict, now: dict, key: str) -> bool:
@@ -341,7 +342,8 @@ def _imitation_phase(cfg: TrainArgs, spec, model, session, log: MetricsLog, out:
                    disable=None if progress else True, leave=False)
         session.on_bought = lambda spent: bar.update(spent - bar.n)
         try:
-            pairs, stats = collect_expert_episodes(cfg.task, spec, session, cfg.image_size, cfg.seed, parallel=parallel)
+            pairs, stats = collect_expert_episodes(cfg.task, spec, session, cfg.image_size, cfg.seed, parallel=parallel,
+                                                   label_all=cfg.bc_labels == "all")
         finally:
             session.on_bought = None
             bar.close()
