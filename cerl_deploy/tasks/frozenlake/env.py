@@ -13,7 +13,7 @@ import numpy as np
 import pygame
 from gymnasium.envs.toy_text.frozen_lake import FrozenLakeEnv, generate_random_map
 
-from cerl_deploy.tasks.base import CerlEnv, oracle_query
+from cerl_deploy.tasks.base import CerlEnv, oracle_query, resize_frame
 from cerl_deploy.errors import CerlError
 
 # FrozenLakeEnv's first render calls pygame.display.init(), which needs a video driver even for
@@ -33,6 +33,53 @@ FROZEN_PROBABILITY = 0.8
 # on the cell size, so they are handed over from the previous map's env instead of reloaded.
 _SPRITE_ATTRS = ("window_surface", "clock", "ice_img", "ice_crack_imgs", "hole_img", "agent_img",
                  "goal_flag_img", "letter_s_img", "letter_g_img")
+
+
+class CellFrames:
+    """Resized frames assembled from cached cells: what gymnasium would draw, without drawing it.
+
+    gymnasium draws each cell of the lake from what that cell holds alone: its tile, a crack
+    pattern fixed by its position, and the agent when it stands there (hidden in a hole). Where the
+    box-filter resize maps whole input cells onto whole output cells (the frame side a multiple of
+    the output side, the output side a multiple of the grid), each output cell depends only on its
+    input cell, so a frame is the mosaic of resized cells keyed by (row, col, tile, agent here).
+    A miss renders the real frame, resizes it the usual way and keeps all its cells; on FrozenLake
+    4x4 the cache holds at most 16 x 4 x 2 cells. ``tests/envs/test_frozenlake.py`` checks the
+    mosaic against fresh renders over many maps and positions. Other sizes: ``usable`` is False.
+    """
+
+    def __init__(self, grid: int, window: tuple[int, int], size: int):
+        self.grid, self.size = grid, size
+        self.usable = window[0] == window[1] and window[0] % size == 0 and size % grid == 0
+        self.cell = size // grid
+        self.cells: dict[tuple[int, int, bytes, bool], np.ndarray] = {}
+
+    def frame(self, lake: FrozenLakeEnv) -> np.ndarray:
+        keys = self._keys(lake)
+        cells = self.cells
+        if not all(key in cells for key in keys):
+            frame = resize_frame(lake.render(), self.size)
+            c = self.cell
+            for key in keys:
+                row, col = key[0], key[1]
+                cells[key] = frame[row * c:(row + 1) * c, col * c:(col + 1) * c].copy()
+            return frame
+        frame = np.empty((self.size, self.size, 3), dtype=np.uint8)
+        c = self.cell
+        for key in keys:
+            row, col = key[0], key[1]
+            frame[row * c:(row + 1) * c, col * c:(col + 1) * c] = cells[key]
+        return frame
+
+    def _keys(self, lake: FrozenLakeEnv) -> list[tuple[int, int, bytes, bool]]:
+        agent = divmod(int(lake.s), lake.ncol)
+        return [(row, col, lake.desc[row, col], (row, col) == agent)
+                for row in range(self.grid) for col in range(self.grid)]
+
+
+_CELL_FRAMES: dict[tuple[int, int, tuple[int, int]], CellFrames] = {}
+"""One cell cache per (grid size, image size, gymnasium's frame size), shared by every env of the process (the sprites
+are gymnasium's fixed art, the same for every map)."""
 
 
 def valid_path_query(move: str, back: str) -> str:
@@ -195,6 +242,16 @@ class RandomFrozenLakeEnv(CerlEnv):
 
     def _draw(self) -> np.ndarray:
         return self.lake.render()
+
+    def _observe(self) -> np.ndarray:
+        key = (self.size, self.image_size, tuple(self.lake.window_size))
+        frames = _CELL_FRAMES.get(key)
+        if frames is None:
+            frames = _CELL_FRAMES.setdefault(key, CellFrames(self.size, self.lake.window_size, self.image_size))
+        if not frames.usable:
+            return super()._observe()
+        self._frame = frames.frame(self.lake)
+        return self._frame
 
     def close(self) -> None:
         # FrozenLakeEnv.close() calls pygame.quit(), which would pull pygame from under every
