@@ -62,8 +62,10 @@ from training.precision import PRECISIONS  # noqa: E402
 @options.tensorboard
 @click.option("--resume", is_flag=True, help="Continue the run in --out without buying labels again.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
+@click.option("--time-breakdown", is_flag=True,
+              help="At the end, print the mean seconds per PPO iteration of each phase (the time/ metrics).")
 @reports_errors
-def main(tree_path, quiet, env, frames_dir, **settings) -> None:
+def main(tree_path, quiet, env, frames_dir, time_breakdown, **settings) -> None:
     """Buy expert labels, train, evaluate on the fixed evaluation episodes, write model.pt."""
     settings["task"] = resolve_task(settings["task"], env, pop_options(settings), tree_path, frames_dir)
     check_output_folder(settings["out"], "--out")
@@ -90,6 +92,11 @@ def main(tree_path, quiet, env, frames_dir, **settings) -> None:
                           f"(and the RL state of the last evaluation in state.pt): rerun with --resume to "
                           "continue") from None
     click.echo(format_report(report))
+    if time_breakdown:
+        from training.run_files import read_metrics
+        from training.timing import breakdown_table
+
+        click.echo(breakdown_table(read_metrics(Path(args.out) / "metrics.jsonl")))
     views = "metrics.csv, tensorboard/" if args.tensorboard and (Path(args.out) / "tensorboard").is_dir() else "metrics.csv"
     click.echo(f"wrote {args.out}/model.pt, metrics.jsonl, {views}, report.json, learning_curve.png")
 

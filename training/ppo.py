@@ -22,6 +22,7 @@ from training.buffers import DecisionBatch, FactorizedBatch
 from training.model import ConditionClassifier
 from training.precision import autocast
 from training.supervised import LabeledPairs, pair_cross_entropy
+from training.timing import PhaseTimer
 
 
 @dataclass(frozen=True)
@@ -130,8 +131,10 @@ def _old_log_probs(batch, cfg: PPOConfig, precision: str, forward) -> torch.Tens
 
 
 def _run_epochs(model, optimizer, batch, cfg: PPOConfig, rng: np.random.Generator, precision: str,
-                expert: LabeledPairs | None, forward) -> dict[str, float]:
-    """The PPO epochs shared by both methods. ``forward(mb) -> (new_log_p, entropy, values)``."""
+                expert: LabeledPairs | None, forward, timer: PhaseTimer | None) -> dict[str, float]:
+    """The PPO epochs shared by both methods. ``forward(mb) -> (new_log_p, entropy, values)``;
+    ``timer`` gets the ER batches' forward time as ``time/er_s``."""
+    timer = timer or PhaseTimer()
     model.train()
     old_log_p = _old_log_probs(batch, cfg, precision, forward)
     logs: dict[str, list[float]] = {k: [] for k in METRICS}
@@ -140,7 +143,8 @@ def _run_epochs(model, optimizer, batch, cfg: PPOConfig, rng: np.random.Generato
         for mb in minibatch_indices(len(batch), cfg, rng):
             with autocast(precision):
                 new_log_p, entropy, values = forward(mb)
-                er = _er_term(model, expert, cfg, rng).float()
+                with timer.phase("time/er_s"):
+                    er = _er_term(model, expert, cfg, rng).float()
             pg, kl, clipfrac = clipped_surrogate(new_log_p, old_log_p[mb],
                                                  _normalize(torch.from_numpy(batch.advantages[mb])), cfg.clip)
             v_loss = _value_loss(values.float(), torch.from_numpy(batch.returns[mb]), cfg.value_loss)
@@ -165,7 +169,7 @@ METRICS = ("loss/policy", "loss/value", "loss/entropy", "loss/er", "ppo/approx_k
 
 def update_factorized(model: ConditionClassifier, optimizer: torch.optim.Optimizer, batch: FactorizedBatch,
                       cfg: PPOConfig, rng: np.random.Generator, precision: str,
-                      expert: LabeledPairs | None = None) -> dict[str, float]:
+                      expert: LabeledPairs | None = None, timer: PhaseTimer | None = None) -> dict[str, float]:
     """RL_f: one rollout, ``cfg.epochs`` passes; the ratio is over the visited nodes of each step."""
 
     def forward(mb):
@@ -174,12 +178,12 @@ def update_factorized(model: ConditionClassifier, optimizer: torch.optim.Optimiz
         new_log_p = factorized_log_prob(logits, torch.from_numpy(batch.decisions[mb]), visited)
         return new_log_p, node_entropy(logits, visited), values
 
-    return _run_epochs(model, optimizer, batch, cfg, rng, precision, expert, forward)
+    return _run_epochs(model, optimizer, batch, cfg, rng, precision, expert, forward, timer)
 
 
 def update_expanded(model: ConditionClassifier, optimizer: torch.optim.Optimizer, batch: DecisionBatch,
                     cfg: PPOConfig, rng: np.random.Generator, precision: str,
-                    expert: LabeledPairs | None = None) -> dict[str, float]:
+                    expert: LabeledPairs | None = None, timer: PhaseTimer | None = None) -> dict[str, float]:
     """RL_b: the same loss with one row per decision and the critic V(s, q)."""
 
     def forward(mb):
@@ -190,4 +194,4 @@ def update_expanded(model: ConditionClassifier, optimizer: torch.optim.Optimizer
         ones = torch.ones(decisions.shape)
         return factorized_log_prob(logits, decisions, ones), node_entropy(logits, ones), values
 
-    return _run_epochs(model, optimizer, batch, cfg, rng, precision, expert, forward)
+    return _run_epochs(model, optimizer, batch, cfg, rng, precision, expert, forward, timer)

@@ -29,6 +29,7 @@ from cerl_deploy.tree import TreeSpec
 from training.buffers import DecisionBuffer, FactorizedBuffer
 from training.model import ConditionClassifier
 from training.precision import inference_threads
+from training.timing import PhaseTimer
 
 
 def make_vector_env(task: str, num_envs: int, image_size: int) -> gym.vector.SyncVectorEnv:
@@ -95,6 +96,7 @@ class RolloutRunner:
         # gymnasium's NormalizeReward, applied here so that the episode statistics stay in raw reward
         self.reward_rms = RunningMeanStd(shape=()) if normalize_rewards else None
         self._discounted = np.zeros(self.num_envs)
+        self.timer = PhaseTimer()  # time/rollout_{model,tree,env}_s, taken by the training loop
 
     def _sample(self, logits: torch.Tensor) -> tuple[np.ndarray, torch.Tensor]:
         log_p = torch.log_softmax(logits.float(), dim=-1)
@@ -103,7 +105,8 @@ class RolloutRunner:
         return decisions.numpy(), node_log_p
 
     def _step_envs(self, actions: np.ndarray, stats: EpisodeStats):
-        obs, rewards, terminated, truncated, info = self.vec.step(actions)
+        with self.timer.phase("time/rollout_env_s"):
+            obs, rewards, terminated, truncated, info = self.vec.step(actions)
         done = terminated | truncated
         self._returns += rewards
         self._lengths += 1
@@ -139,39 +142,47 @@ class RolloutRunner:
         self._discounted[done] = 0.0
         return rewards / np.sqrt(self.reward_rms.var + 1e-8)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     @inference_threads()
     def collect_factorized(self, model: ConditionClassifier, steps: int, lam: float):
         """RL_f: ``steps`` vector steps -> (FactorizedBatch, EpisodeStats)."""
         buf = FactorizedBuffer(steps, self.num_envs, self.obs.shape[1:], len(self.spec.vocabulary))
         stats = EpisodeStats()
+        timer = self.timer
         for t in range(steps):
-            logits, values = model.logits_and_value(torch.from_numpy(self.obs))
-            decisions, node_log_p = self._sample(logits)
-            actions, visited, _ = self.driver.tick_all(decisions)
+            with timer.phase("time/rollout_model_s"):
+                logits, values = model.logits_and_value(torch.from_numpy(self.obs))
+                decisions, node_log_p = self._sample(logits)
+            with timer.phase("time/rollout_tree_s"):
+                actions, visited, _ = self.driver.tick_all(decisions)
             buf.images[t], buf.decisions[t], buf.visited[t] = self.obs, decisions, visited
             buf.log_probs[t] = (node_log_p * torch.from_numpy(visited)).sum(-1).numpy()
             buf.values[t] = values.float().numpy()
             rewards, done, time_limited, final_obs = self._step_envs(actions, stats)
             if final_obs is not None:  # bootstrap time limits: the state after them still has value
-                _, final_values = model.logits_and_value(torch.from_numpy(final_obs))
+                with timer.phase("time/rollout_model_s"):
+                    _, final_values = model.logits_and_value(torch.from_numpy(final_obs))
                 rewards[time_limited] += self.gamma * final_values.float().numpy()
             buf.rewards[t], buf.dones[t] = rewards, done
-        _, last_values = model.logits_and_value(torch.from_numpy(self.obs))
+        with timer.phase("time/rollout_model_s"):
+            _, last_values = model.logits_and_value(torch.from_numpy(self.obs))
         return buf.finish(last_values.float().numpy(), self.gamma, lam), stats
 
-    @torch.no_grad()
+    @torch.inference_mode()
     @inference_threads()
     def collect_expanded(self, model: ConditionClassifier, steps: int, lam: float):
         """RL_b: ``steps`` vector steps expanded into one transition per decision."""
         buf = DecisionBuffer(self.num_envs)
         stats = EpisodeStats()
         q_first = self.driver.first_query
+        timer = self.timer
         for _ in range(steps):
-            logits, values = model.logits_and_query_values(torch.from_numpy(self.obs))
-            decisions, node_log_p = self._sample(logits)
+            with timer.phase("time/rollout_model_s"):
+                logits, values = model.logits_and_query_values(torch.from_numpy(self.obs))
+                decisions, node_log_p = self._sample(logits)
             values = values.float().numpy()
-            actions, _, results = self.driver.tick_all(decisions)
+            with timer.phase("time/rollout_tree_s"):
+                actions, _, results = self.driver.tick_all(decisions)
             for i, result in enumerate(results):
                 for v in result.visits:
                     buf.add(i, self.obs[i], v.query_id, v.decision, float(node_log_p[i, v.query_id]), float(values[i, v.query_id]))

@@ -33,7 +33,10 @@ Metric names (fixed), by ``phase``:
   iteration), ``lr``, ``labels_spent``, ``loss/policy``, ``loss/value``, ``loss/entropy``,
   ``loss/er``, ``ppo/approx_kl``, ``ppo/clipfrac``, ``ppo/gradient_steps`` (optimizer steps of the
   iteration), ``ppo/early_stop`` (1 when ``--target-kl`` cut the iteration's updates short),
-  ``rollout/episodes``, ``rollout/return``, ``rollout/length``, ``rollout/success_rate``; the
+  ``rollout/episodes``, ``rollout/return``, ``rollout/length``, ``rollout/success_rate``, the
+  iteration's wall seconds per phase (``training.timing``): ``time/rollout_s`` (with its parts
+  ``time/rollout_model_s``, ``time/rollout_tree_s``, ``time/rollout_env_s``), ``time/update_s``
+  (with ``time/er_s``), ``time/eval_s`` (evaluation iterations), ``time/iteration_s``; the
   evaluation iterations (and the iteration-0 row of an initialized run) also
   ``eval/success_rate``, ``eval/decision_accuracy``, ``eval/distinct_decision_accuracy`` (over
   distinct image-query pairs), ``eval/mean_return``, ``eval/mean_length``,
@@ -445,20 +448,26 @@ def _rl_phase(cfg: ResolvedArgs, spec, model, expert_pairs, session, log: Metric
             for group in optimizer.param_groups:
                 group["lr"] = lr
             runner.generator.manual_seed(cfg.seed * 1_000_003 + iteration)
+            timer = runner.timer
             t0 = time.perf_counter()
-            batch, episodes = collect(model, steps_per_env, cfg.gae_lambda)
+            with timer.phase("time/rollout_s"):
+                batch, episodes = collect(model, steps_per_env, cfg.gae_lambda)
             env_steps += steps_per_env * cfg.num_envs
             sps = steps_per_env * cfg.num_envs / (time.perf_counter() - t0)
-            losses = update(model, optimizer, batch, cfg.ppo, np.random.default_rng([cfg.seed, iteration]), precision, er_pairs)
+            with timer.phase("time/update_s"):
+                losses = update(model, optimizer, batch, cfg.ppo, np.random.default_rng([cfg.seed, iteration]), precision,
+                                er_pairs, timer=timer)
             row = {"phase": "rl", "iteration": iteration + 1, "env_steps": env_steps, "sps": round(sps, 1), "lr": lr,
                    "labels_spent": session.spent, **losses, **episodes.summary()}
             if (iteration + 1) % cfg.eval_interval == 0 or iteration + 1 == cfg.iterations:
-                row.update(evaluate(model, spec, cfg.task, cfg.image_size, cfg.eval_episodes).metrics())
+                with timer.phase("time/eval_s"):
+                    row.update(evaluate(model, spec, cfg.task, cfg.image_size, cfg.eval_episodes).metrics())
                 bar.set_postfix(sps=f"{sps:.0f}", success=f"{row['eval/success_rate']:.2f}",
                                 acc=f"{row['eval/decision_accuracy']:.3f}")
                 Checkpoint(model, spec.vocabulary, spec, cfg.task, cfg.requested_method,
                            extra={"optimizer": optimizer.state_dict(), "iteration": iteration + 1,
                                   "env_steps": env_steps, **runner.state()}).save(state_path)
+            row.update(timer.take(), **{"time/iteration_s": round(time.perf_counter() - t0, 4)})
             log.write(**row)
             bar.update(1)
     finally:

@@ -59,7 +59,8 @@ def test_same_seed_same_run(tmp_path):
     a, b = (Checkpoint.load(tmp_path / n / "model.pt") for n in ("a", "b"))
     for key, value in a.model.state_dict().items():
         assert torch.equal(value, b.model.state_dict()[key]), key
-    strip = lambda p: [{k: v for k, v in json.loads(l).items() if k not in ("wall_time_s", "sps", "eval/inference_s_per_episode")}  # noqa: E731
+    timing = ("wall_time_s", "sps", "eval/inference_s_per_episode")
+    strip = lambda p: [{k: v for k, v in json.loads(l).items() if k not in timing and not k.startswith("time/")}  # noqa: E731
                        for l in p.read_text().splitlines()]
     assert strip(tmp_path / "a" / "metrics.jsonl") == strip(tmp_path / "b" / "metrics.jsonl")
 
