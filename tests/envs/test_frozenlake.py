@@ -137,3 +137,31 @@ def test_text_describes_grid_agent_and_last_four_actions():
 def test_invalid_size_is_rejected():
     with pytest.raises(CerlError):
         RandomFrozenLakeEnv(size=5)
+
+
+@pytest.mark.parametrize("size, image_size", [(4, 64), (4, 128), (4, 16), (8, 64)])
+def test_cached_cell_frames_equal_fresh_renders(size, image_size):
+    """Frames assembled from cached cells are pixel for pixel gymnasium's render, resized, over
+    random maps and random walks (agent on every kind of tile, in holes, on the goal)."""
+    env = RandomFrozenLakeEnv(size=size, image_size=image_size)
+    rng = np.random.default_rng(size * 1000 + image_size)
+    frames = 0
+    for episode in range(12):
+        obs, _ = env.reset(seed=episode)
+        for _ in range(12):
+            assert np.array_equal(obs, resize_frame(env.lake.render(), image_size)), (episode, env.position)
+            frames += 1
+            obs, _, terminated, truncated, _ = env.step(int(rng.integers(4)))
+            if terminated or truncated:
+                assert np.array_equal(obs, resize_frame(env.lake.render(), image_size))
+                break
+    assert frames > 60
+
+
+def test_frames_of_sizes_that_do_not_divide_are_drawn_afresh():
+    from cerl_deploy.tasks.frozenlake.env import CellFrames
+
+    assert not CellFrames(4, (256, 256), 100).usable and not CellFrames(4, (256, 256), 6 * 4 + 2).usable
+    env = RandomFrozenLakeEnv(size=4, image_size=100)
+    obs, _ = env.reset(seed=3)
+    assert np.array_equal(obs, resize_frame(env.lake.render(), 100))
