@@ -66,7 +66,7 @@ def test_cerl_train_options_are_the_trainargs_fields():
 
     # an own env's options (--env, --oracle, --action-map, ...) and --frames choose what TrainArgs.task is
     own_env = {p.name for p in env_options(lambda **kw: None).__click_params__} | {"env", "frames_dir"}
-    not_fields = {"tree_path", "quiet", "help", "version"} | own_env
+    not_fields = {"tree_path", "quiet", "time_breakdown", "help", "version"} | own_env  # display options
     params = {p.name: p for p in main.params if p.name not in not_fields and not p.name.startswith("vlm_")}
     fields = {f.name: f for f in dataclasses.fields(TrainArgs) if f.name != "vlm"}
     assert set(params) == set(fields)
