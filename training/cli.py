@@ -35,7 +35,7 @@ OPTION_GROUPS = [
     ("Evaluation", ("eval_interval", "eval_episodes")),
     ("Stopping", ("stop_at_success", "stop_evals", "stop_patience")),
     ("Runtime", ("precision", "device", "threads")),
-    ("Output", ("out", "tensorboard", "resume")),
+    ("Output", ("out", "tensorboard", "resume", "time_breakdown")),
 ]
 
 
@@ -97,14 +97,17 @@ OPTION_GROUPS = [
 @click.option("--resume", is_flag=True, help="Continue the run in --out without buying labels again.")
 @json_option("the final report")
 @quiet_option
+@click.option("--time-breakdown", is_flag=True,
+              help="At the end, print the mean seconds per PPO iteration of each phase (the time/ metrics).")
 @reports_errors
-def main(tree_path, quiet, env, frames_dir, json_path, **settings) -> None:
+def main(tree_path, quiet, env, frames_dir, json_path, time_breakdown, **settings) -> None:
     """Buy expert labels, train, evaluate on the fixed evaluation episodes, write model.pt.
 
     \b
     Examples:
       cerl-train --env numberline --method cerl --out runs/numberline
       cerl-train --env frozenlake-4x4 --method bc --budget 500 --out runs/fl-bc --json
+      cerl-train --env frozenlake-4x4 --iterations 5 --out runs/fl-time --time-breakdown
       cerl-train --env mypkg.envs:Courier --tree courier.json --out runs/courier
       cerl-train --frames frames/ --tree tree.json --out runs/frames   # BC on cerl-label's labels
     """
@@ -134,6 +137,11 @@ def main(tree_path, quiet, env, frames_dir, json_path, **settings) -> None:
                           "continue") from None
     echo = text_echo(json_path)  # --json: stdout holds the JSON alone
     echo(format_report(report))
+    if time_breakdown:
+        from training.run_files import read_metrics
+        from training.timing import breakdown_table
+
+        echo(breakdown_table(read_metrics(Path(args.out) / "metrics.jsonl")))
     views = "metrics.csv, tensorboard/" if args.tensorboard and (Path(args.out) / "tensorboard").is_dir() else "metrics.csv"
     echo(f"wrote {args.out}/model.pt, metrics.jsonl, {views}, report.json, learning_curve.png")
     emit_json(json_path, report, echo)

@@ -89,7 +89,7 @@ def test_cerl_train_options_are_the_trainargs_fields():
 
     # --env (a built-in task or an own env, with --oracle, --action-map, ...) and --frames choose TrainArgs.task
     own_env = {p.name for p in env_options(lambda **kw: None).__click_params__} | {"env", "frames_dir"}
-    not_fields = {"tree_path", "quiet", "json_path", "help", "version"} | own_env
+    not_fields = {"tree_path", "quiet", "json_path", "time_breakdown", "help", "version"} | own_env  # display options
     params = {p.name: p for p in main.params if p.name not in not_fields and not p.name.startswith("vlm_")}
     fields = {f.name: f for f in dataclasses.fields(TrainArgs) if f.name not in NOT_OPTIONS and f.name != "task"}
     assert set(params) == set(fields) and not set(params) & set(NOT_OPTIONS)

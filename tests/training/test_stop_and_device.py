@@ -25,7 +25,8 @@ def train(out, *extra):
 
 
 def rows_without_timings(out):
-    return [{k: v for k, v in row.items() if k not in TIMINGS} for row in read_metrics(out / "metrics.jsonl")]
+    return [{k: v for k, v in row.items() if k not in TIMINGS and not k.startswith("time/")}
+            for row in read_metrics(out / "metrics.jsonl")]
 
 
 def test_the_stopping_rules_are_off_in_both_profiles():
