@@ -17,8 +17,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 EXPECTED = json.loads((Path(__file__).with_name("same_results_bda000a.json")).read_text())
-TIMING = {"wall_time_s", "sps", "eval/inference_s_per_episode"}
-COMMON = ["--task", "frozenlake-4x4", "--seed", "0", "--image-size", "64", "--threads", "1", "--precision", "fp32",
+TIMING = {"wall_time_s", "sps", "eval/inference_s_per_episode"}  # and the time/* phase seconds (added later)
+COMMON = ["--env", "frozenlake-4x4", "--seed", "0", "--image-size", "64", "--threads", "1", "--precision", "fp32",
           "--quiet", "--no-tensorboard", "--eval-episodes", "8", "--budget", "300", "--sup-epochs", "30"]
 RUNS = {
     "bc": ["--method", "bc"],
@@ -35,7 +35,7 @@ def test_a_run_gives_the_metrics_of_bda000a(tmp_path, run):
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stderr
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    got = [{k: v for k, v in row.items() if k not in TIMING} for row in rows]
+    got = [{k: v for k, v in row.items() if k not in TIMING and not k.startswith("time/")} for row in rows]
     expected = EXPECTED[run]["metrics"]
     assert [row["phase"] for row in got] == [row["phase"] for row in expected]
     for mine, theirs in zip(got, expected):
