@@ -55,8 +55,9 @@ def main() -> int:
     if not frames.exists():
         run(str(HERE / "record_frames.py"), "--env", "frozenlake-4x4", "--tree", str(tree), "--episodes",
             str(args.episodes), "--image-size", str(args.image_size), "--out", str(frames))
-    server = subprocess.Popen([sys.executable, str(HERE / "oracle_vlm_server.py"), "--port", "0"],
-                              stdout=subprocess.PIPE, text=True)
+    # the oracle server reuses a test fixture (tests.helpers): it runs as a module of the clone's root
+    server = subprocess.Popen([sys.executable, "-m", "examples.oracle_vlm_server", "--port", "0"],
+                              stdout=subprocess.PIPE, text=True, cwd=HERE.parent)
     url = server.stdout.readline().split(" at ")[1].split(" ")[0]
     rows = []
     try:
