@@ -26,13 +26,13 @@ from pathlib import Path
 import click
 import numpy as np
 
-from cerl_deploy.cli import Command, reports_errors, version_option
+from cerl_deploy.cli import Command, emit_json, json_option, quiet_option, reports_errors, text_echo, version_option
 from cerl_deploy.tasks import TASKS
 from cerl_deploy.errors import CerlError
 from cerl_deploy.stats import format_percent_interval, seed_summary
 from training import options
 from training.config import TrainArgs
-from training.run_files import read_metrics
+from training.run_files import read_json, read_metrics
 from training.table import ROWS, run_row, slug
 
 RL_ROWS = [row for row, settings in ROWS.items() if settings["method"] not in ("bc", "dagger")]
@@ -210,8 +210,10 @@ OPTION_GROUPS = [
 @options.profile
 @options.threads
 @options.rl_settings
+@json_option("every run's report ({row: {seed: report}})")
+@quiet_option
 @reports_errors
-def main(task, rows, seeds, out, profile, threads, **settings) -> None:
+def main(task, rows, seeds, out, profile, threads, json_path, quiet, **settings) -> None:
     """Run every (row, seed), then write OUT/TASK/curves.md and OUT/TASK/curves.png.
 
     \b
@@ -225,20 +227,25 @@ def main(task, rows, seeds, out, profile, threads, **settings) -> None:
         TrainArgs(task=task, profile=profile, **overrides).resolved()
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
-    table = compare(task, rows, seeds, folder, profile, threads, **overrides)
-    click.echo(table)
-    click.echo(f"wrote {folder / 'curves.md'} and {folder / 'curves.png'}")
+    table = compare(task, rows, seeds, folder, profile, threads, progress=not quiet, **overrides)
+    say = text_echo(json_path)  # --json: stdout holds the JSON alone
+    say(table)
+    say(f"wrote {folder / 'curves.md'} and {folder / 'curves.png'}")
+    if json_path is not None:
+        reports = {row: {str(seed): read_json(folder / slug(row) / f"seed{seed}" / "report.json") for seed in seeds}
+                   for row in rows}
+        emit_json(json_path, reports, say)
 
 
 def compare(task: str, rows, seeds, folder: Path, profile: str = "cpu", threads: int | None = None,
-            **overrides) -> str:
+            progress: bool = True, **overrides) -> str:
     """Run (or find) every (row, seed) in ``folder``, write the table and the plot; returns the table."""
     curves, raw = {}, {}
     for row in rows:
         runs = []
         for seed in seeds:
             run = folder / slug(row) / f"seed{seed}"
-            run_row(task, row, run, seed, profile, threads, **overrides)
+            run_row(task, row, run, seed, profile, threads, progress=progress, **overrides)
             runs.append(Curve.from_metrics(read_metrics(run / "metrics.jsonl"), run / "metrics.jsonl"))
         curves[row], raw[row] = SeedCurves.stack(runs), runs
     table = curves_table(task, curves)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import click
 
-from cerl_deploy.cli import Command, reports_errors, version_option
+from cerl_deploy.cli import Command, emit_json, json_option, quiet_option, reports_errors, text_echo, version_option
 from cerl_deploy.jsonio import write_json
 from cerl_deploy.tasks import TASKS
 from cerl_deploy.errors import CerlError
@@ -154,8 +154,10 @@ OPTION_GROUPS = [
 @options.threads
 @options.value_loss
 @options.normalize_rewards
+@json_option("every run's report ({task: {row: report}})")
+@quiet_option
 @reports_errors
-def main(tasks, rows, out, seed, profile, threads, **ppo) -> None:
+def main(tasks, rows, out, seed, profile, threads, json_path, quiet, **ppo) -> None:
     """Run Table 1 rows and write OUT/table.md and OUT/table.png.
 
     \b
@@ -163,13 +165,15 @@ def main(tasks, rows, out, seed, profile, threads, **ppo) -> None:
       python -m training.table --env frozenlake-4x4 --env numberline --out runs/table1
     """
     out = Path(out)  # ppo: the TrainArgs-named PPO options (None = the profile's)
-    results = {task: {row: run_row(task, row, out / task / slug(row), seed, profile, threads, **ppo)
+    results = {task: {row: run_row(task, row, out / task / slug(row), seed, profile, threads, progress=not quiet, **ppo)
                       for row in (rows or ROWS)} for task in tasks}
     table = markdown_table(results)
     (out / "table.md").write_text(table + "\n")
     plot(results, out / "table.png", seed)
-    click.echo(table)
-    click.echo(f"wrote {out / 'table.md'} and {out / 'table.png'}")
+    say = text_echo(json_path)  # --json: stdout holds the JSON alone
+    say(table)
+    say(f"wrote {out / 'table.md'} and {out / 'table.png'}")
+    emit_json(json_path, results, say)
 
 
 if __name__ == "__main__":

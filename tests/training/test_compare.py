@@ -112,4 +112,4 @@ def test_cli_passes_the_profile_overrides_to_every_run(tmp_path, monkeypatch):
                                               "--image-size", "64", "--num-envs", "16", "--minibatches", "4",
                                               "--out", str(tmp_path)])
     assert result.exit_code == 0, result.output
-    assert seen == {"image_size": 64, "num_envs": 16, "num_minibatches": 4}
+    assert seen == {"image_size": 64, "num_envs": 16, "num_minibatches": 4, "progress": True}

@@ -20,7 +20,7 @@ def test_cli_passes_the_ppo_options_to_every_row(tmp_path, monkeypatch):
 
     calls = []
 
-    def fake_run_row(task, row, folder, seed, profile, threads, **overrides):
+    def fake_run_row(task, row, folder, seed, profile, threads, progress=True, **overrides):
         calls.append((task, row, seed, profile, threads, overrides))
         return {"success_rate": 1.0, "decision_accuracy": 1.0, "wall_time_s": 1.0, "mean_sps": 1.0, "labels_spent": 0}
 
@@ -32,3 +32,25 @@ def test_cli_passes_the_ppo_options_to_every_row(tmp_path, monkeypatch):
     options = {"value_loss": "mse", "normalize_rewards": False}
     assert calls == [("numberline", "BC", 3, "cpu", 1, options), ("numberline", "RL_f", 3, "cpu", 1, options)]
     assert (tmp_path / "table.md").read_text().count("| numberline |") == 2
+
+
+def test_cli_json_prints_every_report_on_stdout_alone(tmp_path, monkeypatch):
+    import json
+
+    from click.testing import CliRunner
+
+    import training.table as module
+
+    report = {"success_rate": 0.5, "decision_accuracy": 0.75, "wall_time_s": 1.0, "mean_sps": 1.0, "labels_spent": 7}
+    seen = []
+
+    def fake_run_row(task, row, folder, seed, profile, threads, progress=True, **overrides):
+        seen.append(progress)
+        return dict(report)
+
+    monkeypatch.setattr(module, "run_row", fake_run_row)
+    result = CliRunner().invoke(module.main, ["--env", "numberline", "--row", "BC", "--out", str(tmp_path),
+                                              "--json", "-q"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout) == {"numberline": {"BC": report}}
+    assert seen == [False]  # -q: no progress bars in the runs
