@@ -21,6 +21,7 @@ from training import options  # noqa: E402
 from training.config import BC_LABELS, INITS, METHODS, TrainArgs  # noqa: E402
 from training.supervised import AUGMENTS, CLASS_WEIGHTS  # noqa: E402
 from training.precision import PRECISIONS  # noqa: E402
+from training.rollout import VECTOR_ENVS  # noqa: E402
 
 
 OPTION_GROUPS = [
@@ -34,7 +35,7 @@ OPTION_GROUPS = [
     ("Supervised", ("sup_epochs", "sup_class_weight", "sup_augment", "bc_labels")),
     ("Evaluation", ("eval_interval", "eval_episodes")),
     ("Stopping", ("stop_at_success", "stop_evals", "stop_patience")),
-    ("Runtime", ("precision", "device", "threads")),
+    ("Runtime", ("precision", "device", "threads", "vector_env")),
     ("Output", ("out", "tensorboard", "resume", "time_breakdown")),
 ]
 
@@ -89,6 +90,9 @@ OPTION_GROUPS = [
 @options.threads
 @click.option("--device", default="auto", show_default=True, metavar="auto|cpu|cuda[:N]",
               help="torch device for training: auto = cuda when available, else cpu.")
+@click.option("--vector-env", type=click.Choice(VECTOR_ENVS), default="sync", show_default=True,
+              help="sync: the training envs step in this process; async: one worker process per env "
+                   "(gymnasium's AsyncVectorEnv). Same results either way.")
 @click.option("--expert", type=click.Choice(EXPERTS), default="oracle", show_default=True,
               help="oracle: the env's ground truth; vlm: an OpenAI-compatible server (--vlm-base-url, --vlm-model).")
 @noise_options

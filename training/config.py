@@ -106,6 +106,9 @@ class TrainArgs:
     """``auto`` (bf16 where the CPU runs it natively), ``bf16`` or ``fp32``."""
     threads: int | None = None
     """torch intra-op threads (default: torch's choice)."""
+    vector_env: str = "sync"
+    """How the training envs run: ``sync`` in this process, ``async`` one worker process per env
+    (gymnasium's AsyncVectorEnv); the same seed gives the same results either way."""
     expert: str = "oracle"
     """Who labels: ``oracle`` (the env's ground truth) or ``vlm`` (an OpenAI-compatible server, ``vlm``)."""
     expert_noise: float = 0.0

@@ -33,10 +33,31 @@ from training.precision import inference_threads
 from training.timing import PhaseTimer
 
 
-def make_vector_env(task: str, num_envs: int, image_size: int) -> gym.vector.SyncVectorEnv:
-    """SAME_STEP autoreset: a finished episode's last observation arrives in ``info["final_obs"]``."""
-    return gym.vector.SyncVectorEnv([partial(make_env, task, image_size=image_size) for _ in range(num_envs)],
-                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+VECTOR_ENVS = ("sync", "async")
+"""How the training envs run: ``sync`` in this process, one after another (gymnasium's SyncVectorEnv);
+``async`` one worker process per env (gymnasium's AsyncVectorEnv). Same seeds, same results."""
+
+
+def make_vector_env(task: str, num_envs: int, image_size: int, mode: str = "sync") -> gym.vector.VectorEnv:
+    """SAME_STEP autoreset: a finished episode's last observation arrives in ``info["final_obs"]``.
+
+    Env ``i`` is reset with ``seed + i`` in both modes, so the mode never changes the episodes."""
+    if mode not in VECTOR_ENVS:
+        raise ValueError(f"vector env must be one of {VECTOR_ENVS}, got {mode!r}")
+    env_fns = [partial(make_env, task, image_size=image_size) for _ in range(num_envs)]
+    if mode == "sync":
+        return gym.vector.SyncVectorEnv(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    # forkserver: the workers do not inherit the trainer's torch threads (fork after threads can hang)
+    return gym.vector.AsyncVectorEnv(env_fns, context="forkserver", autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
+def _local_env(vec: gym.vector.VectorEnv) -> gym.Env:
+    """An env of ``vec`` in this process, for its constants (step limit, action names)."""
+    if isinstance(vec, gym.vector.SyncVectorEnv):
+        return vec.envs[0]
+    env = vec.env_fns[0]()  # the async workers' envs live in other processes: build one here
+    env.close()
+    return env
 
 
 class TreeDriver:
@@ -82,13 +103,14 @@ class RolloutRunner:
     ``seed`` seeds the decision sampling, and the envs' reset too unless ``env_seed`` is given.
     """
 
-    def __init__(self, vec: gym.vector.SyncVectorEnv, spec: TreeSpec, seed: int, gamma: float,
+    def __init__(self, vec: gym.vector.VectorEnv, spec: TreeSpec, seed: int, gamma: float,
                  normalize_rewards: bool = False, env_seed: int | None = None):
         self.vec = vec
         self.spec = spec
         self.num_envs = vec.num_envs
-        self.max_steps = vec.envs[0].unwrapped.max_steps
-        self.driver = TreeDriver(spec, vec.envs[0], self.num_envs)
+        local = _local_env(vec)
+        self.max_steps = local.unwrapped.max_steps
+        self.driver = TreeDriver(spec, local, self.num_envs)
         self.gamma = gamma
         self.generator = torch.Generator().manual_seed(seed)
         self.obs, _ = vec.reset(seed=seed if env_seed is None else env_seed)
