@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from cerl_deploy.cli import Command, Group, quiet_option, reports_errors, version_option, write_text
+from cerl_deploy.cli import Group, quiet_option, reports_errors, version_option, write_text
 from cerl_deploy.tree import TreeSpec
 from cerl_deploy.tree_render import FORMATS, parse_answers, render, tick_path
 from cerl_deploy.tree_schema import tree_schema_text
