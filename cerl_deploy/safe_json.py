@@ -22,14 +22,14 @@ import json
 import math
 import re
 import unicodedata
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 MAX_DEPTH = 512
 """Nesting levels allowed (a tree's own limit, 256 levels of nodes, is two JSON levels per node)."""
 MAX_INT_DIGITS = 4300
 """Digits of a JSON integer (Python's default int-string limit)."""
 
-__all__ = ["MAX_DEPTH", "MAX_INT_DIGITS", "json_path_key", "loads", "nesting_depth", "text_problem"]
+__all__ = ["MAX_DEPTH", "MAX_INT_DIGITS", "json_path_key", "jsonl_rows", "loads", "nesting_depth", "text_problem"]
 
 
 def loads(text: str | bytes, *, max_depth: int = MAX_DEPTH, max_int_digits: int = MAX_INT_DIGITS,
@@ -65,6 +65,20 @@ def loads(text: str | bytes, *, max_depth: int = MAX_DEPTH, max_int_digits: int 
     if nesting_depth(value, max_depth) > max_depth:
         raise json.JSONDecodeError(f"nested more than {max_depth} levels deep", text, 0)
     return value
+
+
+def jsonl_rows(text: str, source: Any) -> Iterator[tuple[int, Any]]:
+    """``(line number, value)`` for every non-blank line of JSON Lines ``text`` read from ``source``;
+    a line that is not JSON (:func:`loads`' rules) is a one-line error ``SOURCE:LINE: ...``."""
+    from cerl_deploy.errors import CerlError
+
+    for number, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            yield number, loads(line)
+        except json.JSONDecodeError as exc:
+            raise CerlError(f"{source}:{number}: not a JSON row ({exc.msg})") from None
 
 
 def nesting_depth(value: Any, stop: int | None = None) -> int:

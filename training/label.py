@@ -30,7 +30,6 @@ or JSON lines ``{"frame": ..., "query": ..., "answer": ...}``; ``answer`` is tru
 from __future__ import annotations
 
 import csv
-import json
 import time
 from pathlib import Path
 
@@ -42,6 +41,7 @@ from cerl_deploy.jsonio import write_json
 from cerl_deploy.errors import CerlError, ExpertUnavailable
 from cerl_deploy.executor import Executor
 from cerl_deploy.frames import RESIZE
+from cerl_deploy.safe_json import jsonl_rows
 from cerl_deploy.tasks.recorded_frames import Frames, load_frames
 from cerl_deploy.tree import TreeSpec
 from cerl_deploy.experts.vlm.options import pop_vlm_config, vlm_options
@@ -135,13 +135,7 @@ def read_label_rows(path: Path) -> list[tuple[int, str, str, object]]:
         raise CerlError(f"{path}: cannot read ({exc.strerror or exc})") from None
     rows = []
     if path.suffix.lower() in (".jsonl", ".json"):
-        for number, line in enumerate(text.splitlines(), 1):
-            if not line.strip():
-                continue
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError as exc:
-                raise CerlError(f"{path}:{number}: not JSON ({exc.msg})") from None
+        for number, row in jsonl_rows(text, path):
             if not isinstance(row, dict) or any(k not in row for k in ("frame", "query", "answer")):
                 raise CerlError(f"{path}:{number}: expected an object with frame, query and answer")
             rows.append((number, str(row["frame"]), str(row["query"]), row["answer"]))

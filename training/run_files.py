@@ -36,14 +36,7 @@ def read_json(path: str | Path) -> Any:
 def read_metrics(path: str | Path) -> list[dict]:
     """The rows of a ``metrics.jsonl``."""
     path = Path(path)
-    rows = []
-    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
-        if line.strip():
-            try:
-                rows.append(safe_json.loads(line))
-            except json.JSONDecodeError as exc:
-                raise CerlError(f"{path}:{number}: not a JSON row ({exc.msg})") from None
-    return rows
+    return [row for _, row in safe_json.jsonl_rows(path.read_text(encoding="utf-8"), path)]
 
 
 class MetricsLog:

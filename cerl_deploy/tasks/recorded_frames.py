@@ -5,13 +5,13 @@ Decoding images needs Pillow (the ``[tasks]`` extra); the resize is :mod:`cerl_d
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from cerl_deploy.errors import CerlError
+from cerl_deploy.safe_json import jsonl_rows
 from cerl_deploy.frames import resize_image
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -76,13 +76,7 @@ def _read_context(folder: Path, names: list[str]) -> list[str]:
     texts = dict.fromkeys(names, "")
     if not file.exists():
         return list(texts.values())
-    for number, line in enumerate(file.read_text(encoding="utf-8").splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise CerlError(f"{file}:{number}: not JSON ({exc.msg})") from None
+    for number, row in jsonl_rows(file.read_text(encoding="utf-8"), file):
         if not isinstance(row, dict) or not isinstance(row.get("file"), str):
             raise CerlError(f"{file}:{number}: $.file: expected the frame's file name")
         if row["file"] not in texts:
