@@ -10,7 +10,11 @@ all``, ``labels.csv`` (frame, query, answer for every query: what human annotato
     cd examples/custom_task && python ../record_frames.py --env courier:CourierEnv --obs-key camera \\
         --action-map action_map.json --oracle courier:truth --tree tree.json --episodes 30 --labels all --out frames
 
-Episode ``i`` is reset with seed ``--seed-base + i`` (default 0: never an evaluation episode).
+Episode ``i`` is reset with seed ``--seed-base + i`` (default 0: never an evaluation episode), or
+with ``--bc-seed S`` on the seed of the ``i``-th expert episode that ``cerl-train --seed S --method
+bc`` plays: the same episodes as BC in the env, for a paired comparison
+(``examples/frames_vs_env.py``). ``--successful-only`` drops the episodes the expert failed, as BC
+in the env does.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from PIL import Image
 from cerl_deploy.cli import reports_errors
 from cerl_deploy.tasks.env_spec import env_options, pop_options, resolve_env
 from cerl_deploy.tasks import make_env
+from cerl_deploy.tasks.episodes import training_episode_seeds
 from cerl_deploy.executor import Executor
 from cerl_deploy.tree import TreeSpec
 
@@ -35,12 +40,15 @@ from cerl_deploy.tree import TreeSpec
 @click.option("--tree", "tree_path", required=True, type=click.Path(dir_okay=False))
 @click.option("--episodes", type=click.IntRange(min=1), default=20, show_default=True)
 @click.option("--seed-base", type=int, default=0, show_default=True)
+@click.option("--bc-seed", type=int, default=None,
+              help="Record the expert episodes of cerl-train --seed S's BC phase instead of --seed-base + i.")
+@click.option("--successful-only", is_flag=True, help="Drop the episodes the expert failed (as BC in the env does).")
 @click.option("--image-size", type=click.IntRange(min=8), default=128, show_default=True,
               help="Frame size of a built-in env (an own env's frames keep their size).")
 @click.option("--labels", type=click.Choice(["none", "all"]), default="none", show_default=True)
 @click.option("--out", required=True, type=click.Path(file_okay=False))
 @reports_errors
-def main(env_name, tree_path, episodes, seed_base, image_size, labels, out, **options) -> None:
+def main(env_name, tree_path, episodes, seed_base, bc_seed, successful_only, image_size, labels, out, **options) -> None:
     name = resolve_env(env_name, pop_options(options))
     spec = TreeSpec.load(tree_path)
     env = make_env(name, image_size=image_size)
@@ -48,19 +56,27 @@ def main(env_name, tree_path, episodes, seed_base, image_size, labels, out, **op
     action_index = {label: env.action_index(label) for label in spec.actions}
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    contexts, rows, n = [], [], 0
+    seeds = training_episode_seeds(bc_seed) if bc_seed is not None else iter(range(seed_base, seed_base + episodes))
+    contexts, rows, n, dropped = [], [], 0, 0
     for episode in range(episodes):
-        obs, info = env.reset(seed=seed_base + episode)
-        done = False
+        obs, info = env.reset(seed=next(seeds))
+        frames, episode_rows, done, success = [], [], False, False
         while not done:
-            file = f"{episode:04d}_{n:06d}.png"
-            Image.fromarray(getattr(env, "camera_frame", obs)).save(out_dir / file)
-            contexts.append({"file": file, "text": info.get("text", "")})
+            file = f"{episode:04d}_{n + len(frames):06d}.png"
+            frames.append((file, getattr(env, "camera_frame", obs), info.get("text", "")))
             if labels == "all":
-                rows += [(file, q, env.answer(q)) for q in spec.vocabulary]
+                episode_rows += [(file, q, env.answer(q)) for q in spec.vocabulary]
             action = executor.tick(lambda qid: env.answer(spec.vocabulary[qid])).action
             obs, _, terminated, truncated, info = env.step(action_index[action])
-            done, n = terminated or truncated, n + 1
+            done, success = terminated or truncated, bool(info.get("success", False))
+        if successful_only and not success:
+            dropped += 1
+            continue
+        for file, frame, text in frames:
+            Image.fromarray(frame).save(out_dir / file)
+            contexts.append({"file": file, "text": text})
+        rows += episode_rows
+        n += len(frames)
     env.close()
     (out_dir / "frames.jsonl").write_text("".join(json.dumps(c) + "\n" for c in contexts), encoding="utf-8")
     if labels == "all":
@@ -68,7 +84,9 @@ def main(env_name, tree_path, episodes, seed_base, image_size, labels, out, **op
             writer = csv.writer(fh)
             writer.writerow(["frame", "query", "answer"])
             writer.writerows((f, q, "true" if a else "false") for f, q, a in rows)
-    click.echo(f"wrote {n} frames from {episodes} episodes to {out_dir}" + (f" ({len(rows)} labels in labels.csv)" if rows else ""))
+    click.echo(f"wrote {n} frames from {episodes - dropped} episodes to {out_dir}"
+               + (f" ({dropped} failed episodes dropped)" if dropped else "")
+               + (f" ({len(rows)} labels in labels.csv)" if rows else ""))
 
 
 if __name__ == "__main__":

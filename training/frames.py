@@ -9,7 +9,8 @@ DAgger needs the learner's own states to be labelled.
 Run folder: ``config.json``, ``metrics.jsonl`` (the ``bc`` rows of ``cerl-train``), ``model.pt``
 (task ``""``: ``cerl-run`` needs ``--env``), ``labels.sqlite`` (a copy of the labels trained on,
 where ``cerl-export`` finds its parity images) and ``report.json`` (``test_accuracy``,
-``test_accuracy_per_query``, ``split``, ``labels``).
+``test_accuracy_per_query``, ``split``, ``labels``, ``rows``: one per labelled frame and query, see
+:func:`load_labelled`).
 """
 
 from __future__ import annotations
@@ -56,22 +57,42 @@ def main_frames(frames_dir: str, tree_path: str | None, quiet: bool, settings: d
 
 
 def load_labelled(frames_dir: Path, spec: TreeSpec):
-    """``LabeledPairs`` of every label in ``frames_dir/labels.sqlite``, query ids in ``spec``'s vocabulary."""
+    """The labels of ``frames_dir`` as BC rows: one per labelled frame and query.
+
+    The store holds one label per distinct image and query. With ``frame_keys.jsonl`` (written by
+    ``cerl-label``) each frame showing a labelled image gets its rows, in frame order and, within a
+    frame, in the order the labels were bought (the tree's traversal): the rows BC in the env trains
+    on, where a state visited twice is two rows. A label whose image no listed frame shows (or a
+    folder without the list, from an older cerl-label) is one row. Returns ``(rows, labels)``.
+    """
+    from training.label import FRAME_KEYS, read_frame_keys
     from training.label_store import LabelStore
     from training.supervised import LabeledPairs
 
     path = frames_dir / STORE
     if not path.exists():
         raise CerlError(f"{frames_dir}: no {STORE}; label the frames first (cerl-label FRAMES --tree T.json --out {frames_dir})")
+    by_key: dict[str, list] = {}
     with LabelStore.open(path) as store:
-        images, queries, labels = store.dataset()
-    unknown = sorted(set(queries) - set(spec.vocabulary))
+        for row in store.iter_rows():
+            by_key.setdefault(LabelStore.image_key(row.image), []).append(row)
+    if not by_key:
+        raise CerlError(f"{path}: no labels in the store")
+    keys_path = frames_dir / FRAME_KEYS
+    frame_keys = [key for _, key in read_frame_keys(keys_path)] if keys_path.exists() else []
+    shown = set(frame_keys)
+    rows = [row for key in frame_keys for row in by_key.get(key, ())]
+    rows += [row for key, labels in by_key.items() if key not in shown for row in labels]
+    unknown = sorted({row.query for row in rows} - set(spec.vocabulary))
     if unknown:
         raise CerlError(f"{path}: labels for {unknown[0]!r}, which is not a condition of {spec.source}")
-    if len(labels) == 0:
-        raise CerlError(f"{path}: no labels in the store")
-    ids = np.array([spec.query_id(q) for q in queries], dtype=np.int64)
-    return LabeledPairs(images, ids, labels.astype(bool))
+    shapes = sorted({row.image.shape for row in rows})
+    if len(shapes) > 1:
+        raise CerlError(f"{path}: images of {len(shapes)} shapes {shapes[:3]}; keep one label store per image size")
+    pairs = LabeledPairs(np.stack([row.image for row in rows]),
+                         np.array([spec.query_id(row.query) for row in rows], dtype=np.int64),
+                         np.array([row.label for row in rows], dtype=bool))
+    return pairs, sum(len(labels) for labels in by_key.values())
 
 
 def train_on_frames(frames_dir: Path, spec: TreeSpec, settings: dict, progress: bool = True) -> dict:
@@ -86,9 +107,9 @@ def train_on_frames(frames_dir: Path, spec: TreeSpec, settings: dict, progress: 
     from training.supervised import GrowingSplit, evaluate_pairs, fit_supervised
 
     t0 = time.time()
-    pairs = load_labelled(frames_dir, spec)
+    pairs, labels = load_labelled(frames_dir, spec)
     stored_size = pairs.images.shape[1]
-    args = TrainArgs(**{**settings, "task": "", "method": "bc", "budget": len(pairs),
+    args = TrainArgs(**{**settings, "task": "", "method": "bc", "budget": labels,
                         "image_size": settings.get("image_size") or stored_size})
     try:
         cfg = args.resolved()
@@ -128,7 +149,7 @@ def train_on_frames(frames_dir: Path, spec: TreeSpec, settings: dict, progress: 
         rows = test_idx[pairs.query_ids[test_idx] == query_id]
         per_query[query] = evaluate_pairs(model, pairs.take(rows), "fp32")[1] if len(rows) else None
     report = {"task": "", "frames": str(frames_dir), "method": "bc", "seed": cfg.seed, "profile": cfg.profile,
-              "labels": len(pairs), "split": list(result.sizes), "test_accuracy": result.test_accuracy,
+              "labels": labels, "rows": len(pairs), "split": list(result.sizes), "test_accuracy": result.test_accuracy,
               "val_accuracy": result.val_accuracy, "test_accuracy_per_query": per_query,
               "test_pairs_per_query": {q: int((pairs.query_ids[test_idx] == i).sum()) for i, q in enumerate(spec.vocabulary)},
               "parameter_count": parameter_count(model), "wall_time_s": round(time.time() - t0, 3)}
@@ -152,7 +173,8 @@ def _copy_store(source: Path, target: Path) -> None:
 
 def format_report(report: dict) -> str:
     lines = [f"bc on frames {report['frames']} (seed {report['seed']}, profile {report['profile']})",
-             f"  labels               {report['labels']}   (train/val/test {'/'.join(map(str, report['split']))})",
+             f"  labels               {report['labels']}   ({report['rows']} frame rows; train/val/test "
+             f"{'/'.join(map(str, report['split']))})",
              f"  held-out accuracy    {100 * report['test_accuracy']:6.2f} %"]
     for query, accuracy in report["test_accuracy_per_query"].items():
         n = report["test_pairs_per_query"][query]

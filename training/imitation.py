@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from cerl_deploy.tasks import make_env
-from cerl_deploy.tasks.episodes import EVAL_SEED_BASE
+from cerl_deploy.tasks.episodes import training_episode_seeds
 from cerl_deploy.executor import Executor
 from cerl_deploy.tree import TreeSpec
 from cerl_deploy.experts.base import LabelRequest
@@ -72,12 +72,6 @@ class _EpisodeLabeler:
 
     def pairs(self) -> LabeledPairs:
         return LabeledPairs.from_rows(self.rows)
-
-
-def _episode_seeds(seed: int):
-    rng = np.random.default_rng([seed, 0xBC])
-    while True:
-        yield int(rng.integers(0, EVAL_SEED_BASE))
 
 
 class _Unanswered(Exception):
@@ -169,7 +163,7 @@ def collect_expert_episodes(task: str, spec: TreeSpec, session: LabelingSession,
     Ends at the first label the budget cannot pay for (the episodes still running are dropped), or
     after ``max_idle_episodes`` finished episodes in a row that asked nothing new.
     """
-    seeds = _episode_seeds(seed)
+    seeds = training_episode_seeds(seed)
     players = [_ExpertEpisode(task, spec, image_size, label_all) for _ in range(max(1, parallel))]
     action_index = {label: players[0].env.action_index(label) for label in spec.actions}
     stats, kept, idle, seen, spent_before = CollectStats(), [], 0, set(), session.spent
@@ -258,7 +252,7 @@ def run_dagger(model: ConditionClassifier, task: str, spec: TreeSpec, session: L
     executor = Executor(spec)
     action_index = {label: env.action_index(label) for label in spec.actions}
     rng = np.random.default_rng([seed, 0xDA])
-    seeds = _episode_seeds(seed + 1)
+    seeds = training_episode_seeds(seed + 1)
     stats, aggregate, idle, episode = CollectStats(), [initial] if initial is not None else [], 0, 0
     split = GrowingSplit()  # one for all iterations: a validation row is never trained on later
     iteration, spent_at_start = session.spent // max(1, cfg.quota), session.spent

@@ -22,6 +22,11 @@ bought twice, so a rerun (after a crash, or with a larger ``--budget``) continue
 one stopped. ``DIR/label_report.json`` says what was bought, and with a VLM what it cost
 (``DIR/expert_usage.json`` sums over reruns).
 
+``DIR/frame_keys.jsonl`` lists each frame's file and image key (``file``, ``image_key``), merged over
+reruns: the store keeps one label per distinct image and query, and ``cerl-train --frames`` uses
+this list to train on one row per labelled frame, so that a state the log shows twice weighs
+twice, as it does in BC in the env.
+
 ``--labels FILE`` imports annotators' labels instead: a CSV with the header ``frame,query,answer``
 or JSON lines ``{"frame": ..., "query": ..., "answer": ...}``; ``answer`` is true/false, yes/no or
 1/0. Every row is checked (the frame exists, the query is one of the tree's) before any is stored.
@@ -30,6 +35,7 @@ or JSON lines ``{"frame": ..., "query": ..., "answer": ...}``; ``answer`` is tru
 from __future__ import annotations
 
 import csv
+import json
 import time
 from pathlib import Path
 
@@ -54,6 +60,7 @@ STORE = "labels.sqlite"
 CONFIG = "label_config.json"
 REPORT = "label_report.json"
 USAGE = "expert_usage.json"
+FRAME_KEYS = "frame_keys.jsonl"
 QUERY_MODES = ("visited", "all")
 
 
@@ -179,6 +186,32 @@ def import_labels(path: Path, frames: Frames, spec: TreeSpec, store: LabelStore,
 
 
 # --- the command ----------------------------------------------------------------------------------
+def read_frame_keys(path: Path) -> list[tuple[str, str]]:
+    """``(file, image key)`` per line of a ``frame_keys.jsonl``."""
+    entries = []
+    for number, row in jsonl_rows(path.read_text(encoding="utf-8"), path):
+        if not (isinstance(row, dict) and isinstance(row.get("file"), str) and isinstance(row.get("image_key"), str)):
+            raise CerlError(f"{path}:{number}: expected {{\"file\": ..., \"image_key\": ...}}")
+        entries.append((row["file"], row["image_key"]))
+    return entries
+
+
+def record_frame_keys(out: Path, frames: Frames) -> None:
+    """Add the frames' (file, image key) pairs to ``OUT/frame_keys.jsonl`` (new ones last; the
+    file is replaced whole, so an interrupted write leaves the old list)."""
+    path = out / FRAME_KEYS
+    entries = read_frame_keys(path) if path.exists() else []
+    known = set(entries)
+    for name, image in zip(frames.names, frames.images):
+        entry = (str(name), LabelStore.image_key(image))
+        if entry not in known:
+            known.add(entry)
+            entries.append(entry)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(json.dumps({"file": f, "image_key": k}) + "\n" for f, k in entries), encoding="utf-8")
+    tmp.replace(path)
+
+
 def _check_folder(out: Path, config: dict) -> None:
     path = out / CONFIG
     if path.exists():
@@ -243,6 +276,7 @@ def main(frames_path, tree_path, out, expert, labels_path, source, budget, queri
     if labels_path is not None:
         with LabelStore.open(out / STORE) as store:
             _check_folder(out, config)
+            record_frame_keys(out, frames)
             added = import_labels(Path(labels_path), frames, spec, store, source)
             total = store.count(source)
         report = {"source": source, "imported": added, "labels_in_store": total, "frames": len(frames.names),
@@ -275,6 +309,7 @@ def _buy(frames: Frames, spec: TreeSpec, out: Path, config: dict, vlm, seed: int
     try:
         with LabelStore.open(out / STORE) as store:
             _check_folder(out, config)
+            record_frame_keys(out, frames)
             session = LabelingSession(expert, store, budget)
             spent_before = session.spent
             bar = progress_bar(budget, "labels", quiet, unit="label", initial=min(spent_before, budget))

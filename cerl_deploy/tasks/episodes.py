@@ -26,7 +26,7 @@ import hashlib
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Callable, Iterable, Protocol, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Protocol, Sequence
 
 import numpy as np
 
@@ -42,6 +42,18 @@ if TYPE_CHECKING:  # the envs need the [tasks] extra; this harness only calls th
 
 EVAL_SEED_BASE = 1_000_000
 SEGMENTS = LATENCY_SEGMENTS + ("env_step",)
+
+
+def training_episode_seeds(seed: int) -> Iterator[int]:
+    """The reset seeds of a training run's expert episodes, in order, never an evaluation seed.
+
+    ``cerl-train --seed S``'s BC phase plays its ``i``-th expert episode on the ``i``-th seed of
+    ``training_episode_seeds(S)``; recording frames from those seeds (``examples/record_frames.py
+    --bc-seed S``) replays the same episodes without torch.
+    """
+    rng = np.random.default_rng([seed, 0xBC])
+    while True:
+        yield int(rng.integers(0, EVAL_SEED_BASE))
 
 
 class Answerer(Protocol):
