@@ -323,8 +323,9 @@ def diagnose_with(env, spec: TreeSpec, predict: Predictor, episodes: int, *, run
                      all_queries, visited, repetition(records["learner"]), labels, label_total)
 
 
-def load_run(run_dir: str | Path) -> tuple[dict, Checkpoint]:
-    """A run folder's ``config.json`` and ``model.pt`` (weights-only loading), with its own env registered."""
+def load_run(run_dir: str | Path, task: str | None = None) -> tuple[dict, Checkpoint]:
+    """A run folder's ``config.json`` and ``model.pt`` (weights-only loading), with its own env
+    registered; ``task`` is the env for a run on recorded frames (``config["task"]`` is set to it)."""
     run = Path(run_dir)
     if not run.is_dir():
         raise CerlError(f"{run}: no such run folder")
@@ -336,7 +337,12 @@ def load_run(run_dir: str | Path) -> tuple[dict, Checkpoint]:
     if not isinstance(config, dict) or not isinstance(config.get("task"), str):
         raise CerlError(f"{config_path}: $.task: expected the task name (a string)")
     if not config["task"]:
-        raise CerlError(f"{config_path}: $.task: a run on recorded frames (--frames) has no env to diagnose on")
+        if task is None:
+            raise CerlError(f"{config_path}: $.task: a run on recorded frames (--frames) has no env; "
+                            "name the one to diagnose it in with --env")
+        config["task"] = task
+    elif task is not None and task != config["task"]:
+        raise CerlError(f"{run}: trained on {config['task']!r}; --env is for runs on recorded frames")
     if isinstance(config.get("env"), dict):  # an own env: make it with the options it was trained with
         try:
             register(EnvSpec(**config["env"]))
@@ -346,9 +352,11 @@ def load_run(run_dir: str | Path) -> tuple[dict, Checkpoint]:
 
 
 @inference_threads()
-def diagnose(run_dir: str | Path, episodes: int | None = None, make: Callable = make_env) -> Diagnosis:
-    """The diagnosis of a run folder on its evaluation episodes (default: as many as it evaluated)."""
-    config, checkpoint = load_run(run_dir)
+def diagnose(run_dir: str | Path, episodes: int | None = None, make: Callable = make_env,
+             task: str | None = None) -> Diagnosis:
+    """The diagnosis of a run folder on its evaluation episodes (default: as many as it evaluated);
+    ``task``: the env of a run on recorded frames."""
+    config, checkpoint = load_run(run_dir, task)
     episodes = int(episodes or config.get("eval_episodes") or 100)
     env = make(config["task"], image_size=checkpoint.model.config.image_size)
     diagnosis = diagnose_with(env, checkpoint.tree, ModelPredictor(checkpoint.model), episodes, run_dir=str(run_dir),

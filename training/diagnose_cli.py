@@ -10,19 +10,28 @@ exit_unless_installed("train", "cerl-diagnose")  # one line, even for --help, be
 
 from cerl_deploy.cli import (Command, check_output_path, emit_json, json_option, json_to_stdout,  # noqa: E402
                              quiet_option, reports_errors, text_echo, version_option)
+from cerl_deploy.tasks.env_spec import env_options, pop_options, resolve_env  # noqa: E402
 
-OPTION_GROUPS = [("Evaluation", ("episodes",))]
+OPTION_GROUPS = [
+    ("Env (for a --frames run)", ("env_name", "env_kwargs", "obs_key", "image_from", "action_map", "success_key", "oracle",
+                                  "max_steps")),
+    ("Evaluation", ("episodes",)),
+]
 
 
 @click.command(cls=Command, context_settings={"help_option_names": ["-h", "--help"]}, option_groups=OPTION_GROUPS)
 @version_option("cerl-diagnose")
 @click.argument("run_dir", type=click.Path(file_okay=False))
+@click.option("--env", "env_name", default=None,
+              help="The env to play a --frames run's model in (a run on an env plays its own).")
+@env_options
 @click.option("--episodes", type=click.IntRange(min=1), default=None,
               help="Evaluation episodes to play per driver (default: the run's --eval-episodes).")
 @json_option("the figures")
 @quiet_option
 @reports_errors
-def main(run_dir: str, episodes: int | None, json_path: str | None, quiet: bool) -> None:
+def main(run_dir: str, env_name: str | None, episodes: int | None, json_path: str | None, quiet: bool,
+         **env_settings) -> None:
     """Diagnose RUN_DIR (a finished cerl-train run folder) on its fixed evaluation episodes.
 
     Plays them driven by the expert and by the learner, grades every query on every state
@@ -36,12 +45,14 @@ def main(run_dir: str, episodes: int | None, json_path: str | None, quiet: bool)
       cerl-diagnose runs/pickup-bc
       cerl-diagnose runs/pickup-bc --episodes 20 --json runs/pickup-bc/diagnosis.json
       cerl-diagnose runs/pickup-bc --json | jq '.repetition'
+      cerl-diagnose runs/frames-bc --env frozenlake-4x4
     """
     check_output_path(None if json_to_stdout(json_path) else json_path, "--json")
+    task = resolve_env(env_name, pop_options(env_settings))
     from training.diagnose import diagnose  # torch loads here, after the arguments are checked
     from training.diagnosis_report import write_report
 
-    diagnosis = diagnose(run_dir, episodes)
+    diagnosis = diagnose(run_dir, episodes, task=task)
     md, png = write_report(diagnosis, run_dir)
     say = text_echo(json_path)  # stdout: the JSON alone
     emit_json(json_path, diagnosis.to_dict(), say)

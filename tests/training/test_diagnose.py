@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from PIL import Image
 
 from cerl_deploy.tasks import TASKS, make_env
 from cerl_deploy.tree import TreeSpec
@@ -13,6 +14,8 @@ from training.cli import main as train_main
 from training.diagnose import (SPLITS, Confusion, LabelCount, OraclePredictor, StateRecords, diagnose, diagnose_with,
                                repetition)
 from training.diagnose_cli import main as diagnose_main
+from training.label import main as label_main
+from training.label_store import LabelStore
 from training.train import default_tree
 
 TINY = ["--image-size", "16", "--eval-episodes", "3", "--sup-epochs", "2", "--precision", "fp32", "--quiet"]
@@ -136,6 +139,38 @@ def test_cli_on_an_own_env_with_an_oracle(tmp_path):
     result = CliRunner().invoke(diagnose_main, [str(out), "--episodes", "2"])
     assert result.exit_code == 0, result.output
     assert "right?" in (out / "diagnosis.md").read_text()
+
+
+def test_cli_diagnoses_a_frames_run_in_the_env_given(tmp_path, bc_run):
+    frames = tmp_path / "frames"  # the BC run's own labelled states, as annotators would hand them in
+    frames.mkdir()
+    with LabelStore.open(bc_run / "labels.sqlite") as store:
+        rows = list(store.iter_rows())
+    images = {}
+    for row in rows:
+        images.setdefault(LabelStore.image_key(row.image), row.image)
+    names = {key: f"{i:03d}.png" for i, key in enumerate(images)}
+    for key, image in images.items():
+        Image.fromarray(image).save(frames / names[key])
+    csv = tmp_path / "labels.csv"
+    csv.write_text("frame,query,answer\n" + "".join(
+        f"{names[LabelStore.image_key(r.image)]},{r.query},{'true' if r.label else 'false'}\n" for r in rows))
+    tree = str(default_tree("numberline"))
+    runner = CliRunner()
+    assert runner.invoke(label_main, [str(frames), "--tree", tree, "--labels", str(csv), "--image-size", "0",
+                                      "--out", str(tmp_path / "lab")]).exit_code == 0
+    run = tmp_path / "frames_run"
+    trained = runner.invoke(train_main, ["--frames", str(tmp_path / "lab"), "--tree", tree, "--method", "bc",
+                                         "--sup-epochs", "2", "--precision", "fp32", "--quiet", "--out", str(run)])
+    assert trained.exit_code == 0, trained.output
+    refused = runner.invoke(diagnose_main, [str(run)])
+    assert refused.exit_code == 2 and "recorded frames (--frames) has no env; name the one" in refused.output
+    result = runner.invoke(diagnose_main, [str(run), "--env", "numberline", "--episodes", "2", "--json"])
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.stdout)
+    assert data["task"] == "numberline" and data["label_total"] == len(rows)
+    other = runner.invoke(diagnose_main, [str(bc_run), "--env", "frozenlake-4x4"])
+    assert other.exit_code == 2 and "--env is for runs on recorded frames" in other.output
 
 
 def test_cli_bad_run_folders_are_one_line_exit_2(tmp_path, bc_run):
