@@ -21,6 +21,17 @@ from dataclasses import dataclass
 import numpy as np
 
 
+def frame_ids(images: np.ndarray) -> np.ndarray:
+    """``int64 [M]``: the same id for byte-equal images, numbered by first appearance.
+
+    The PPO update encodes each distinct frame of a minibatch once (a FrozenLake or NumberLine
+    rollout revisits states, and RL_b's rows repeat the image of a step once per decision).
+    """
+    ids: dict[bytes, int] = {}
+    return np.fromiter((ids.setdefault(image.tobytes(), len(ids)) for image in images),
+                       dtype=np.int64, count=len(images))
+
+
 def compute_gae(rewards: np.ndarray, values: np.ndarray, dones: np.ndarray, last_values: np.ndarray,
                 gamma: float, lam: float) -> tuple[np.ndarray, np.ndarray]:
     """GAE(gamma, lambda) over a ``[T, N]`` rollout; returns ``(advantages, returns)``.

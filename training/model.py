@@ -104,11 +104,16 @@ class ConditionClassifier(nn.Module):
         nn.init.orthogonal_(self.critic[-1].weight, gain=1.0)
 
     # --- pieces ------------------------------------------------------------------------------
-    def encode_images(self, images: torch.Tensor) -> torch.Tensor:
-        """uint8 ``[B, H, W, 3]`` -> features ``[B, image_dim]``. Scaling happens here."""
+    def encode_images(self, images: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """uint8 ``[B, H, W, 3]`` -> features ``[B, image_dim]``. Scaling happens here.
+
+        ``rows`` (int64 ``[R]``): return the features of ``images[rows]``, ``[R, image_dim]``, from
+        one encoder pass per image: callers pass each distinct image once and ``rows`` repeats it.
+        """
         x = images.permute(0, 3, 1, 2).float().div(255.0)
         x = x.contiguous(memory_format=torch.channels_last)
-        return self.image_encoder(x)
+        features = self.image_encoder(x)
+        return features if rows is None else features[rows]
 
     def encode_queries(self, query_ids: torch.Tensor | None = None) -> torch.Tensor:
         """Query ids ``[...]`` (default: the whole vocabulary) -> features ``[..., text_dim]``."""
@@ -126,14 +131,17 @@ class ConditionClassifier(nn.Module):
         """Logits ``[B, V, 2]`` (index 1 = SUCCESS / true) for every vocabulary query."""
         return self.actor(self.pair_up(self.encode_images(images), self.encode_queries()))
 
-    def logits_and_value(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """RL_f: logits ``[B, V, 2]`` and V(s) ``[B]`` from one pass of the image encoder."""
-        features = self.encode_images(images)
+    def logits_and_value(self, images: torch.Tensor, rows: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """RL_f: logits ``[B, V, 2]`` and V(s) ``[B]`` from one pass of the image encoder
+        (``rows``: as in :meth:`encode_images`)."""
+        features = self.encode_images(images, rows)
         return self.actor(self.pair_up(features, self.encode_queries())), self.critic(features).squeeze(-1)
 
-    def pair_logits_and_value(self, images: torch.Tensor, query_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """RL_b: logits ``[B, 2]`` and V(s, q) ``[B]`` for one query per image."""
-        features = self.encode_images(images)
+    def pair_logits_and_value(self, images: torch.Tensor, query_ids: torch.Tensor,
+                              rows: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """RL_b: logits ``[B, 2]`` and V(s, q) ``[B]`` for one query per image (per row of ``rows``,
+        as in :meth:`encode_images`)."""
+        features = self.encode_images(images, rows)
         queries = self.encode_queries(query_ids)
         joint = torch.cat([features, queries], dim=-1)
         critic_in = joint if self.config.critic == "image_query" else features

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from training.buffers import DecisionBatch, FactorizedBatch
+from training.buffers import DecisionBatch, FactorizedBatch, frame_ids
 from training.device import device_of
 from training.model import ConditionClassifier
 from training.precision import autocast
@@ -116,6 +116,14 @@ def minibatch_indices(rows: int, cfg: PPOConfig, rng: np.random.Generator) -> li
     return [order[start:start + cfg.minibatch_size] for start in range(0, rows, cfg.minibatch_size)]
 
 
+def distinct_rows(mb: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For minibatch rows ``mb`` with frame ``ids`` (:func:`training.buffers.frame_ids`): one row
+    per distinct frame to encode, and for each row of ``mb`` the index of its frame among them.
+    The loss is the same as encoding every row; only the float summation order differs."""
+    _, first, inverse = np.unique(ids[mb], return_index=True, return_inverse=True)
+    return mb[first], inverse.ravel()
+
+
 def _old_log_probs(batch, cfg: PPOConfig, precision: str, forward, device: torch.device) -> torch.Tensor:
     """The rollout policy's log-probs, as the updates will compute them.
 
@@ -176,10 +184,12 @@ def update_factorized(model: ConditionClassifier, optimizer: torch.optim.Optimiz
 
     device = device_of(model)
     images = torch.from_numpy(batch.images).to(device)  # the rollout's images cross to the device once
+    ids = frame_ids(batch.images)
 
     def forward(mb):
         visited = torch.from_numpy(batch.visited[mb]).to(device).float()
-        logits, values = model.logits_and_value(images[torch.from_numpy(mb).to(device)])
+        encode, rows = distinct_rows(mb, ids)
+        logits, values = model.logits_and_value(images[torch.from_numpy(encode).to(device)], torch.from_numpy(rows).to(device))
         new_log_p = factorized_log_prob(logits, torch.from_numpy(batch.decisions[mb]).to(device), visited)
         return new_log_p, node_entropy(logits, visited), values
 
@@ -193,10 +203,13 @@ def update_expanded(model: ConditionClassifier, optimizer: torch.optim.Optimizer
 
     device = device_of(model)
     images = torch.from_numpy(batch.images).to(device)  # the rollout's images cross to the device once
+    ids = frame_ids(batch.images)  # a step's decisions share its image
 
     def forward(mb):
-        logits, values = model.pair_logits_and_value(images[torch.from_numpy(mb).to(device)],
-                                                     torch.from_numpy(batch.query_ids[mb]).to(device))
+        encode, rows = distinct_rows(mb, ids)
+        logits, values = model.pair_logits_and_value(images[torch.from_numpy(encode).to(device)],
+                                                     torch.from_numpy(batch.query_ids[mb]).to(device),
+                                                     torch.from_numpy(rows).to(device))
         logits = logits.unsqueeze(1)  # one "node" per row
         decisions = torch.from_numpy(batch.decisions[mb]).to(device).unsqueeze(1)
         ones = torch.ones(decisions.shape, device=device)

@@ -8,6 +8,10 @@ pass; all decisions are sampled up front and each env's executor reads only the 
 traversal visits. That is the same distribution as sampling lazily, since node decisions are
 independent given the state (the paper's Eq. 4), and it keeps model calls out of the tree loop.
 
+The weights do not change during a rollout, so each distinct frame goes through the model once
+per rollout (:class:`ForwardCache`): a state revisited (NumberLine has 30) reuses its logits and
+value, and only new frames are encoded, in one batch per step.
+
 With ``normalize_rewards`` the buffers get rewards divided by the running std of the discounted
 return (gymnasium's ``NormalizeReward``, done here so that the episode statistics stay in the
 env's own units). It is off by default (why: docs/results.md).
@@ -97,6 +101,28 @@ class EpisodeStats:
                 "rollout/length": float(np.mean(self.lengths)), "rollout/success_rate": float(np.mean(self.successes))}
 
 
+class ForwardCache:
+    """``forward(images) -> (logits, values)`` on CPU tensors, computed once per distinct frame.
+
+    Valid while the weights stay fixed: one rollout. A batch's new frames are encoded together
+    (each once); frames seen before in the rollout are looked up by their bytes.
+    """
+
+    def __init__(self, forward, device: torch.device):
+        self.forward = forward
+        self.device = device
+        self.rows: dict[bytes, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def __call__(self, images: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        keys = [image.tobytes() for image in images]
+        new = {key: i for i, key in enumerate(keys) if key not in self.rows}
+        if new:
+            logits, values = self.forward(torch.from_numpy(images[list(new.values())]).to(self.device))
+            for key, row_logits, row_values in zip(new, logits.float().cpu(), values.float().cpu()):
+                self.rows[key] = (row_logits, row_values)
+        return (torch.stack([self.rows[key][0] for key in keys]), torch.stack([self.rows[key][1] for key in keys]))
+
+
 class RolloutRunner:
     """Keeps the vector env's current observations between iterations and fills the buffers.
 
@@ -173,25 +199,25 @@ class RolloutRunner:
         buf = FactorizedBuffer(steps, self.num_envs, self.obs.shape[1:], len(self.spec.vocabulary))
         stats = EpisodeStats()
         timer = self.timer
-        device = device_of(model)  # observations cross to it, decisions and values come back to numpy
+        forward = ForwardCache(model.logits_and_value, device_of(model))  # decisions and values come back to the CPU
         for t in range(steps):
             with timer.phase("time/rollout_model_s"):
-                logits, values = model.logits_and_value(torch.from_numpy(self.obs).to(device))
+                logits, values = forward(self.obs)
                 decisions, node_log_p = self._sample(logits)
             with timer.phase("time/rollout_tree_s"):
                 actions, visited, _ = self.driver.tick_all(decisions)
             buf.images[t], buf.decisions[t], buf.visited[t] = self.obs, decisions, visited
             buf.log_probs[t] = (node_log_p * torch.from_numpy(visited)).sum(-1).numpy()
-            buf.values[t] = values.float().cpu().numpy()
+            buf.values[t] = values.numpy()
             rewards, done, time_limited, final_obs = self._step_envs(actions, stats)
             if final_obs is not None:  # bootstrap time limits: the state after them still has value
                 with timer.phase("time/rollout_model_s"):
-                    _, final_values = model.logits_and_value(torch.from_numpy(final_obs).to(device))
-                rewards[time_limited] += self.gamma * final_values.float().cpu().numpy()
+                    _, final_values = forward(final_obs)
+                rewards[time_limited] += self.gamma * final_values.numpy()
             buf.rewards[t], buf.dones[t] = rewards, done
         with timer.phase("time/rollout_model_s"):
-            _, last_values = model.logits_and_value(torch.from_numpy(self.obs).to(device))
-        return buf.finish(last_values.float().cpu().numpy(), self.gamma, lam), stats
+            _, last_values = forward(self.obs)
+        return buf.finish(last_values.numpy(), self.gamma, lam), stats
 
     @torch.inference_mode()
     @inference_threads()
@@ -199,14 +225,14 @@ class RolloutRunner:
         """RL_b: ``steps`` vector steps expanded into one transition per decision."""
         buf = DecisionBuffer(self.num_envs)
         stats = EpisodeStats()
-        device = device_of(model)  # observations cross to it, decisions and values come back to numpy
+        forward = ForwardCache(model.logits_and_query_values, device_of(model))
         q_first = self.driver.first_query
         timer = self.timer
         for _ in range(steps):
             with timer.phase("time/rollout_model_s"):
-                logits, values = model.logits_and_query_values(torch.from_numpy(self.obs).to(device))
+                logits, values = forward(self.obs)
                 decisions, node_log_p = self._sample(logits)
-            values = values.float().cpu().numpy()
+            values = values.numpy()
             with timer.phase("time/rollout_tree_s"):
                 actions, _, results = self.driver.tick_all(decisions)
             for i, result in enumerate(results):
@@ -214,10 +240,10 @@ class RolloutRunner:
                     buf.add(i, self.obs[i], v.query_id, v.decision, float(node_log_p[i, v.query_id]), float(values[i, v.query_id]))
             rewards, done, time_limited, final_obs = self._step_envs(actions, stats)
             if final_obs is not None:
-                _, final_values = model.logits_and_query_values(torch.from_numpy(final_obs).to(device))
-                rewards[time_limited] += self.gamma * final_values[:, q_first].float().cpu().numpy()
+                _, final_values = forward(final_obs)
+                rewards[time_limited] += self.gamma * final_values[:, q_first].numpy()
             for i in range(self.num_envs):
                 if buf.rows[i]:  # a tick that visits no condition has no decision to credit
                     buf.end_step(i, float(rewards[i]), bool(done[i]))
-        _, last_values = model.logits_and_query_values(torch.from_numpy(self.obs).to(device))
-        return buf.finish(last_values[:, q_first].float().cpu().numpy(), self.gamma, lam), stats
+        _, last_values = forward(self.obs)
+        return buf.finish(last_values[:, q_first].numpy(), self.gamma, lam), stats

@@ -54,3 +54,17 @@ def test_split_811(n):
     train, val, test = split_811(n, np.random.default_rng(0))
     assert len(val) == len(test) == n // 10 if n >= 10 else len(val) == len(test) == 1
     assert sorted(np.concatenate([train, val, test]).tolist()) == list(range(n))
+
+
+def test_frame_ids_number_byte_equal_images_by_first_appearance():
+    from training.buffers import frame_ids
+
+    a, b, c = (np.full((4, 4, 3), v, np.uint8) for v in (1, 2, 3))
+    b_again = b.copy()
+    b_again.flags.writeable = False  # equal bytes, another array
+    images = np.stack([b, a, b_again, c, a, b])
+    assert frame_ids(images).tolist() == [0, 1, 0, 2, 1, 0]
+    one_pixel_off = b.copy()
+    one_pixel_off[3, 3, 2] += 1
+    assert frame_ids(np.stack([b, one_pixel_off])).tolist() == [0, 1]
+    assert frame_ids(np.zeros((0, 4, 4, 3), np.uint8)).tolist() == []

@@ -5,7 +5,9 @@ import torch
 
 from training.buffers import FactorizedBatch
 from training.model import ClassifierConfig, ConditionClassifier
-from training.ppo import PPOConfig, clipped_surrogate, factorized_log_prob, node_entropy, update_factorized
+from training.buffers import frame_ids
+from training.ppo import (PPOConfig, clipped_surrogate, distinct_rows, factorized_log_prob, node_entropy,
+                          update_factorized)
 from training.supervised import LabeledPairs, pair_cross_entropy
 
 
@@ -155,3 +157,30 @@ def test_the_ratio_starts_at_one_under_bf16_autocast():
         out = update_factorized(m, torch.optim.SGD(m.parameters(), lr=0.0), batch, cfg, np.random.default_rng(0), precision)
         assert abs(out["ppo/approx_kl"]) < 1e-9, (precision, out["ppo/approx_kl"])
         assert out["ppo/clipfrac"] == 0.0
+
+
+def test_encoding_each_distinct_frame_once_gives_the_same_outputs_and_gradients():
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (5, 16, 16, 3), dtype=np.uint8)
+    images = frames[rng.integers(0, 5, 40)]  # a rollout that revisits five states
+    mb = rng.permutation(40)[:24]
+    encode, rows = distinct_rows(mb, frame_ids(images))
+    assert len(encode) == len(set(frame_ids(images)[mb].tolist())) <= 5
+    np.testing.assert_array_equal(images[encode][rows], images[mb])
+
+    def loss_and_grads(model, use_rows):
+        model.zero_grad()
+        if use_rows:
+            logits, values = model.logits_and_value(torch.from_numpy(images[encode]), torch.from_numpy(rows))
+        else:
+            logits, values = model.logits_and_value(torch.from_numpy(images[mb]))
+        loss = torch.log_softmax(logits, -1)[..., 1].mean() + values.square().mean()
+        loss.backward()
+        return logits.detach(), values.detach(), [p.grad.clone() for p in model.parameters()]
+
+    model = _model()
+    once, every = loss_and_grads(model, True), loss_and_grads(model, False)
+    torch.testing.assert_close(once[0], every[0])
+    torch.testing.assert_close(once[1], every[1])
+    for g_once, g_every in zip(once[2], every[2]):
+        torch.testing.assert_close(g_once, g_every, rtol=1e-4, atol=1e-6)

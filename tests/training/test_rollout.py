@@ -72,3 +72,30 @@ def test_only_the_step_limit_is_bootstrapped_not_ezpoints_length_limit():
     outcomes = _plus_presses(RolloutRunner(vec, spec, seed=0, gamma=0.99), 3)
     assert [bool(done[0]) for done, _ in outcomes] == [False, False, True]
     assert outcomes[-1][1][0]  # the step limit: bootstrapped with V(final obs)
+
+
+def test_the_forward_cache_encodes_each_distinct_frame_once_per_rollout():
+    import torch
+
+    from training.model import ClassifierConfig, ConditionClassifier
+    from training.rollout import ForwardCache
+
+    torch.manual_seed(0)
+    model = ConditionClassifier(ClassifierConfig(vocab_size=3, image_size=16)).eval()
+    encoded = []
+
+    def forward(images):
+        encoded.append(len(images))
+        return model.logits_and_value(images)
+
+    cache = ForwardCache(forward, torch.device("cpu"))
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (4, 16, 16, 3), dtype=np.uint8)
+    with torch.inference_mode():
+        for step in range(6):
+            obs = frames[rng.integers(0, 4, 5)]
+            logits, values = cache(obs)
+            plain_logits, plain_values = model.logits_and_value(torch.from_numpy(obs))
+            torch.testing.assert_close(logits, plain_logits)
+            torch.testing.assert_close(values, plain_values)
+    assert sum(encoded) == 4  # every frame once, however often it came back

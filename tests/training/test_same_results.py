@@ -2,6 +2,11 @@
 bda000a gave (``same_results_bda000a.json``), before the episode loop, the greedy rule and the
 training settings were each written once.
 
+The BC run matches exactly. The CERL run's PPO rows match to 1e-5 relative (1e-6 absolute): since the update and
+the rollout encode each distinct frame once (``training.ppo.distinct_rows``,
+``training.rollout.ForwardCache``), the same loss is summed in another float order; its
+evaluations and final model's episodes still match exactly.
+
 The expected numbers were produced on an AMD EPYC in fp32 with one torch thread (the commands
 below); another CPU's float kernels may train another model, so a failure there is worth
 rerunning on the machine class that produced them before suspecting the code.
@@ -26,6 +31,10 @@ RUNS = {
 }
 
 
+def row_name(row: dict) -> str:
+    return f"{row['phase']} row, iteration {row.get('iteration', '-')}, epoch {row.get('epoch', '-')}"
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("run", list(RUNS))
 def test_a_run_gives_the_metrics_of_bda000a(tmp_path, run):
@@ -39,7 +48,10 @@ def test_a_run_gives_the_metrics_of_bda000a(tmp_path, run):
     expected = EXPECTED[run]["metrics"]
     assert [row["phase"] for row in got] == [row["phase"] for row in expected]
     for mine, theirs in zip(got, expected):
-        assert mine == theirs
+        assert mine.keys() == theirs.keys()
+        for key, value in theirs.items():
+            exact = run == "bc" or not isinstance(value, float) or key.startswith("eval/")
+            assert mine[key] == (value if exact else pytest.approx(value, rel=1e-5, abs=1e-6)), (row_name(mine), key)
 
     # the final model, played again by the one episode loop: one env or a pool, the same episodes
     import torch
