@@ -16,9 +16,16 @@ episodes get no bootstrap, nor does EZPoints' formula-length truncation (a dead 
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
+
+
+def frame_key(image: np.ndarray) -> bytes:
+    """A 16-byte digest of an image's bytes: equal for byte-equal images (BLAKE2b; a collision
+    is as likely as 2^-64 over 2^32 frames), and small enough to keep one per frame of a rollout."""
+    return hashlib.blake2b(np.ascontiguousarray(image).data, digest_size=16).digest()
 
 
 def frame_ids(images: np.ndarray) -> np.ndarray:
@@ -28,7 +35,7 @@ def frame_ids(images: np.ndarray) -> np.ndarray:
     rollout revisits states, and RL_b's rows repeat the image of a step once per decision).
     """
     ids: dict[bytes, int] = {}
-    return np.fromiter((ids.setdefault(image.tobytes(), len(ids)) for image in images),
+    return np.fromiter((ids.setdefault(frame_key(image), len(ids)) for image in images),
                        dtype=np.int64, count=len(images))
 
 

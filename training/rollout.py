@@ -30,7 +30,7 @@ import torch
 from cerl_deploy.tasks import make_env
 from cerl_deploy.executor import Executor, TickResult
 from cerl_deploy.tree import TreeSpec
-from training.buffers import DecisionBuffer, FactorizedBuffer
+from training.buffers import DecisionBuffer, FactorizedBuffer, frame_key
 from training.device import device_of
 from training.model import ConditionClassifier
 from training.precision import inference_threads
@@ -105,7 +105,7 @@ class ForwardCache:
     """``forward(images) -> (logits, values)`` on CPU tensors, computed once per distinct frame.
 
     Valid while the weights stay fixed: one rollout. A batch's new frames are encoded together
-    (each once); frames seen before in the rollout are looked up by their bytes.
+    (each once); frames seen before in the rollout are looked up by :func:`~training.buffers.frame_key`.
     """
 
     def __init__(self, forward, device: torch.device):
@@ -114,7 +114,7 @@ class ForwardCache:
         self.rows: dict[bytes, tuple[torch.Tensor, torch.Tensor]] = {}
 
     def __call__(self, images: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        keys = [image.tobytes() for image in images]
+        keys = [frame_key(image) for image in images]
         new = {key: i for i, key in enumerate(keys) if key not in self.rows}
         if new:
             logits, values = self.forward(torch.from_numpy(images[list(new.values())]).to(self.device))
