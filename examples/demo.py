@@ -34,6 +34,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="runs/demo", help="folder for everything the demo writes")
     parser.add_argument("--iterations", type=int, default=None, help="PPO iterations (default: the CPU profile's)")
+    parser.add_argument("--stop-at-success", type=float, default=None, metavar="PCT",
+                        help="stop the RL phase once --stop-evals evaluations in a row reach PCT %% success")
+    parser.add_argument("--stop-evals", type=int, default=None, metavar="K")
     args = parser.parse_args()
     out = Path(args.out)
     start = time.time()
@@ -41,6 +44,10 @@ def main() -> None:
     train = ["cerl-train", "--env", "frozenlake-4x4", "--method", "cerl", "--seed", "0", "--out", str(out / "train")]
     if args.iterations:
         train += ["--iterations", str(args.iterations)]
+    if args.stop_at_success is not None:
+        train += ["--stop-at-success", str(args.stop_at_success)]
+    if args.stop_evals is not None:
+        train += ["--stop-evals", str(args.stop_evals)]
     if (out / "train" / "config.json").exists():
         train.append("--resume")  # a second demo run continues (or reuses) the first one's training
     if not (out / "train" / "model.pt").exists():

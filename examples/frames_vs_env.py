@@ -43,11 +43,9 @@ def evaluate_frames_model(model_path: Path, tree: Path, image_size: int, episode
     return evaluate(model, TreeSpec.load(tree), "frozenlake-4x4", image_size, episodes, pool=1).metrics("")
 
 
-def label(frames: Path, tree: Path, url: str, budget: int, image_size: int, out: Path) -> float:
-    t0 = time.time()
+def label(frames: Path, tree: Path, url: str, budget: int, image_size: int, out: Path) -> None:
     run("-m", "training.label", str(frames), "--tree", str(tree), "--expert", "vlm", "--vlm-base-url", url,
         "--vlm-model", "oracle-echo", "--budget", str(budget), "--image-size", str(image_size), "--out", str(out), "--quiet")
-    return time.time() - t0
 
 
 def kept_episodes(env_run: Path) -> int:
