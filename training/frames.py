@@ -57,13 +57,14 @@ def main_frames(frames_dir: str, tree_path: str | None, quiet: bool, settings: d
 
 
 def load_labelled(frames_dir: Path, spec: TreeSpec):
-    """The labels of ``frames_dir`` as BC rows: one per labelled frame and query.
+    """The labels of ``frames_dir`` as BC rows: one per labelled frame and label of its image.
 
-    The store holds one label per distinct image and query. With ``frame_keys.jsonl`` (written by
-    ``cerl-label``) each frame showing a labelled image gets its rows, in frame order and, within a
-    frame, in the order the labels were bought (the tree's traversal): the rows BC in the env trains
-    on, where a state visited twice is two rows. A label whose image no listed frame shows (or a
-    folder without the list, from an older cerl-label) is one row. Returns ``(rows, labels)``.
+    The store holds one label per distinct image, query and source. With ``frame_keys.jsonl``
+    (written by ``cerl-label``) each labelled frame gets the labels of its image, in frame order
+    and, within a frame, in the order they were bought (the tree's traversal): the rows BC in the
+    env trains on, where a state visited twice is two rows. A label whose image no listed frame
+    shows (or a folder without the list, from an older cerl-label) is one row. Rows that repeat a
+    pair can fall on both sides of the 8:1:1 split, as in BC in the env. Returns ``(rows, labels)``.
     """
     from training.label import FRAME_KEYS, read_frame_keys
     from training.label_store import LabelStore
@@ -72,27 +73,30 @@ def load_labelled(frames_dir: Path, spec: TreeSpec):
     path = frames_dir / STORE
     if not path.exists():
         raise CerlError(f"{frames_dir}: no {STORE}; label the frames first (cerl-label FRAMES --tree T.json --out {frames_dir})")
-    by_key: dict[str, list] = {}
+    images: dict[str, np.ndarray] = {}  # one decoded image per distinct key
+    answers: dict[str, list[tuple[str, bool]]] = {}
     with LabelStore.open(path) as store:
         for row in store.iter_rows():
-            by_key.setdefault(LabelStore.image_key(row.image), []).append(row)
-    if not by_key:
+            key = LabelStore.image_key(row.image)
+            images.setdefault(key, row.image)
+            answers.setdefault(key, []).append((row.query, row.label))
+    if not answers:
         raise CerlError(f"{path}: no labels in the store")
+    unknown = sorted({q for labels in answers.values() for q, _ in labels} - set(spec.vocabulary))
+    if unknown:
+        raise CerlError(f"{path}: labels for {unknown[0]!r}, which is not a condition of {spec.source}")
+    shapes = sorted({image.shape for image in images.values()})
+    if len(shapes) > 1:
+        raise CerlError(f"{path}: images of {len(shapes)} shapes {shapes[:3]}; keep one label store per image size")
     keys_path = frames_dir / FRAME_KEYS
     frame_keys = [key for _, key in read_frame_keys(keys_path)] if keys_path.exists() else []
     shown = set(frame_keys)
-    rows = [row for key in frame_keys for row in by_key.get(key, ())]
-    rows += [row for key, labels in by_key.items() if key not in shown for row in labels]
-    unknown = sorted({row.query for row in rows} - set(spec.vocabulary))
-    if unknown:
-        raise CerlError(f"{path}: labels for {unknown[0]!r}, which is not a condition of {spec.source}")
-    shapes = sorted({row.image.shape for row in rows})
-    if len(shapes) > 1:
-        raise CerlError(f"{path}: images of {len(shapes)} shapes {shapes[:3]}; keep one label store per image size")
-    pairs = LabeledPairs(np.stack([row.image for row in rows]),
-                         np.array([spec.query_id(row.query) for row in rows], dtype=np.int64),
-                         np.array([row.label for row in rows], dtype=bool))
-    return pairs, sum(len(labels) for labels in by_key.values())
+    order = [key for key in frame_keys if key in answers] + [key for key in answers if key not in shown]
+    rows = [(key, query, label) for key in order for query, label in answers[key]]
+    pairs = LabeledPairs(np.empty((len(rows), *shapes[0]), np.uint8), np.empty(len(rows), np.int64), np.empty(len(rows), bool))
+    for i, (key, query, label) in enumerate(rows):
+        pairs.images[i], pairs.query_ids[i], pairs.labels[i] = images[key], spec.query_id(query), label
+    return pairs, sum(len(labels) for labels in answers.values())
 
 
 def train_on_frames(frames_dir: Path, spec: TreeSpec, settings: dict, progress: bool = True) -> dict:

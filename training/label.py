@@ -22,10 +22,11 @@ bought twice, so a rerun (after a crash, or with a larger ``--budget``) continue
 one stopped. ``DIR/label_report.json`` says what was bought, and with a VLM what it cost
 (``DIR/expert_usage.json`` sums over reruns).
 
-``DIR/frame_keys.jsonl`` lists each frame's file and image key (``file``, ``image_key``), merged over
-reruns: the store keeps one label per distinct image and query, and ``cerl-train --frames`` uses
-this list to train on one row per labelled frame, so that a state the log shows twice weighs
-twice, as it does in BC in the env.
+``DIR/frame_keys.jsonl`` lists each labelled frame's file and image key (``file``, ``image_key``):
+the frames whose labels are complete (or that an imported file labels), merged over reruns. The
+store keeps one label per distinct image, query and source, and ``cerl-train --frames`` uses this
+list to train on one row per labelled frame, so that a state the log shows twice weighs twice, as
+it does in BC in the env.
 
 ``--labels FILE`` imports annotators' labels instead: a CSV with the header ``frame,query,answer``
 or JSON lines ``{"frame": ..., "query": ..., "answer": ...}``; ``answer`` is true/false, yes/no or
@@ -85,8 +86,9 @@ def pending_queries(executor: Executor, answers: dict[int, bool]) -> int | None:
 
 
 def label_frames(frames: Frames, spec: TreeSpec, session: LabelingSession, queries: str = "visited",
-                 parallel: int = 1) -> dict:
-    """Buy the labels of ``frames`` (see the module docstring); returns counts for the report."""
+                 parallel: int = 1, labelled: list[int] | None = None) -> dict:
+    """Buy the labels of ``frames`` (see the module docstring); returns counts for the report.
+    ``labelled`` gets the index of every frame whose labels are complete, in frame order."""
     vocabulary = spec.vocabulary
     executor = Executor(spec)
     answers: list[dict[int, bool]] = [{} for _ in frames.names]
@@ -126,6 +128,8 @@ def label_frames(frames: Frames, spec: TreeSpec, session: LabelingSession, queri
             else:
                 still.append(frame)
         active = still
+    if labelled is not None:
+        labelled += [i for i, complete in enumerate(done) if complete]
     return {"frames": len(frames.names), "frames_labelled": sum(done),
             "labels_asked": sum(len(a) for a in answers), "stopped_by_budget": out_of_budget}
 
@@ -166,8 +170,10 @@ def parse_answer(value: object, where: str) -> bool:
     raise CerlError(f"{where}: answer {value!r} is not true/false, yes/no or 1/0")
 
 
-def import_labels(path: Path, frames: Frames, spec: TreeSpec, store: LabelStore, source: str) -> int:
-    """Check every row, then store them all (one transaction); returns the rows newly stored."""
+def import_labels(path: Path, frames: Frames, spec: TreeSpec, store: LabelStore, source: str,
+                  labelled: list[int] | None = None) -> int:
+    """Check every row, then store them all (one transaction); returns the rows newly stored.
+    ``labelled`` gets the index of every frame the file labels, in frame order."""
     index = frames.index()
     requests, answers = [], []
     for number, frame, query, answer in read_label_rows(path):
@@ -182,33 +188,36 @@ def import_labels(path: Path, frames: Frames, spec: TreeSpec, store: LabelStore,
     before = store.count(source)
     if requests:
         store.add_many(requests, answers, source)
+    if labelled is not None:
+        labelled += sorted({request.episode for request in requests})
     return store.count(source) - before
 
 
 # --- the command ----------------------------------------------------------------------------------
 def read_frame_keys(path: Path) -> list[tuple[str, str]]:
     """``(file, image key)`` per line of a ``frame_keys.jsonl``."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise CerlError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     entries = []
-    for number, row in jsonl_rows(path.read_text(encoding="utf-8"), path):
+    for number, row in jsonl_rows(text, path):
         if not (isinstance(row, dict) and isinstance(row.get("file"), str) and isinstance(row.get("image_key"), str)):
             raise CerlError(f"{path}:{number}: expected {{\"file\": ..., \"image_key\": ...}}")
         entries.append((row["file"], row["image_key"]))
     return entries
 
 
-def record_frame_keys(out: Path, frames: Frames) -> None:
-    """Add the frames' (file, image key) pairs to ``OUT/frame_keys.jsonl`` (new ones last; the
-    file is replaced whole, so an interrupted write leaves the old list)."""
+def record_frame_keys(out: Path, frames: Frames, labelled: list[int]) -> None:
+    """List the ``labelled`` frames' (file, image key) in ``OUT/frame_keys.jsonl``. Frames already
+    listed keep their place (a file whose image changed takes its new key); new ones come last.
+    The file is replaced whole, so an interrupted write leaves the old list."""
     path = out / FRAME_KEYS
-    entries = read_frame_keys(path) if path.exists() else []
-    known = set(entries)
-    for name, image in zip(frames.names, frames.images):
-        entry = (str(name), LabelStore.image_key(image))
-        if entry not in known:
-            known.add(entry)
-            entries.append(entry)
+    entries = dict(read_frame_keys(path)) if path.exists() else {}
+    for i in labelled:
+        entries[str(frames.names[i])] = LabelStore.image_key(frames.images[i])
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(json.dumps({"file": f, "image_key": k}) + "\n" for f, k in entries), encoding="utf-8")
+    tmp.write_text("".join(json.dumps({"file": f, "image_key": k}) + "\n" for f, k in entries.items()), encoding="utf-8")
     tmp.replace(path)
 
 
@@ -276,8 +285,9 @@ def main(frames_path, tree_path, out, expert, labels_path, source, budget, queri
     if labels_path is not None:
         with LabelStore.open(out / STORE) as store:
             _check_folder(out, config)
-            record_frame_keys(out, frames)
-            added = import_labels(Path(labels_path), frames, spec, store, source)
+            named: list[int] = []
+            added = import_labels(Path(labels_path), frames, spec, store, source, named)
+            record_frame_keys(out, frames, named)
             total = store.count(source)
         report = {"source": source, "imported": added, "labels_in_store": total, "frames": len(frames.names),
                   "wall_time_s": round(time.time() - t0, 3)}
@@ -309,13 +319,14 @@ def _buy(frames: Frames, spec: TreeSpec, out: Path, config: dict, vlm, seed: int
     try:
         with LabelStore.open(out / STORE) as store:
             _check_folder(out, config)
-            record_frame_keys(out, frames)
             session = LabelingSession(expert, store, budget)
             spent_before = session.spent
             bar = progress_bar(budget, "labels", quiet, unit="label", initial=min(spent_before, budget))
             session.on_bought = lambda spent: bar.update(spent - bar.n)
             try:
-                counts = label_frames(frames, spec, session, queries, parallel=vlm.concurrency)
+                labelled: list[int] = []
+                counts = label_frames(frames, spec, session, queries, parallel=vlm.concurrency, labelled=labelled)
+                record_frame_keys(out, frames, labelled)
             except ExpertUnavailable as exc:
                 bar.close()
                 save_usage()

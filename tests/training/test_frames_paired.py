@@ -72,7 +72,7 @@ def test_frames_of_the_env_runs_episodes_give_its_rows_and_its_model(tmp_path):
     assert all(torch.equal(env_weights[k], frames_weights[k]) for k in env_weights)
 
 
-def test_frame_keys_merge_over_reruns_and_weigh_repeated_frames(tmp_path):
+def test_frame_keys_list_the_labelled_frames_and_weigh_repeated_ones(tmp_path):
     from PIL import Image
 
     frames = tmp_path / "frames"
@@ -80,10 +80,11 @@ def test_frame_keys_merge_over_reruns_and_weigh_repeated_frames(tmp_path):
     tree = str(TREES.parent / "custom_task" / "tree.json")
     spec = TreeSpec.load(tree)
     query = spec.vocabulary[0]
-    for name, value in [("a.png", 10), ("b.png", 200), ("c.png", 10)]:  # c shows a's image again
+    # c shows a's image again; d shows b's image but no label names it
+    for name, value in [("a.png", 10), ("b.png", 200), ("c.png", 10), ("d.png", 200)]:
         Image.fromarray(np.full((8, 8, 3), value, np.uint8)).save(frames / name)
     labels = tmp_path / "labels.csv"
-    labels.write_text(f"frame,query,answer\na.png,{query},yes\nb.png,{query},no\n")
+    labels.write_text(f"frame,query,answer\na.png,{query},yes\nb.png,{query},no\nc.png,{query},yes\n")
     out = tmp_path / "lab"
     for _ in range(2):  # a rerun lists no frame twice
         result = CliRunner().invoke(label_main, [str(frames), "--tree", tree, "--labels", str(labels), "--image-size", "8",
@@ -91,9 +92,19 @@ def test_frame_keys_merge_over_reruns_and_weigh_repeated_frames(tmp_path):
         assert result.exit_code == 0, result.output
     assert [f for f, _ in read_frame_keys(out / FRAME_KEYS)] == ["a.png", "b.png", "c.png"]
     pairs, n_labels = load_labelled(out, spec)
-    assert n_labels == 2 and len(pairs) == 3
+    assert n_labels == 2 and len(pairs) == 3  # c's label is a's, stored once, trained on twice
     assert pairs.labels.tolist() == [True, False, True] and (pairs.images[:, 0, 0, 0] == [10, 200, 10]).all()
-    (out / FRAME_KEYS).write_text('{"file": "a.png"}\n')
-    result = CliRunner().invoke(train_main, ["--frames", str(out), "--tree", tree, "--method", "bc", "--quiet",
-                                             "--out", str(tmp_path / "run")])
-    assert result.exit_code == 2 and "frame_keys.jsonl:1: expected" in result.output and "Traceback" not in result.output
+
+    refused = tmp_path / "refused.csv"  # a file refused on its last row lists none of its frames
+    refused.write_text(f"frame,query,answer\nd.png,{query},no\nd.png,Is it raining?,no\n")
+    result = CliRunner().invoke(label_main, [str(frames), "--tree", tree, "--labels", str(refused), "--image-size", "8",
+                                             "--out", str(out)])
+    assert result.exit_code == 2 and "refused.csv:3" in result.output
+    assert [f for f, _ in read_frame_keys(out / FRAME_KEYS)] == ["a.png", "b.png", "c.png"]
+
+    for content, message in [(b'{"file": "a.png"}\n', "frame_keys.jsonl:1: expected"),
+                             (b"\xff\xfe\n", "frame_keys.jsonl: not UTF-8 text")]:
+        (out / FRAME_KEYS).write_bytes(content)
+        result = CliRunner().invoke(train_main, ["--frames", str(out), "--tree", tree, "--method", "bc", "--quiet",
+                                                 "--out", str(tmp_path / "run")])
+        assert result.exit_code == 2 and message in result.output and "Traceback" not in result.output

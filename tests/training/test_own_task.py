@@ -15,7 +15,7 @@ from tests.helpers.fake_vlm_server import FakeVLMServer
 from training.cli import main as train_main
 from cerl_deploy.experts.base import ExpertAnswer
 from training.experts import LabelingSession
-from training.label import label_frames
+from training.label import FRAME_KEYS, label_frames, read_frame_keys
 from training.label import main as label_main
 from training.label_store import LabelStore
 from tests.helpers.trees import TREES
@@ -147,6 +147,9 @@ def test_cerl_label_with_a_vlm_resumes_without_paying_twice(tmp_path):
         first = label(6)
         assert first.exit_code == 0, first.output
         assert "6 labels bought now, 6 of 6 spent" in first.output and "expert cost" in first.output
+        done = json.loads((tmp_path / "lab" / "label_report.json").read_text())["frames_labelled"]
+        assert 0 < done < len(list((tmp_path / "frames").glob("*.png")))  # the budget stopped it part-way
+        assert len(read_frame_keys(tmp_path / "lab" / FRAME_KEYS)) == done  # only the frames labelled are listed
         requests = len(server.exchanges)
         again = label(6)
         assert "0 labels bought now" in again.output and len(server.exchanges) == requests
