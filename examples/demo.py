@@ -1,9 +1,10 @@
 """The whole pipeline on FrozenLake 4x4, with the ground-truth oracle as the expert (no API key).
 
-    python examples/demo.py [--out runs/demo] [--iterations N]
+    python examples/demo.py [--out runs/demo] [--iterations N] [--full]
 
 1. ``cerl-train``: CERL (BC init on 1,000 oracle labels, then PPO over the tree with ER 0.1),
-   CPU profile;
+   CPU profile, stopping once four evaluations in a row (20 iterations) reach 100% success
+   (``--stop-at-success 100 --stop-evals 4``; ``--full`` runs all the profile's iterations);
 2. ``cerl-export``: the checkpoint to a verified ONNX model, bundled with the tree and vocabulary;
 3. ``cerl-run``: the bundle on the 100 fixed evaluation episodes, with latency profiling, a Chrome
    trace and a rerun recording of every decision;
@@ -34,9 +35,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="runs/demo", help="folder for everything the demo writes")
     parser.add_argument("--iterations", type=int, default=None, help="PPO iterations (default: the CPU profile's)")
-    parser.add_argument("--stop-at-success", type=float, default=None, metavar="PCT",
+    parser.add_argument("--stop-at-success", type=float, default=100.0, metavar="PCT",
                         help="stop the RL phase once --stop-evals evaluations in a row reach PCT %% success")
-    parser.add_argument("--stop-evals", type=int, default=None, metavar="K")
+    parser.add_argument("--stop-evals", type=int, default=4, metavar="K")
+    parser.add_argument("--full", action="store_true", help="no early stop: all the profile's PPO iterations")
     args = parser.parse_args()
     out = Path(args.out)
     start = time.time()
@@ -44,10 +46,8 @@ def main() -> None:
     train = ["cerl-train", "--env", "frozenlake-4x4", "--method", "cerl", "--seed", "0", "--out", str(out / "train")]
     if args.iterations:
         train += ["--iterations", str(args.iterations)]
-    if args.stop_at_success is not None:
-        train += ["--stop-at-success", str(args.stop_at_success)]
-    if args.stop_evals is not None:
-        train += ["--stop-evals", str(args.stop_evals)]
+    if not args.full:
+        train += ["--stop-at-success", f"{args.stop_at_success:g}", "--stop-evals", str(args.stop_evals)]
     if (out / "train" / "config.json").exists():
         train.append("--resume")  # a second demo run continues (or reuses) the first one's training
     if not (out / "train" / "model.pt").exists():
