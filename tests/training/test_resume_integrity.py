@@ -132,13 +132,19 @@ def _wait_for(predicate, timeout):
     return False
 
 
+def _default_sigint() -> None:
+    """In the child: a shell's background job (`pytest ... &`) starts with SIGINT ignored, and
+    Python then installs no KeyboardInterrupt handler; restore the default whatever ran pytest."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_cerl_train_stops_on_a_signal_within_seconds_and_resumes(tmp_path, sig):
     out = tmp_path / "run"
     args = [*TINY, "--method", "rl_f", "--iterations", "12"]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen([sys.executable, "-m", "training.cli", "--out", str(out), *args], cwd=ROOT, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
     try:
         assert _wait_for(lambda: (out / "state.pt").exists(), 120), proc.communicate(timeout=5)
         proc.send_signal(sig)
@@ -171,7 +177,8 @@ def test_cerl_run_on_sigint_reports_the_finished_episodes(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen([sys.executable, "-m", "cerl_deploy.cli.run", "--tree", str(tree), "--env", "numberline",
                              "--image-size", "16", "--episodes", "1000000", "--json", str(tmp_path / "r.json")],
-                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_default_sigint)
     try:
         time.sleep(4)  # imports, then episodes of a few milliseconds each
         proc.send_signal(signal.SIGINT)
