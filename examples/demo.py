@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 BIN = Path(sys.executable).parent
+STOP_WHEN_DONE = ["--stop-at-success", "100", "--stop-evals", "4"]  # four evaluations in a row (20 iterations)
 
 
 def run(*command: str) -> None:
@@ -35,9 +36,6 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="runs/demo", help="folder for everything the demo writes")
     parser.add_argument("--iterations", type=int, default=None, help="PPO iterations (default: the CPU profile's)")
-    parser.add_argument("--stop-at-success", type=float, default=100.0, metavar="PCT",
-                        help="stop the RL phase once --stop-evals evaluations in a row reach PCT %% success")
-    parser.add_argument("--stop-evals", type=int, default=4, metavar="K")
     parser.add_argument("--full", action="store_true", help="no early stop: all the profile's PPO iterations")
     args = parser.parse_args()
     out = Path(args.out)
@@ -47,7 +45,7 @@ def main() -> None:
     if args.iterations:
         train += ["--iterations", str(args.iterations)]
     if not args.full:
-        train += ["--stop-at-success", f"{args.stop_at_success:g}", "--stop-evals", str(args.stop_evals)]
+        train += STOP_WHEN_DONE
     if (out / "train" / "config.json").exists():
         train.append("--resume")  # a second demo run continues (or reuses) the first one's training
     if not (out / "train" / "model.pt").exists():

@@ -77,9 +77,8 @@ def load_labelled(frames_dir: Path, spec: TreeSpec):
     answers: dict[str, list[tuple[str, bool]]] = {}
     with LabelStore.open(path) as store:
         for row in store.iter_rows():
-            key = LabelStore.image_key(row.image)
-            images.setdefault(key, row.image)
-            answers.setdefault(key, []).append((row.query, row.label))
+            images.setdefault(row.image_key, row.image)
+            answers.setdefault(row.image_key, []).append((row.query, row.label))
     if not answers:
         raise CerlError(f"{path}: no labels in the store")
     unknown = sorted({q for labels in answers.values() for q, _ in labels} - set(spec.vocabulary))

@@ -92,6 +92,7 @@ class LabelRow:
     episode: int
     step: int
     created: float
+    image_key: str  # images.key (:meth:`LabelStore.image_key` of ``image``)
 
 
 class LabelStore:
@@ -253,10 +254,10 @@ class LabelStore:
     def iter_rows(self, source: str | None = None) -> Iterator[LabelRow]:
         """Every stored label in insertion order, with its image and provenance."""
         columns = ("labels.id, height, width, pixels, query, label, source, raw, context, "
-                   "episode, step, created")
-        for id_, h, w, pixels, query, label, src, raw, context, episode, step, created in self._select(columns, source):
+                   "episode, step, created, image_key")
+        for id_, h, w, pixels, query, label, src, raw, context, episode, step, created, key in self._select(columns, source):
             image = np.frombuffer(pixels, np.uint8).reshape(h, w, 3)
-            yield LabelRow(id_, image, query, bool(label), src, raw, context, episode, step, created)
+            yield LabelRow(id_, image, query, bool(label), src, raw, context, episode, step, created, key)
 
     def dataset(self, source: str | None = None) -> tuple[np.ndarray, list[str], np.ndarray]:
         """D_sup as arrays: ``(images uint8 [N, H, W, 3], queries, labels bool [N])``.

@@ -148,13 +148,13 @@ def test_cli_diagnoses_a_frames_run_in_the_env_given(tmp_path, bc_run):
         rows = list(store.iter_rows())
     images = {}
     for row in rows:
-        images.setdefault(LabelStore.image_key(row.image), row.image)
+        images.setdefault(row.image_key, row.image)
     names = {key: f"{i:03d}.png" for i, key in enumerate(images)}
     for key, image in images.items():
         Image.fromarray(image).save(frames / names[key])
     csv = tmp_path / "labels.csv"
     csv.write_text("frame,query,answer\n" + "".join(
-        f"{names[LabelStore.image_key(r.image)]},{r.query},{'true' if r.label else 'false'}\n" for r in rows))
+        f"{names[r.image_key]},{r.query},{'true' if r.label else 'false'}\n" for r in rows))
     tree = str(default_tree("numberline"))
     runner = CliRunner()
     assert runner.invoke(label_main, [str(frames), "--tree", tree, "--labels", str(csv), "--image-size", "0",

@@ -61,6 +61,7 @@ def test_dataset_round_trips_real_observations(store):
     assert np.array_equal(first.image, requests[0].image)
     assert (first.query, first.source, first.raw) == (requests[0].query, "oracle", "raw 0")
     assert (first.episode, first.step) == (0, 0) and first.context.startswith("Number line from 0 to 5.")
+    assert all(row.image_key == store.image_key(row.image) for row in store.iter_rows())
 
 
 def test_same_image_and_query_is_stored_once_and_first_label_wins(store):
