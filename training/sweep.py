@@ -7,7 +7,9 @@ Each trial is one ``training.table`` row, i.e. a ``cerl-train`` run, in its own 
 ``OUT/<task>/<row>/seed<k>`` (the layout of ``training.compare``). Rows are named as in
 ``training.table.ROWS`` (or by their folder name, e.g. ``init_bc_rl_f_er_0_1_cerl``; ``CERL`` is
 short for that row; ``all`` is every row); the training options are those of ``training.table`` and
-``training.compare``, plus ``--budget``, ``--rollout-steps``, ``--eval-episodes`` and ``--sup-epochs``.
+``training.compare``, plus ``--rollout-steps``, ``--eval-episodes`` and ``--sup-epochs``. ``--budget``
+(repeatable) adds the label budget as a grid axis, each run in ``OUT/<task>/<row>/budget<B>/seed<k>``,
+and the tables and ``budgets.png`` then show success and decision accuracy against the budget.
 
 Resume: the run folders are the sweep's state. A run whose ``report.json`` exists is finished and
 is not submitted again (its settings are checked against the sweep's); every other run is a trial,
@@ -115,12 +117,14 @@ def resolve_rows(names: tuple[str, ...]) -> list[str]:
 
 @dataclass(frozen=True)
 class Trial:
-    """One (task, row, seed) run and where it lives."""
+    """One (task, row, budget, seed) run and where it lives."""
 
     task: str
     row: str
     seed: int
     folder: Path
+    budget: int | None = None
+    """Expert labels; None: the profile's (or the sweep's ``budget`` setting)."""
 
     @property
     def finished(self) -> bool:
@@ -128,11 +132,19 @@ class Trial:
 
     @property
     def name(self) -> str:
-        return f"{self.task} / {self.row} / seed {self.seed}"
+        budget = "" if self.budget is None else f" / {self.budget} labels"
+        return f"{self.task} / {self.row}{budget} / seed {self.seed}"
 
 
-def plan(out: Path, tasks, rows, seeds) -> list[Trial]:
-    return [Trial(task, row, seed, out / task / slug(row) / f"seed{seed}") for task in tasks for row in rows for seed in seeds]
+def plan(out: Path, tasks, rows, seeds, budgets=(None,)) -> list[Trial]:
+    """The trials in submission order; a run given a budget lives in ``<row>/budget<B>/seed<k>``."""
+    return [Trial(task, row, seed, trial_folder(out, task, row, seed, budget), budget)
+            for task in tasks for row in rows for budget in budgets for seed in seeds]
+
+
+def trial_folder(out: Path, task: str, row: str, seed: int, budget: int | None = None) -> Path:
+    row_folder = out / task / slug(row)
+    return (row_folder if budget is None else row_folder / f"budget{budget}") / f"seed{seed}"
 
 
 def run_trial(config: dict) -> None:
@@ -142,20 +154,22 @@ def run_trial(config: dict) -> None:
     from training.table import run_row
 
     report = run_row(config["task"], config["row"], Path(config["folder"]), config["seed"], config["profile"],
-                     config["threads"], progress=False, **config["overrides"])
+                     config["threads"], progress=False, **_with_budget(config["overrides"], config.get("budget")))
     tune.report({k: report[k] for k in ("success_rate", "decision_accuracy", "labels_spent")})
 
 
-def sweep(out: str | Path, tasks, rows, seeds, profile: str = "cpu", *, cpus_per_trial: float = 1,
+def sweep(out: str | Path, tasks, rows, seeds, profile: str = "cpu", *, budgets=(None,), cpus_per_trial: float = 1,
           gpus_per_trial: float = 0, address: str | None = None, num_cpus: int | None = None,
           verbose: int = 1, **overrides) -> tuple[dict, list[str]]:
     """Run every unfinished trial on Ray Tune, then tabulate every finished one.
 
-    Returns the summary (what ``sweep.json`` holds) and one line per trial that failed. Uses the
-    Ray that is already initialised in this process, else starts one (``address``: joins a cluster).
+    ``budgets``: one grid axis of expert-label budgets (``None``: the profile's, or ``budget`` among
+    the overrides, in the folder layout without a budget level). Returns the summary (what
+    ``sweep.json`` holds) and one line per trial that failed. Uses the Ray that is already
+    initialised in this process, else starts one (``address``: joins a cluster).
     """
     out = Path(out).resolve()  # Tune runs each trial in its own working directory
-    trials = plan(out, tasks, rows, seeds)
+    trials = plan(out, tasks, rows, seeds, budgets)
     threads = max(1, int(cpus_per_trial))
     for t in trials:  # a finished run with other settings stops the sweep before anything runs
         if t.finished:
@@ -168,13 +182,20 @@ def sweep(out: str | Path, tasks, rows, seeds, profile: str = "cpu", *, cpus_per
     write_text(out / "sweep.md", markdown(summary) + "\n")
     if summary["runs"]:
         plot(summary, out / "sweep.png")
+    if summary["budget_curves"]:
+        plot_budgets(summary, out / "budgets.png")
     return summary, failures
+
+
+def _with_budget(overrides: dict, budget: int | None) -> dict:
+    return overrides if budget is None else {**overrides, "budget": budget}
 
 
 def _check_finished(trial: Trial, profile: str, threads: int, overrides: dict) -> None:
     from training.table import run_row
 
-    run_row(trial.task, trial.row, trial.folder, trial.seed, profile, threads, progress=False, **overrides)
+    run_row(trial.task, trial.row, trial.folder, trial.seed, profile, threads, progress=False,
+            **_with_budget(overrides, trial.budget))
 
 
 def _run_on_ray(out: Path, todo: list[Trial], profile, threads, cpus_per_trial, gpus_per_trial, address, num_cpus,
@@ -195,8 +216,8 @@ def _run_on_ray(out: Path, todo: list[Trial], profile, threads, cpus_per_trial, 
         overrides = {**overrides, "device": "cuda"}
     try:
         # one grid axis over the trials themselves (not a product of tasks x rows x seeds): only the unfinished ones
-        space = {"trial": tune.grid_search([{"task": t.task, "row": t.row, "seed": t.seed, "folder": str(t.folder)}
-                                            for t in todo])}
+        space = {"trial": tune.grid_search([{"task": t.task, "row": t.row, "seed": t.seed, "budget": t.budget,
+                                             "folder": str(t.folder)} for t in todo])}
         trainable = tune.with_resources(
             tune.with_parameters(cerl_trial, profile=profile, threads=threads, overrides=overrides),
             {"cpu": cpus_per_trial, "gpu": gpus_per_trial})
@@ -215,7 +236,8 @@ def _run_on_ray(out: Path, todo: list[Trial], profile, threads, cpus_per_trial, 
         for result in results:
             if result.error is not None:
                 t = result.config["trial"]
-                failures.append(f"{t['task']} / {t['row']} / seed {t['seed']}: {_last_line(result.error)}")
+                name = Trial(t["task"], t["row"], t["seed"], Path(t["folder"]), t.get("budget")).name
+                failures.append(f"{name}: {_last_line(result.error)}")
         return failures
     finally:
         if started:
@@ -229,7 +251,8 @@ def cerl_trial(config: dict, profile: str, threads: int, overrides: dict) -> Non
 
 def _trial_name(trial) -> str:
     t = trial.config["trial"]
-    return f"{t['task']}-{slug(t['row'])}-seed{t['seed']}"
+    budget = "" if t.get("budget") is None else f"-budget{t['budget']}"
+    return f"{t['task']}-{slug(t['row'])}{budget}-seed{t['seed']}"
 
 
 def _train_fields() -> set[str]:
@@ -258,24 +281,38 @@ def summarize(trials: list[Trial]) -> dict:
         r = read_json(t.folder / "report.json")
         episodes = int(r["eval_episodes"])
         low, high = wilson_interval(successes_of(r["success_rate"], episodes), episodes)
-        run = {"task": t.task, "row": t.row, "seed": t.seed, "folder": str(t.folder), "success_rate": r["success_rate"],
-               "success_ci95": [low, high], "eval_episodes": episodes, "decision_accuracy": r["decision_accuracy"],
-               "labels_spent": r["labels_spent"], "wall_time_s": r.get("wall_time_s")}
+        run = {"task": t.task, "row": t.row, "budget": _budget_of(t), "seed": t.seed, "folder": str(t.folder),
+               "success_rate": r["success_rate"], "success_ci95": [low, high], "eval_episodes": episodes,
+               "decision_accuracy": r["decision_accuracy"], "labels_spent": r["labels_spent"],
+               "wall_time_s": r.get("wall_time_s")}
         runs.append(run)
-        groups.setdefault((t.task, t.row), []).append(run)
-    return {"runs": runs, "rows": [_group(task, row, rs) for (task, row), rs in groups.items()],
+        groups.setdefault((t.task, t.row, run["budget"]), []).append(run)
+    rows = [_group(task, row, budget, rs) for (task, row, budget), rs in groups.items()]
+    return {"runs": runs, "rows": rows, "budget_curves": _budget_curves(rows),
             "paper_episodes": PAPER_EPISODES, "not_reproduced": NOT_REPRODUCED}
 
 
-def _group(task: str, row: str, runs: list[dict]) -> dict:
+def _budget_of(trial: Trial) -> int | None:
+    """The run's label budget: the sweep's, else the one its config.json resolved (the profile's)."""
+    from training.run_files import read_json
+
+    if trial.budget is not None:
+        return trial.budget
+    config = trial.folder / "config.json"
+    return read_json(config).get("budget") if config.exists() else None
+
+
+def _group(task: str, row: str, budget: int | None, runs: list[dict]) -> dict:
     rates = [r["success_rate"] for r in runs]
     s = seed_summary(rates, bounds=(0.0, 1.0))
     pooled = pooled_wilson(rates, [r["eval_episodes"] for r in runs])
     ours = pooled if math.isnan(s.low) else (min(s.low, pooled[0]), max(s.high, pooled[1]))
-    group = {"task": task, "row": row, "seeds": [r["seed"] for r in runs], "mean": s.mean,
+    accuracy = seed_summary([r["decision_accuracy"] for r in runs], bounds=(0.0, 1.0))
+    group = {"task": task, "row": row, "budget": budget, "seeds": [r["seed"] for r in runs], "mean": s.mean,
              "std": None if math.isnan(s.std) else s.std, "t_ci95": None if math.isnan(s.low) else [s.low, s.high],
              "pooled_wilson_ci95": list(pooled), "ci95": list(ours),
-             "decision_accuracy_mean": sum(r["decision_accuracy"] for r in runs) / len(runs),
+             "decision_accuracy_mean": accuracy.mean,
+             "decision_accuracy_t_ci95": None if math.isnan(accuracy.low) else [accuracy.low, accuracy.high],
              "labels_spent_mean": sum(r["labels_spent"] for r in runs) / len(runs)}
     paper = PAPER_TABLE1.get(row, {}).get(task)
     if paper is not None:
@@ -285,23 +322,41 @@ def _group(task: str, row: str, runs: list[dict]) -> dict:
     return group
 
 
+def _budget_curves(groups: list[dict]) -> list[dict]:
+    """Per (task, row) swept over two or more budgets: its groups in budget order (the paper's Figure 3)."""
+    by_row = {}
+    for g in groups:
+        by_row.setdefault((g["task"], g["row"]), []).append(g)
+    return [{"task": task, "row": row, "points": sorted(gs, key=lambda g: g["budget"])}
+            for (task, row), gs in by_row.items() if len(gs) > 1 and all(g["budget"] is not None for g in gs)]
+
+
 def _percent(x: float | None, digits: int = 1) -> str:
     return "-" if x is None else f"{100 * x:.{digits}f}"
 
 
 def markdown(summary: dict) -> str:
+    """``sweep.md``: the runs, the rows over seeds beside the paper's Table 1, and (for a sweep over
+    budgets) success and decision accuracy against the budget. A budget column appears when the
+    runs have more than one budget."""
+    by_budget = len({r["budget"] for r in summary["runs"]}) > 1
+    head, rule = ("budget | ", "---|") if by_budget else ("", "")
+
+    def budget_cell(item: dict) -> str:
+        return f"{item['budget']} | " if by_budget else ""
+
     lines = ["### Runs", "",
-             "| task | Table 1 row | seed | success % [95% CI, Wilson] | decision accuracy % | labels | wall time (s) |",
-             "|---|---|---|---|---|---|---|"]
+             f"| task | Table 1 row | {head}seed | success % [95% CI, Wilson] | decision accuracy % | labels | wall time (s) |",
+             f"|---|---|{rule}---|---|---|---|---|"]
     for r in summary["runs"]:
         wall = "-" if r["wall_time_s"] is None else f"{r['wall_time_s']:.0f}"
-        lines.append(f"| {r['task']} | {r['row']} | {r['seed']} | {_percent(r['success_rate'])} "
+        lines.append(f"| {r['task']} | {r['row']} | {budget_cell(r)}{r['seed']} | {_percent(r['success_rate'])} "
                      f"{format_percent_interval(*r['success_ci95'])} | {_percent(r['decision_accuracy'], 2)} | "
                      f"{r['labels_spent']} | {wall} |")
     lines += ["", "### Over seeds, beside the paper's Table 1", "",
-              "| task | Table 1 row | seeds | success % mean ± std | 95% CI (t, seeds) | 95% CI (Wilson, pooled) "
+              f"| task | Table 1 row | {head}seeds | success % mean ± std | 95% CI (t, seeds) | 95% CI (Wilson, pooled) "
               f"| paper % [95% CI, Wilson, {summary['paper_episodes']} ep.] | vs paper |",
-              "|---|---|---|---|---|---|---|---|"]
+              f"|---|---|{rule}---|---|---|---|---|---|"]
     notes = []
     for g in summary["rows"]:
         spread = "" if g["std"] is None else f" ± {100 * g['std']:.1f}"
@@ -314,11 +369,24 @@ def markdown(summary: dict) -> str:
                 notes.append(summary["not_reproduced"][g["row"]])
         else:
             paper, verdict = "-", "-"
-        lines.append(f"| {g['task']} | {g['row']} | {len(g['seeds'])} | {100 * g['mean']:.1f}{spread} | {t_ci} | "
-                     f"{format_percent_interval(*g['pooled_wilson_ci95'])} | {paper} | {verdict} |")
+        lines.append(f"| {g['task']} | {g['row']} | {budget_cell(g)}{len(g['seeds'])} | {100 * g['mean']:.1f}{spread} | "
+                     f"{t_ci} | {format_percent_interval(*g['pooled_wilson_ci95'])} | {paper} | {verdict} |")
     lines += ["", "`differs`: the paper's interval and ours (the wider of the two CIs) do not overlap."]
     if notes:
         lines.append(f"† {notes[0]}.")
+    if summary.get("budget_curves"):
+        lines += ["", "### Against the label budget", "",
+                  "| task | Table 1 row | budget | seeds | success % mean [95% CI] | decision accuracy % mean [95% CI, t] |",
+                  "|---|---|---|---|---|---|"]
+        for curve in summary["budget_curves"]:
+            for g in curve["points"]:
+                accuracy_ci = ("" if g["decision_accuracy_t_ci95"] is None
+                               else " " + format_percent_interval(*g["decision_accuracy_t_ci95"]))
+                lines.append(f"| {g['task']} | {g['row']} | {g['budget']} | {len(g['seeds'])} | "
+                             f"{100 * g['mean']:.1f} {format_percent_interval(*g['ci95'])} | "
+                             f"{100 * g['decision_accuracy_mean']:.2f}{accuracy_ci} |")
+        lines += ["", "Success: the wider of the t interval over seeds and the pooled Wilson interval; decision "
+                  "accuracy: the t interval over seeds (none for one seed)."]
     return "\n".join(lines)
 
 
@@ -335,23 +403,28 @@ def sweep_figure(summary: dict):
     """Per task: each seed's success (dots), our 95% interval (bar), the paper's value (red x); on
     BlackJack also the exact win rates of the oracle tree and of the best policy (dashed lines).
     Each panel's title says how many seeds its rows have; a row of one seed is labelled so, as its
-    interval is then the Wilson one over that seed's episodes, not a spread over seeds."""
+    interval is then the Wilson one over that seed's episodes, not a spread over seeds. A sweep over
+    budgets has one line per row and budget."""
     from training.plots import seeds_text  # first: it selects the headless backend
 
     import matplotlib.pyplot as plt
 
+    by_budget = len({g.get("budget") for g in summary["rows"]}) > 1
+    order = {row: i for i, row in enumerate(ROWS)}
+    keys = sorted({(g["row"], g.get("budget")) for g in summary["rows"]},
+                  key=lambda k: (order.get(k[0], len(order)), -1 if k[1] is None else k[1]))
     tasks = list(dict.fromkeys(g["task"] for g in summary["rows"]))
-    rows = [r for r in ROWS if any(g["row"] == r for g in summary["rows"])]
-    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks) + 2.5, 0.5 * len(rows) + 1.6), dpi=110,
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks) + 2.5, 0.5 * len(keys) + 1.6), dpi=110,
                              sharey=True, squeeze=False)
     for ax, task in zip(axes[0], tasks):
-        for y, row in enumerate(rows):
-            g = next((g for g in summary["rows"] if g["task"] == task and g["row"] == row), None)
+        for y, (row, budget) in enumerate(keys):
+            g = next((g for g in summary["rows"] if (g["task"], g["row"], g.get("budget")) == (task, row, budget)), None)
             if g is None:
                 continue
             lo, hi = g["ci95"]
             ax.plot([100 * lo, 100 * hi], [y, y], color="C0", lw=4, alpha=0.4, solid_capstyle="butt")
-            seeds = [100 * r["success_rate"] for r in summary["runs"] if r["task"] == task and r["row"] == row]
+            seeds = [100 * r["success_rate"] for r in summary["runs"]
+                     if (r["task"], r["row"], r.get("budget")) == (task, row, budget)]
             ax.scatter(seeds, [y] * len(seeds), color="C0", s=14, zorder=3)
             ax.scatter([100 * g["mean"]], [y], color="C0", marker="|", s=200, zorder=3)
             if "paper" in g:
@@ -367,13 +440,66 @@ def sweep_figure(summary: dict):
         ax.set_xlabel("evaluation success (%)")
         ax.grid(axis="x", alpha=0.3)
     labels = []
-    for row in rows:
-        counts = {len(g["seeds"]) for g in summary["rows"] if g["row"] == row}
-        labels.append(f"{row} (1 seed)" if counts == {1} else row)
-    axes[0][0].set_yticks(range(len(rows)), labels)
+    for row, budget in keys:
+        counts = {len(g["seeds"]) for g in summary["rows"] if (g["row"], g.get("budget")) == (row, budget)}
+        label = f"{row} @ {budget} labels" if by_budget else row
+        labels.append(f"{label} (1 seed)" if counts == {1} else label)
+    axes[0][0].set_yticks(range(len(keys)), labels)
     axes[0][0].invert_yaxis()
     fig.suptitle("Table 1 rows: evaluation success (%). dots: seeds; bar: 95% CI (the wider of Student t over "
                  "seeds and Wilson pooled over episodes; Wilson alone for 1 seed); x: paper (faded: not reproduced)",
                  fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def plot_budgets(summary: dict, path: Path) -> None:
+    """Write :func:`budget_figure` to ``path``."""
+    fig = budget_figure(summary)
+    import matplotlib.pyplot as plt
+
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def budget_figure(summary: dict):
+    """Per task (columns): success (top) and decision accuracy (bottom) against the label budget
+    (log scale), one line per row, the mean over seeds with its 95% interval (the paper's Figure 3)."""
+    import training.plots  # noqa: F401  (first: it selects the headless backend)
+
+    import matplotlib.pyplot as plt
+
+    curves = summary["budget_curves"]
+    tasks = list(dict.fromkeys(c["task"] for c in curves))
+    fig, axes = plt.subplots(2, len(tasks), figsize=(4.2 * len(tasks) + 1, 6.4), dpi=110, sharex=True,
+                             squeeze=False)
+    rows = list(dict.fromkeys(c["row"] for c in curves))
+    for column, task in enumerate(tasks):
+        top, bottom = axes[0][column], axes[1][column]
+        for curve in (c for c in curves if c["task"] == task):
+            color = f"C{rows.index(curve['row'])}"
+            points = curve["points"]
+            budgets = [g["budget"] for g in points]
+            seeds = max(len(g["seeds"]) for g in points)
+            label = f"{curve['row']} ({seeds} seed{'s' if seeds > 1 else ''})"
+            for ax, mean_key, ci_key in ((top, "mean", "ci95"), (bottom, "decision_accuracy_mean",
+                                                                   "decision_accuracy_t_ci95")):
+                means = [100 * g[mean_key] for g in points]
+                ax.plot(budgets, means, "o-", color=color, label=label)
+                spans = [(budget, g[ci_key]) for budget, g in zip(budgets, points) if g[ci_key] is not None]
+                if spans:
+                    ax.fill_between([b for b, _ in spans], [100 * ci[0] for _, ci in spans],
+                                    [100 * ci[1] for _, ci in spans], color=color, alpha=0.15)
+        top.set_title(task, fontsize=10)
+        for ax, what in ((top, "success (%)"), (bottom, "decision accuracy (%)")):
+            ax.set_xscale("log")
+            ax.set_ylim(-3, 103)
+            ax.grid(alpha=0.3)
+            if column == 0:
+                ax.set_ylabel(what)
+        bottom.set_xlabel("expert labels (budget)")
+        top.legend(loc="lower right", fontsize=7)
+    fig.suptitle("Against the label budget: mean over seeds; band: 95% CI (success: the wider of t over seeds and "
+                 "pooled Wilson; accuracy: t over seeds)", fontsize=9)
     fig.tight_layout()
     return fig

@@ -11,7 +11,7 @@ from training.precision import PRECISIONS
 
 
 OPTION_GROUPS = [
-    ("Runs", ("tasks", "rows", "seeds", "profile", "budget", "precision")),
+    ("Runs", ("tasks", "rows", "seeds", "profile", "budgets", "precision")),
     ("PPO", ("iterations", "rollout_steps", "num_envs", "minibatch_size", "num_minibatches", "normalize_rewards",
              "value_loss", "image_size")),
     ("Supervised", ("sup_epochs",)),
@@ -41,7 +41,9 @@ OPTION_GROUPS = [
               help="GPUs each trial reserves.")
 @options.profile
 @options.rl_settings
-@click.option("--budget", type=click.IntRange(min=0), default=None, help="Expert labels per run (default: the profile's).")
+@click.option("--budget", "budgets", multiple=True, type=click.IntRange(min=0),
+              help="Expert labels per run (default: the profile's); repeat it for a curve against the budget, "
+                   "each in OUT/<task>/<row>/budget<B>/seed<k>.")
 @click.option("--rollout-steps", type=click.IntRange(min=1), default=None, help="Env steps per PPO iteration.")
 @click.option("--eval-episodes", type=click.IntRange(min=1), default=None,
               help="Evaluation episodes (seeds 1,000,000 + i; the first 100 are the paper's; default: the profile's 100).")
@@ -50,9 +52,10 @@ OPTION_GROUPS = [
 @json_option("the summary")
 @quiet_option
 @reports_errors
-def main(tasks, rows, seeds, out, address, num_cpus, cpus_per_trial, gpus_per_trial, profile, quiet, json_path,
-         **settings) -> None:
-    """Run Table 1 rows x tasks x seeds as Ray Tune trials; write OUT/sweep.md, sweep.json, sweep.png.
+def main(tasks, rows, seeds, budgets, out, address, num_cpus, cpus_per_trial, gpus_per_trial, profile, quiet,
+         json_path, **settings) -> None:
+    """Run Table 1 rows x tasks x seeds (x budgets) as Ray Tune trials; write OUT/sweep.md, sweep.json,
+    sweep.png, and for several budgets budgets.png.
 
     A killed or failed sweep continues where it stopped when the same command is run again:
     finished runs are kept, started ones resume without buying their labels again.
@@ -62,6 +65,7 @@ def main(tasks, rows, seeds, out, address, num_cpus, cpus_per_trial, gpus_per_tr
     Examples:
       cerl-sweep --env numberline --row all --seed 0 --seed 1 --seed 2 --out runs/sweep
       cerl-sweep --env all --row CERL --seed 0 --seed 1 --cpus-per-trial 2 --out runs/sweep-cerl
+      cerl-sweep --env babyai-goto --row CERL --budget 1000 --budget 3000 --budget 10000 --seed 0 --seed 1 --out runs/budgets
       cerl-sweep --address auto --env all --row all --seed 0 --out /shared/runs/table1   # a Ray cluster
     """
     from training.config import TrainArgs
@@ -74,18 +78,21 @@ def main(tasks, rows, seeds, out, address, num_cpus, cpus_per_trial, gpus_per_tr
 
     tasks = list(TASKS) if "all" in tasks else list(dict.fromkeys(tasks))
     overrides = {k: v for k, v in settings.items() if v is not None}  # the options are named after TrainArgs fields
+    budgets = list(dict.fromkeys(budgets)) or [None]
     try:
         for task in tasks:  # cerl-train's own checks of the settings, before Ray starts
-            TrainArgs(task=task, profile=profile, **overrides).resolved()
+            for budget in budgets:
+                TrainArgs(task=task, profile=profile, budget=budget, **overrides).resolved()
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
     row_names = resolve_rows(rows)
-    summary, failures = sweep(out, tasks, row_names, list(dict.fromkeys(seeds)), profile, cpus_per_trial=cpus_per_trial,
-                              gpus_per_trial=gpus_per_trial, address=address, num_cpus=num_cpus,
-                              verbose=0 if quiet else 1, **overrides)
+    summary, failures = sweep(out, tasks, row_names, list(dict.fromkeys(seeds)), profile, budgets=budgets,
+                              cpus_per_trial=cpus_per_trial, gpus_per_trial=gpus_per_trial, address=address,
+                              num_cpus=num_cpus, verbose=0 if quiet else 1, **overrides)
     echo = text_echo(json_path)  # --json: stdout holds the JSON alone
     echo(markdown(summary))
-    echo(f"wrote {out}/sweep.md, sweep.json" + (", sweep.png" if summary["runs"] else ""))
+    figures = (", sweep.png" if summary["runs"] else "") + (", budgets.png" if summary["budget_curves"] else "")
+    echo(f"wrote {out}/sweep.md, sweep.json{figures}")
     emit_json(json_path, summary, echo)
     if failures:
         for line in failures:

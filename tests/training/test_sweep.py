@@ -10,12 +10,14 @@ from click.testing import CliRunner
 
 from cerl_deploy.stats import wilson_interval
 from training.sweep import NOT_REPRODUCED, Trial, markdown, plan, resolve_rows, summarize
+from training.table import slug
 
 ROOT = Path(__file__).resolve().parents[2]
 CERL = "init_BC + RL_f + ER 0.1 (CERL)"
 # seconds per trial: 20 labels, one supervised epoch, one PPO iteration of 16 steps, 4 evaluation episodes
 TINY = dict(image_size=16, num_envs=2, rollout_steps=16, eval_episodes=4, eval_interval=1, iterations=1,
-            budget=20, sup_epochs=1, precision="fp32")
+            sup_epochs=1, precision="fp32")
+BUDGETS = [20]  # the CLI's --budget 20: the runs live in <row>/budget20/seed<k>
 
 
 @pytest.fixture(scope="module")
@@ -39,14 +41,14 @@ def first_sweep(local_ray, tmp_path_factory):
     from training.sweep import sweep
 
     out = tmp_path_factory.mktemp("sweep")
-    summary, failures = sweep(out, ["numberline"], ["BC", CERL], [0, 1], verbose=0, **TINY)
+    summary, failures = sweep(out, ["numberline"], ["BC", CERL], [0, 1], budgets=BUDGETS, verbose=0, **TINY)
     return out, summary, failures
 
 
 def test_small_sweep_runs_every_trial_and_tabulates(first_sweep):
     out, summary, failures = first_sweep
     assert failures == []
-    trials = plan(out, ["numberline"], ["BC", CERL], [0, 1])
+    trials = plan(out, ["numberline"], ["BC", CERL], [0, 1], BUDGETS)
     assert all(t.finished for t in trials) and len(summary["runs"]) == 4
     for t in trials:
         report = json.loads((t.folder / "report.json").read_text())
@@ -66,13 +68,13 @@ def test_resumed_sweep_reruns_only_the_interrupted_trial_and_buys_no_label_twice
     from training.sweep import sweep
 
     out, _, _ = first_sweep
-    trials = plan(out, ["numberline"], ["BC", CERL], [0, 1])
+    trials = plan(out, ["numberline"], ["BC", CERL], [0, 1], BUDGETS)
     before = {t: ((t.folder / "report.json").stat().st_mtime_ns, label_rows(t.folder)) for t in trials}
     # a sweep killed while this trial's imitation phase ran: its labels are in the store, nothing after them
     killed = trials[3]
     for name in ("report.json", "model.pt", "state.pt", "dsup.npz", "init.pt"):
         (killed.folder / name).unlink()
-    summary, failures = sweep(out, ["numberline"], ["BC", CERL], [0, 1], verbose=0, **TINY)
+    summary, failures = sweep(out, ["numberline"], ["BC", CERL], [0, 1], budgets=BUDGETS, verbose=0, **TINY)
     assert failures == [] and len(summary["runs"]) == 4
     for t in trials:
         mtime, labels = before[t]
@@ -82,10 +84,10 @@ def test_resumed_sweep_reruns_only_the_interrupted_trial_and_buys_no_label_twice
     assert killed.finished and (killed.folder / "model.pt").exists()
     assert json.loads((killed.folder / "report.json").read_text())["labels_spent"] == 20
     latest = max((out / "tune").iterdir(), key=lambda p: p.name)
-    assert [p.name for p in latest.glob("numberline-*")] == [f"numberline-{killed.folder.parent.name}-seed1"]
+    assert [p.name for p in latest.glob("numberline-*")] == [f"numberline-{slug(CERL)}-budget20-seed1"]
     # and a sweep with nothing left to run submits no trial (no new Tune experiment)
     tune_runs = sorted((out / "tune").iterdir())
-    assert sweep(out, ["numberline"], ["BC"], [0], verbose=0, **TINY)[1] == []
+    assert sweep(out, ["numberline"], ["BC"], [0], budgets=BUDGETS, verbose=0, **TINY)[1] == []
     assert sorted((out / "tune").iterdir()) == tune_runs
 
 
@@ -95,7 +97,7 @@ def test_a_finished_run_with_other_settings_stops_the_sweep(first_sweep):
 
     out, _, _ = first_sweep
     with pytest.raises(CerlError, match="other settings"):
-        sweep(out, ["numberline"], ["BC"], [0], verbose=0, **{**TINY, "budget": 30})
+        sweep(out, ["numberline"], ["BC"], [0], budgets=BUDGETS, verbose=0, **{**TINY, "sup_epochs": 2})
 
 
 def test_without_ray_cerl_sweep_says_so_in_one_line(monkeypatch):
@@ -160,9 +162,10 @@ def test_cli_passes_the_training_options_and_prints_the_table(first_sweep):
     result = CliRunner().invoke(main, [str(a) for a in args + tiny])  # every run is finished: nothing to submit
     assert result.exit_code == 0, result.output
     assert "### Over seeds, beside the paper's Table 1" in result.output and f"| numberline | {CERL} | 2 |" in result.output
-    other = [30 if a == 20 else a for a in tiny]  # another budget than the finished runs'
+    at = tiny.index("--sup-epochs") + 1
+    other = tiny[:at] + [2] + tiny[at + 1:]  # other settings than the finished runs'
     result = CliRunner().invoke(main, [str(a) for a in args + other])
-    assert result.exit_code == 2 and "a finished run with other settings (budget)" in result.output
+    assert result.exit_code == 2 and "a finished run with other settings" in result.output
 
 
 def test_the_plots_blackjack_references_are_the_exact_rates():
@@ -184,3 +187,42 @@ def test_a_failed_trial_is_reported_by_its_message():
                            "cerl_deploy.errors.CerlError: expert regularization needs expert labels (budget 0?)\n")
     assert _last_line(wrapped) == "expert regularization needs expert labels (budget 0?)"
     assert _last_line(RuntimeError("")) == "RuntimeError"
+
+
+def test_a_sweep_over_budgets_tabulates_and_plots_against_the_budget(tmp_path):
+    from training.sweep import budget_figure
+
+    accuracies = {(1000, 0): 0.80, (1000, 1): 0.84, (3000, 0): 0.90, (3000, 1): 0.92}
+    trials = []
+    for (budget, seed), accuracy in accuracies.items():
+        t = Trial("babyai-goto", CERL, seed, tmp_path / "babyai-goto" / slug(CERL) / f"budget{budget}" / f"seed{seed}",
+                  budget)
+        fake_run(t.folder, 0.5 + budget / 10_000, seed=seed)
+        report = json.loads((t.folder / "report.json").read_text())
+        t.folder.joinpath("report.json").write_text(json.dumps({**report, "decision_accuracy": accuracy}))
+        trials.append(t)
+    summary = summarize(trials[::-1])  # the curve is in budget order whatever the trials' order
+    (curve,) = summary["budget_curves"]
+    assert [g["budget"] for g in curve["points"]] == [1000, 3000]
+    # mean 0.82, std 0.02828, t(0.975, 1) = 12.706: 0.82 -+ 0.25412, clipped to [0, 1]
+    assert curve["points"][0]["decision_accuracy_t_ci95"] == pytest.approx([0.82 - 0.25412, 1.0], abs=1e-4)
+    assert curve["points"][1]["mean"] == pytest.approx(0.8)
+    table = markdown(summary)
+    assert "| task | Table 1 row | budget | seed |" in table and f"| babyai-goto | {CERL} | 3000 | 2 | 80.0 " in table
+    assert "### Against the label budget" in table and "| 82.00 [56.6, 100.0] |" in table
+    fig = budget_figure(summary)
+    assert [ax.get_xscale() for ax in fig.axes] == ["log", "log"]
+    assert [len(ax.lines) for ax in fig.axes] == [1, 1]
+
+
+def test_budgets_are_a_grid_axis_with_one_folder_each(first_sweep):
+    from training.sweep import sweep
+
+    out, _, _ = first_sweep
+    summary, failures = sweep(out, ["numberline"], ["BC"], [0], budgets=[10, 20], verbose=0, **TINY)
+    assert failures == []
+    low, high = plan(out, ["numberline"], ["BC"], [0], [10, 20])
+    assert low.folder == out / "numberline" / "bc" / "budget10" / "seed0" and low.finished
+    assert json.loads((low.folder / "report.json").read_text())["labels_spent"] == label_rows(low.folder) <= 10
+    assert [p["budget"] for p in summary["budget_curves"][0]["points"]] == [10, 20]
+    assert (out / "budgets.png").stat().st_size > 0 and "### Against the label budget" in (out / "sweep.md").read_text()
