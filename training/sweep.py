@@ -60,6 +60,7 @@ import datetime as _dt
 import math
 import os
 import re
+import socket
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -75,6 +76,7 @@ from cerl_deploy.stats import (
 )
 from training.table import ROWS, slug
 
+CLUSTER_CONNECT_TIMEOUT_S = 10
 RAY_MISSING = "cerl-sweep needs Ray Tune, which is not installed: pip install 'cerl-deploy[sweep]'"
 
 # The paper's Table 1, success rate (%), mean of four seeds on 100 evaluation episodes each.
@@ -206,7 +208,7 @@ def _run_on_ray(out: Path, todo: list[Trial], profile, threads, cpus_per_trial, 
     started = not ray.is_initialized()
     if started:
         if address:
-            ray.init(address=address, log_to_driver=verbose > 0)
+            _join_cluster(ray, address, verbose)
         else:  # workers import this very checkout, whatever the worker's working directory
             root = str(Path(__file__).resolve().parents[1])
             path = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)
@@ -215,6 +217,7 @@ def _run_on_ray(out: Path, todo: list[Trial], profile, threads, cpus_per_trial, 
     if gpus_per_trial and "device" in _train_fields():  # cerl-train's --device, where this version has it
         overrides = {**overrides, "device": "cuda"}
     try:
+        _check_resources(ray, cpus_per_trial, gpus_per_trial, cluster=bool(address))
         # one grid axis over the trials themselves (not a product of tasks x rows x seeds): only the unfinished ones
         space = {"trial": tune.grid_search([{"task": t.task, "row": t.row, "seed": t.seed, "budget": t.budget,
                                              "folder": str(t.folder)} for t in todo])}
@@ -242,6 +245,41 @@ def _run_on_ray(out: Path, todo: list[Trial], profile, threads, cpus_per_trial, 
     finally:
         if started:
             ray.shutdown()
+
+
+def _join_cluster(ray, address: str, verbose: int) -> None:
+    """``ray.init(address=...)``, failing in one line where Ray itself would retry for ever: a
+    HOST:PORT where nothing listens, or ``auto`` with no cluster started on this machine."""
+    if address != "auto":
+        host, _, port = address.rpartition(":")
+        if not host or not port.isdigit():
+            raise CerlError(f"--address {address!r}: expected HOST:PORT (the head node's GCS port, 6379 by default) "
+                            "or auto")
+        try:
+            socket.create_connection((host, int(port)), timeout=CLUSTER_CONNECT_TIMEOUT_S).close()
+        except OSError as exc:
+            raise CerlError(f"--address {address}: no Ray cluster answers there ({exc.strerror or exc}); "
+                            "start one with `ray start --head --port=6379` (docs/usage.md, cerl-sweep)") from None
+    try:
+        ray.init(address=address, log_to_driver=verbose > 0)
+    except ConnectionError as exc:
+        raise CerlError(f"--address {address}: {_last_line(exc)}") from None
+
+
+def _check_resources(ray, cpus_per_trial: float, gpus_per_trial: float, cluster: bool) -> None:
+    """Ray Tune waits for ever for a trial no node can hold; say so instead (a cluster with an
+    autoscaler may still add such a node: there it is a warning)."""
+    nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
+    for what, need in (("CPU", cpus_per_trial), ("GPU", gpus_per_trial)):
+        most = max((n.get(what, 0.0) for n in nodes), default=0.0)
+        if need > most:
+            option = f"--{what.lower()}s-per-trial {need:g}"
+            message = f"{option}: no Ray node has {need:g} {what}{'' if need == 1 else 's'} (the largest has {most:g})"
+            if not cluster:
+                raise CerlError(message)
+            import click
+
+            click.echo(f"warning: {message}; the trials wait until the cluster adds such a node", err=True)
 
 
 def cerl_trial(config: dict, profile: str, threads: int, overrides: dict) -> None:

@@ -226,3 +226,45 @@ def test_budgets_are_a_grid_axis_with_one_folder_each(first_sweep):
     assert json.loads((low.folder / "report.json").read_text())["labels_spent"] == label_rows(low.folder) <= 10
     assert [p["budget"] for p in summary["budget_curves"][0]["points"]] == [10, 20]
     assert (out / "budgets.png").stat().st_size > 0 and "### Against the label budget" in (out / "sweep.md").read_text()
+
+
+class FakeRay:
+    """What the checks before a sweep ask of Ray: its nodes, and init (which must not be reached)."""
+
+    def __init__(self, *resources: dict):
+        self.resources = resources
+
+    def nodes(self):
+        return [{"Alive": True, "Resources": r} for r in self.resources] + [{"Alive": False, "Resources": {"CPU": 64}}]
+
+    def init(self, **kwargs):
+        raise AssertionError(f"ray.init reached with {kwargs}")
+
+
+def test_a_trial_no_node_can_hold_fails_locally_and_warns_on_a_cluster(capsys):
+    from cerl_deploy.errors import CerlError
+    from training.sweep import _check_resources
+
+    ray = FakeRay({"CPU": 2.0}, {"CPU": 1.0, "GPU": 1.0})
+    _check_resources(ray, 2, 1, cluster=False)  # each fits on some node
+    with pytest.raises(CerlError, match=r"^--cpus-per-trial 4: no Ray node has 4 CPUs \(the largest has 2\)$"):
+        _check_resources(ray, 4, 0, cluster=False)  # the dead node's 64 CPUs do not count
+    with pytest.raises(CerlError, match=r"^--gpus-per-trial 2: no Ray node has 2 GPUs \(the largest has 1\)$"):
+        _check_resources(ray, 1, 2, cluster=False)
+    _check_resources(ray, 4, 0, cluster=True)  # an autoscaler may add the node: a warning only
+    assert "warning: --cpus-per-trial 4: no Ray node has 4 CPUs" in capsys.readouterr().err
+
+
+def test_an_address_where_no_cluster_listens_fails_in_one_line_without_calling_ray():
+    import socket
+
+    from cerl_deploy.errors import CerlError
+    from training.sweep import _join_cluster
+
+    with socket.socket() as probe:  # a port that was free a moment ago: nothing listens there now
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    with pytest.raises(CerlError, match=rf"^--address 127\.0\.0\.1:{port}: no Ray cluster answers there"):
+        _join_cluster(FakeRay(), f"127.0.0.1:{port}", verbose=0)
+    with pytest.raises(CerlError, match="expected HOST:PORT"):
+        _join_cluster(FakeRay(), "head-node", verbose=0)
