@@ -83,6 +83,25 @@ def test_frame_is_the_full_room_render():
     assert np.array_equal(obs, env.level.get_frame(highlight=False, tile_size=16))
 
 
+@pytest.mark.parametrize("mission", ["goto", "pickup"])
+def test_frames_and_the_once_per_state_view_match_minigrids_own_over_random_play(mission):
+    env = BabyAIOneObjectEnv(mission, image_size=64)
+    obs, _ = env.reset(seed=5)
+    rng = np.random.default_rng(0)
+    episodes = 0
+    for _ in range(600):  # every action, pick up / drop / toggle included
+        level = env.level
+        grid, mask = level.gen_obs_grid()
+        fresh_grid, fresh_mask = MiniGridEnv.gen_obs_grid(level)  # minigrid's, computed again
+        assert np.array_equal(grid.encode(mask), fresh_grid.encode(fresh_mask)) and np.array_equal(mask, fresh_mask)
+        assert np.array_equal(obs, level.get_frame(highlight=False, tile_size=8))
+        obs, _, terminated, truncated, _ = env.step(int(rng.integers(0, 6)))
+        if terminated or truncated:
+            episodes += 1
+            obs, _ = env.reset(seed=int(rng.integers(1_000_000)))
+    assert episodes >= 5
+
+
 def test_levels_vary_with_the_seed():
     env = BabyAIOneObjectEnv("pickup")
     missions = {env.reset(seed=s)[1]["text"].splitlines()[0] for s in range(30)}

@@ -64,7 +64,18 @@ class OneObjectLevel(RoomGridLevel):
     def __init__(self, mission: str = "goto", max_steps: int = 64, **kwargs):
         self.mission_kind = mission
         self.target: WorldObj | None = None
+        self._views: dict = {}
         super().__init__(num_rows=1, num_cols=1, room_size=ROOM_SIZE, max_steps=max_steps, **kwargs)
+
+    # minigrid computes the egocentric view (a grid slice turned by the heading, then occlusion)
+    # three times per step: for its own observation, for the frame's highlight mask and for the
+    # text description. It is kept for the state it was computed in: the agent's pose, what it
+    # carries and which object is in which cell (objects here have no state of their own: no doors).
+    def gen_obs_grid(self, agent_view_size=None):
+        key = (agent_view_size, tuple(self.agent_pos), self.agent_dir, id(self.carrying), tuple(map(id, self.grid.grid)))
+        if key not in self._views:
+            self._views = {key: super().gen_obs_grid(agent_view_size)}
+        return self._views[key]
 
     def gen_mission(self) -> None:
         while True:
@@ -195,7 +206,10 @@ class BabyAIOneObjectEnv(CerlEnv):
         return float(reward), bool(terminated)
 
     def _draw(self) -> np.ndarray:
-        return self.level.get_frame(highlight=False, tile_size=self.tile_size)
+        # get_frame(highlight=False): minigrid's full render without the highlight mask it would
+        # compute and then not use
+        level = self.level
+        return level.grid.render(self.tile_size, level.agent_pos, level.agent_dir, highlight_mask=None)
 
     def is_success(self) -> bool:
         # The state the verifier's success is about (GoTo: facing the target; PickUp: carrying it).
