@@ -35,7 +35,7 @@ OPTION_GROUPS = [
     ("Supervised", ("sup_epochs", "sup_class_weight", "sup_augment", "bc_labels")),
     ("Evaluation", ("eval_interval", "eval_episodes")),
     ("Stopping", ("stop_at_success", "stop_evals", "stop_patience")),
-    ("Runtime", ("precision", "device", "threads", "vector_env")),
+    ("Runtime", ("precision", "device", "threads", "vector_env", "env_workers")),
     ("Output", ("out", "tensorboard", "resume", "time_breakdown")),
 ]
 
@@ -91,8 +91,10 @@ OPTION_GROUPS = [
 @click.option("--device", default="auto", show_default=True, metavar="auto|cpu|cuda[:N]",
               help="torch device for training: auto = cuda when available, else cpu.")
 @click.option("--vector-env", type=click.Choice(VECTOR_ENVS), default="sync", show_default=True,
-              help="sync: the training envs step in this process; async: one worker process per env "
-                   "(gymnasium's AsyncVectorEnv). Same results either way.")
+              help="sync: the training envs step in this process; async: in worker processes (--env-workers; "
+                   "default one per env, gymnasium's AsyncVectorEnv). Same results either way.")
+@click.option("--env-workers", type=click.IntRange(min=1), default=None, metavar="N",
+              help="Step the envs in N worker processes, each a group of them (implies --vector-env async).")
 @click.option("--expert", type=click.Choice(EXPERTS), default="oracle", show_default=True,
               help="oracle: the env's ground truth; vlm: an OpenAI-compatible server (--vlm-base-url, --vlm-model).")
 @noise_options

@@ -107,8 +107,12 @@ class TrainArgs:
     threads: int | None = None
     """torch intra-op threads (default: torch's choice)."""
     vector_env: str = "sync"
-    """How the training envs run: ``sync`` in this process, ``async`` one worker process per env
-    (gymnasium's AsyncVectorEnv); the same seed gives the same results either way."""
+    """How the training envs run: ``sync`` in this process, ``async`` in worker processes
+    (``env_workers``); the same seed gives the same results either way."""
+    env_workers: int | None = None
+    """``async`` only: how many worker processes step the envs, each a contiguous group of them
+    (:class:`~training.env_workers.WorkerVectorEnv`). Default: one per env (gymnasium's
+    AsyncVectorEnv). Giving it implies ``vector_env="async"``."""
     expert: str = "oracle"
     """Who labels: ``oracle`` (the env's ground truth) or ``vlm`` (an OpenAI-compatible server, ``vlm``)."""
     expert_noise: float = 0.0
@@ -172,6 +176,8 @@ class TrainArgs:
         if self.requested_method is None:  # the user's settings (a resolved instance was checked already)
             _check_stopping(method, merged)
         _check_bc_options(self)
+        if self.env_workers is not None and not 1 <= self.env_workers <= merged.num_envs:
+            raise ValueError(f"--env-workers is from 1 to the number of envs ({merged.num_envs}), got {self.env_workers}")
         values = task_values(self.task, self.profile)
         ppo = replace(merged.ppo, er_coef=er, **_given(minibatch_size=self.minibatch_size,
                                                        num_minibatches=self.num_minibatches,
@@ -184,7 +190,8 @@ class TrainArgs:
             dagger=_pick(self.dagger, DaggerConfig(quota=values.dagger_quota)), ppo=ppo, supervised=supervised,
             expert_noise_query=tuple((str(q), float(r)) for q, r in self.expert_noise_query),
             minibatch_size=ppo.minibatch_size, num_minibatches=ppo.num_minibatches, value_loss=ppo.value_loss,
-            target_kl=ppo.target_kl, sup_epochs=supervised.epochs, stop_evals=_pick(merged.stop_evals, 1))
+            target_kl=ppo.target_kl, sup_epochs=supervised.epochs, stop_evals=_pick(merged.stop_evals, 1),
+            vector_env="async" if self.env_workers is not None else merged.vector_env)
 
     @property
     def label_noise(self) -> LabelNoise:

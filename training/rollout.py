@@ -32,6 +32,7 @@ from cerl_deploy.executor import Executor, TickResult
 from cerl_deploy.tree import TreeSpec
 from training.buffers import DecisionBuffer, FactorizedBuffer, frame_key
 from training.device import device_of
+from training.env_workers import WorkerVectorEnv
 from training.model import ConditionClassifier
 from training.precision import inference_threads
 from training.timing import PhaseTimer
@@ -39,19 +40,23 @@ from training.timing import PhaseTimer
 
 VECTOR_ENVS = ("sync", "async")
 """How the training envs run: ``sync`` in this process, one after another (gymnasium's SyncVectorEnv);
-``async`` one worker process per env (gymnasium's AsyncVectorEnv). Same seeds, same results."""
+``async`` in worker processes: one per env (gymnasium's AsyncVectorEnv) or ``workers`` of them, each
+stepping a group of envs (:class:`~training.env_workers.WorkerVectorEnv`). Same seeds, same results."""
 
 
-def make_vector_env(task: str, num_envs: int, image_size: int, mode: str = "sync") -> gym.vector.VectorEnv:
+def make_vector_env(task: str, num_envs: int, image_size: int, mode: str = "sync",
+                    workers: int | None = None) -> gym.vector.VectorEnv:
     """SAME_STEP autoreset: a finished episode's last observation arrives in ``info["final_obs"]``.
 
-    Env ``i`` is reset with ``seed + i`` in both modes, so the mode never changes the episodes."""
+    Env ``i`` is reset with ``seed + i`` in every mode, so the mode never changes the episodes."""
     if mode not in VECTOR_ENVS:
         raise ValueError(f"vector env must be one of {VECTOR_ENVS}, got {mode!r}")
     env_fns = [partial(make_env, task, image_size=image_size) for _ in range(num_envs)]
     if mode == "sync":
         return gym.vector.SyncVectorEnv(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     # forkserver: the workers do not inherit the trainer's torch threads (fork after threads can hang)
+    if workers is not None and workers != num_envs:
+        return WorkerVectorEnv(env_fns, workers, context="forkserver")
     return gym.vector.AsyncVectorEnv(env_fns, context="forkserver", autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
 

@@ -110,7 +110,7 @@ def default_tree(task: str) -> Path:
 
 # Settings a resumed run may change: where things are and how hard to push the server, not what
 # is labelled or trained. Of the VLM settings, only the model and the prompt must stay the same.
-_RESUMABLE = ("out", "threads", "vlm", "tensorboard", "device", "vector_env")
+_RESUMABLE = ("out", "threads", "vlm", "tensorboard", "device", "vector_env", "env_workers")
 _VLM_FIXED = ("model", "prompt_file")
 
 
@@ -443,7 +443,7 @@ def _rl_phase(cfg: TrainArgs, spec, model, expert_pairs, session, log: MetricsLo
     # rows after the checkpoint (or all, from the start) are about to be written again
     log.drop(lambda row: row.get("phase") == "rl" and (start == 0 or row["iteration"] > start))
     steps_per_env = max(1, cfg.rollout_steps // cfg.num_envs)
-    vec = make_vector_env(cfg.task, cfg.num_envs, cfg.image_size, cfg.vector_env)
+    vec = make_vector_env(cfg.task, cfg.num_envs, cfg.image_size, cfg.vector_env, cfg.env_workers)
     runner = RolloutRunner(vec, spec, seed=cfg.seed * 1_000_003 + start, gamma=cfg.gamma,
                            normalize_rewards=cfg.normalize_rewards,
                            env_seed=rl_env_seed(cfg.seed, start, cfg.num_envs))

@@ -35,3 +35,22 @@ def test_a_bad_vector_env_is_one_line_and_exit_2(tmp_path):
     assert result.exit_code == 2
     assert "'threads' is not one of 'sync', 'async'" in result.output
     assert "Traceback" not in result.output and not (tmp_path / "run").exists()
+
+
+def test_fewer_workers_than_envs_give_the_same_metrics_as_sync(tmp_path):
+    three = [a if a != "2" or TINY[i - 1] != "--num-envs" else "3" for i, a in enumerate(TINY)]  # 3 envs
+    runs = {}
+    for name, extra in (("sync", []), ("workers", ["--env-workers", "2"])):  # groups of 2 and 1 envs
+        result = CliRunner().invoke(main, ["--out", str(tmp_path / name), *three, *extra])
+        assert result.exit_code == 0, result.output
+        runs[name] = metrics_without_timing(tmp_path / name)
+    assert json.loads((tmp_path / "workers" / "config.json").read_text())["vector_env"] == "async"
+    assert sum(r["rollout/episodes"] for r in runs["sync"] if r["phase"] == "rl") > 3
+    assert runs["workers"] == runs["sync"]
+
+
+def test_more_workers_than_envs_is_one_line_and_exit_2(tmp_path):
+    result = CliRunner().invoke(main, ["--out", str(tmp_path / "run"), *TINY, "--env-workers", "3"])
+    assert result.exit_code == 2, result.output
+    assert "--env-workers is from 1 to the number of envs (2), got 3" in result.output
+    assert "Traceback" not in result.output and not (tmp_path / "run").exists()
