@@ -62,7 +62,7 @@ def test_profiles_are_partial_trainargs_and_the_user_wins():
     assert (cfg.image_size, cfg.rollout_steps, cfg.ppo.clip) == (paper.image_size, paper.rollout_steps, paper.ppo.clip)
     # resolved settings are complete, and resolving them again changes nothing
     assert all(getattr(cfg, f.name) is not None for f in dataclasses.fields(cfg) if f.name not in ("threads", "vlm", "num_minibatches", "target_kl",
-                                                                                                "stop_at_success", "stop_patience"))  # None: off
+                                                                                                "stop_at_success", "stop_patience", "env_workers"))  # None: off (env_workers: one per env)
     assert cfg.resolved() == cfg
 
 
