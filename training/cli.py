@@ -32,7 +32,7 @@ OPTION_GROUPS = [
     ("VLM", ("vlm_*",)),
     ("PPO", ("iterations", "rollout_steps", "num_envs", "lr", "minibatch_size", "num_minibatches",
              "normalize_rewards", "value_loss", "target_kl")),
-    ("Supervised", ("sup_epochs", "sup_class_weight", "sup_augment", "bc_labels")),
+    ("Supervised", ("sup_epochs", "sup_class_weight", "sup_augment", "bc_labels", "bc_explore")),
     ("Evaluation", ("eval_interval", "eval_episodes")),
     ("Stopping", ("stop_at_success", "stop_evals", "stop_patience")),
     ("Runtime", ("precision", "device", "threads", "vector_env", "env_workers")),
@@ -86,6 +86,9 @@ OPTION_GROUPS = [
               help="rot90: turn BC / DAgger training images by random multiples of 90 degrees (BabyAI, own tasks).")
 @click.option("--bc-labels", type=click.Choice(BC_LABELS), default="visited", show_default=True,
               help="What BC's expert episodes label: the visited queries, or all queries of each state (each a label).")
+@click.option("--bc-explore", type=float, default=0.0, show_default=True, metavar="P",
+              help="BC's expert episodes take a random action of the tree's with probability P at each step "
+                   "(labels stay the expert's; every episode is kept).")
 @click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True)
 @options.threads
 @click.option("--device", default="auto", show_default=True, metavar="auto|cpu|cuda[:N]",

@@ -102,6 +102,10 @@ class TrainArgs:
     bc_labels: str = "visited"
     """What BC's expert episodes label: ``visited`` (the queries the expert's traversal visits, the
     paper's D_sup) or ``all`` (every query of the tree on each of those states; each is a label)."""
+    bc_explore: float = 0.0
+    """Probability that a step of BC's expert episodes takes a random action of the tree's instead of
+    the expert's (the labels stay the expert's answers on the states reached; every episode is then
+    kept). 0 is the paper's BC. Also the BC initialisation of CERL."""
     precision: str = "auto"
     """``auto`` (bf16 where the CPU runs it natively), ``bf16`` or ``fp32``."""
     threads: int | None = None
@@ -233,6 +237,8 @@ def _check_bc_options(args: TrainArgs) -> None:
     """BC's label and fit options (issue 21's measured options; the paper's settings by default)."""
     if args.bc_labels not in BC_LABELS:
         raise ValueError(f"bc_labels must be one of {BC_LABELS}, got {args.bc_labels!r}")
+    if not 0.0 <= args.bc_explore < 1.0:
+        raise ValueError(f"--bc-explore is a probability from 0 to below 1, got {args.bc_explore}")
     if args.sup_class_weight not in CLASS_WEIGHTS:
         raise ValueError(f"sup_class_weight must be one of {CLASS_WEIGHTS}, got {args.sup_class_weight!r}")
     if args.sup_augment not in AUGMENTS:

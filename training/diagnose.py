@@ -370,6 +370,6 @@ def run_settings(config: dict, image_size: int) -> dict:
     """What of ``config.json`` shapes the labels and the fit (absent keys: the defaults of older runs)."""
     supervised = config.get("supervised") if isinstance(config.get("supervised"), dict) else {}
     return {"seed": config.get("seed"), "image_size": image_size, "bc_labels": config.get("bc_labels", "visited"),
-            "sup_epochs": supervised.get("epochs"), "sup_class_weight": supervised.get("class_weight", "none"),
+            "bc_explore": config.get("bc_explore", 0.0), "sup_epochs": supervised.get("epochs"), "sup_class_weight": supervised.get("class_weight", "none"),
             "sup_augment": supervised.get("augment", "none"), "er_coef": config.get("er_coef"),
             "init": config.get("init")}

@@ -34,6 +34,10 @@ from training.precision import inference_threads
 from training.supervised import GrowingSplit, LabeledPairs, SupervisedConfig, fit_supervised
 
 
+EXPLORE_STREAM = 0xDA27
+"""Second seed word of an expert episode's exploration draws (``--bc-explore``), beside its env seed."""
+
+
 class _QuotaReached(Exception):
     """Internal: the labels allowed for this phase are bought; end the episode here."""
 
@@ -84,15 +88,18 @@ class _Unanswered(Exception):
 class _ExpertEpisode:
     """One env playing expert-driven episodes; a tick is replayed until every label it needs is known."""
 
-    def __init__(self, task: str, spec: TreeSpec, image_size: int, label_all: bool = False):
+    def __init__(self, task: str, spec: TreeSpec, image_size: int, label_all: bool = False, explore: float = 0.0):
         self.env = make_env(task, image_size=image_size)
         self.executor = Executor(spec)
         self.vocabulary = spec.vocabulary
         self.label_all = label_all  # every query of the vocabulary on each state, not only the visited ones
+        self.explore = explore  # probability of a random action of the tree's instead of the expert's
+        self.tree_actions = sorted({self.env.action_index(label) for label in spec.actions})
 
     def start(self, episode: int, seed: int) -> None:
         self.episode, self.step, self.done, self.success = episode, 0, False, False
         self.obs, _ = self.env.reset(seed=seed)
+        self.rng = np.random.default_rng([seed, EXPLORE_STREAM])  # the episode's seed: replays draw the same
         self.answers: dict[int, bool] = {}  # labels of this step's queries so far
         self.rows: list[tuple[np.ndarray, int, bool]] = []  # one per visited condition, in order
 
@@ -119,7 +126,10 @@ class _ExpertEpisode:
                 self.rows += [(self.obs, q, label) for q, label in sorted(self.answers.items())]
             else:
                 self.rows += [(self.obs, v.query_id, v.decision) for v in result.visits]
-            self.obs, _, terminated, truncated, info = self.env.step(action_index[result.action])
+            action = action_index[result.action]
+            if self.explore and self.rng.random() < self.explore:
+                action = int(self.rng.choice(self.tree_actions))
+            self.obs, _, terminated, truncated, info = self.env.step(action)
             self.answers, self.step = {}, self.step + 1
             self.done, self.success = terminated or truncated, bool(info.get("success"))
         return None
@@ -144,13 +154,19 @@ def _episodes_at_once(parallel: int, left: int, asked: int, finished: int) -> in
 
 
 def collect_expert_episodes(task: str, spec: TreeSpec, session: LabelingSession, image_size: int, seed: int,
-                            max_idle_episodes: int = 50, parallel: int = 1,
-                            label_all: bool = False) -> tuple[LabeledPairs | None, CollectStats]:
+                            max_idle_episodes: int = 50, parallel: int = 1, label_all: bool = False,
+                            explore: float = 0.0) -> tuple[LabeledPairs | None, CollectStats]:
     """BC data: expert-driven episodes until the budget is spent; only successful episodes are kept.
 
     ``label_all``: the expert answers every query of the tree on each state the traversal passes
     through, not only the ones it visits (each answer is a label of the budget): the queries the
     expert's own path rarely reaches, and their rare answers, are then labelled too, on fewer states.
+
+    ``explore``: at each step, with this probability, the env takes a random action of the tree's
+    instead of the expert's (DART-style noise injection, Laskey et al. 2017). The labels stay the
+    expert's answers on the states reached, which now include the states next to its path that a
+    learner drifts into (facing a wall, turned away from the target). An episode's failure is then
+    the noise's, not the expert's, so every episode is kept.
 
     Up to ``parallel`` episodes run in lockstep, so that an expert answering concurrently (a VLM)
     gets their pending queries in one call: each round, every episode plays until a tick reaches a
@@ -164,7 +180,7 @@ def collect_expert_episodes(task: str, spec: TreeSpec, session: LabelingSession,
     after ``max_idle_episodes`` finished episodes in a row that asked nothing new.
     """
     seeds = training_episode_seeds(seed)
-    players = [_ExpertEpisode(task, spec, image_size, label_all) for _ in range(max(1, parallel))]
+    players = [_ExpertEpisode(task, spec, image_size, label_all, explore) for _ in range(max(1, parallel))]
     action_index = {label: players[0].env.action_index(label) for label in spec.actions}
     stats, kept, idle, seen, spent_before = CollectStats(), [], 0, set(), session.spent
     asked: set[tuple[str, int]] = set()  # distinct (image, query) pairs asked for so far
@@ -193,8 +209,9 @@ def collect_expert_episodes(task: str, spec: TreeSpec, session: LabelingSession,
             new = {(LabelStore.image_key(img), q) for img, q, _ in player.rows} - seen
             seen |= new
             idle = 0 if new else idle + 1
-            if player.success and player.rows:
+            if player.success:
                 stats.successful_episodes += 1
+            if (player.success or explore) and player.rows:
                 kept.append(player.pairs())
         if idle >= max_idle_episodes:
             stats.stopped_idle = True

@@ -127,7 +127,8 @@ def changed_settings(before: dict, now: dict) -> list[str]:
 
 # Settings added after run folders were first written, with the behaviour of the versions before.
 _BEFORE_ADDED = {"normalize_rewards": False, "value_loss": "mse", "stop_evals": 1, "device": "auto",
-                 "vector_env": "sync", "bc_labels": "visited", "class_weight": "none", "augment": "none"}
+                 "vector_env": "sync", "bc_labels": "visited", "bc_explore": 0.0, "class_weight": "none",
+                 "augment": "none"}
 
 
 def _differs(before: dict, now: dict, key: str) -> bool:
@@ -346,7 +347,7 @@ def _imitation_phase(cfg: TrainArgs, spec, model, session, log: MetricsLog, out:
         session.on_bought = lambda spent: bar.update(spent - bar.n)
         try:
             pairs, stats = collect_expert_episodes(cfg.task, spec, session, cfg.image_size, cfg.seed, parallel=parallel,
-                                                   label_all=cfg.bc_labels == "all")
+                                                   label_all=cfg.bc_labels == "all", explore=cfg.bc_explore)
         finally:
             session.on_bought = None
             bar.close()

@@ -1,4 +1,4 @@
-"""BC's options against issue 21: --bc-labels all, --sup-class-weight balanced, --sup-augment rot90."""
+"""BC's options against issue 21: --bc-labels all, --bc-explore, --sup-class-weight balanced, --sup-augment rot90."""
 
 import numpy as np
 import pytest
@@ -38,6 +38,25 @@ def test_bc_labels_all_answers_every_query_of_each_state(tmp_path, label_all):
     else:
         assert full < len(per_state)  # the traversal rarely asks all four on one state
     store.close()
+
+
+def test_bc_explore_leaves_the_experts_path_keeps_every_episode_and_replays_exactly(tmp_path):
+    spec = TreeSpec.load(default_tree("frozenlake-4x4"))
+    runs = {}
+    for explore in (0.0, 0.3):
+        session, store = _session(tmp_path / str(explore), 300)
+        pairs, stats = collect_expert_episodes("frozenlake-4x4", spec, session, 16, seed=0, explore=explore)
+        runs[explore] = pairs
+        if explore:  # random steps walk into holes: failed episodes, whose labels are kept
+            assert stats.successful_episodes < stats.episodes - 1 and stats.pairs_kept == len(pairs)
+            again, _ = collect_expert_episodes("frozenlake-4x4", spec, session, 16, seed=0, explore=explore)
+            assert session.spent == 300  # the replay drew the same steps and found every label in the store
+            assert np.array_equal(again.images, pairs.images) and np.array_equal(again.labels, pairs.labels)
+        else:  # the oracle-driven tree never falls in: all succeed but the one the budget cut
+            assert stats.successful_episodes == stats.episodes - 1
+        store.close()
+    keys = {explore: {LabelStore.image_key(img) for img in pairs.images} for explore, pairs in runs.items()}
+    assert keys[0.3] - keys[0.0]  # states the expert's own path does not reach
 
 
 def test_balanced_weights_make_both_answers_of_a_query_weigh_alike():
@@ -112,3 +131,5 @@ def test_the_options_are_validated_and_resolved():
         TrainArgs(task="frozenlake-4x4", sup_augment="rot90").resolved()
     with pytest.raises(ValueError, match="bc_labels"):
         TrainArgs(task="numberline", bc_labels="some").resolved()
+    with pytest.raises(ValueError, match="--bc-explore is a probability from 0 to below 1, got 1.0"):
+        TrainArgs(task="numberline", bc_explore=1.0).resolved()
