@@ -83,7 +83,8 @@ OPTION_GROUPS = [
 @click.option("--sup-class-weight", type=click.Choice(CLASS_WEIGHTS), default="none", show_default=True,
               help="balanced: weigh both answers of every query alike in the BC / DAgger loss.")
 @click.option("--sup-augment", type=click.Choice(AUGMENTS), default="none", show_default=True,
-              help="rot90: turn BC / DAgger training images by random multiples of 90 degrees (BabyAI, own tasks).")
+              help="rot90: turn BC / DAgger training images by random multiples of 90 degrees (BabyAI, own tasks); "
+                   "mirror: mirror one in two left to right, swapping left and right queries; dihedral: both (BabyAI).")
 @click.option("--bc-labels", type=click.Choice(BC_LABELS), default="visited", show_default=True,
               help="What BC's expert episodes label: the visited queries, or all queries of each state (each a label).")
 @click.option("--bc-explore", type=float, default=0.0, show_default=True, metavar="P",

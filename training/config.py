@@ -29,7 +29,7 @@ from cerl_deploy.tasks.registry import task_values
 from cerl_deploy.experts.vlm.config import VLMConfig
 from training.imitation import DaggerConfig
 from training.ppo import PPOConfig
-from training.supervised import AUGMENTS, CLASS_WEIGHTS, ROTATION_INVARIANT_TASKS, SupervisedConfig
+from training.supervised import AUGMENTS, CLASS_WEIGHTS, MIRROR_AUGMENTS, ROTATION_INVARIANT_TASKS, SupervisedConfig
 
 METHODS = ("bc", "dagger", "rl_f", "rl_b", "cerl")
 BC_LABELS = ("visited", "all")
@@ -243,6 +243,9 @@ def _check_bc_options(args: TrainArgs) -> None:
         raise ValueError(f"sup_class_weight must be one of {CLASS_WEIGHTS}, got {args.sup_class_weight!r}")
     if args.sup_augment not in AUGMENTS:
         raise ValueError(f"sup_augment must be one of {AUGMENTS}, got {args.sup_augment!r}")
+    if args.sup_augment in MIRROR_AUGMENTS and args.task not in ROTATION_INVARIANT_TASKS:
+        raise ValueError(f"--sup-augment {args.sup_augment} needs the task's mirror queries (which query a left-right "
+                         f"mirror turns into which); {', '.join(ROTATION_INVARIANT_TASKS)} declare them")
     if args.sup_augment == "rot90" and is_builtin(args.task) and args.task not in ROTATION_INVARIANT_TASKS:
         raise ValueError(f"--sup-augment rot90 changes the answers of {args.task}'s queries; it applies to "
                          f"{', '.join(ROTATION_INVARIANT_TASKS)} and own tasks")

@@ -72,9 +72,14 @@ class SupervisedConfig:
     both answers of every query weigh alike (a query whose expert answer is nearly always True
     otherwise learns "True"). Validation and early stopping stay unweighted."""
     augment: str = "none"
-    """``none`` or ``rot90``: each training image turned by a random multiple of 90 degrees. Only
-    for tasks whose every answer survives that turn (BabyAI's top-down room: offsets relative to
-    the agent's heading turn with it; not FrozenLake, whose queries name screen directions)."""
+    """``none``; ``rot90``: each training image turned by a random multiple of 90 degrees (for tasks
+    whose every answer survives that turn: BabyAI's top-down room, where offsets relative to the
+    agent's heading turn with it; not FrozenLake, whose queries name screen directions);
+    ``mirror``: one image in two mirrored left to right, its query swapped for ``query_mirror``'s
+    (left for right); ``dihedral``: both, the room's eight symmetries."""
+    query_mirror: tuple[int, ...] | None = None
+    """For ``mirror`` and ``dihedral``: query id -> the id whose answer the mirrored image has (the
+    task's ``MIRROR_QUERIES`` over the tree's vocabulary, set by :func:`training.train.train`)."""
 
     def __post_init__(self) -> None:
         if self.select not in ("accuracy", "loss"):
@@ -86,7 +91,8 @@ class SupervisedConfig:
 
 
 CLASS_WEIGHTS = ("none", "balanced")
-AUGMENTS = ("none", "rot90")
+AUGMENTS = ("none", "rot90", "mirror", "dihedral")
+MIRROR_AUGMENTS = ("mirror", "dihedral")
 ROTATION_INVARIANT_TASKS = ("babyai-goto", "babyai-pickup")
 """Built-in tasks whose answers all survive a 90-degree turn of the image (``augment="rot90"``)."""
 
@@ -130,6 +136,16 @@ def rotated(pairs: LabeledPairs, rng: np.random.Generator) -> LabeledPairs:
         if len(index):
             images[index] = np.rot90(pairs.images[index], k, axes=(1, 2))
     return LabeledPairs(images, pairs.query_ids, pairs.labels)
+
+
+def mirrored(pairs: LabeledPairs, rng: np.random.Generator, query_mirror: tuple[int, ...]) -> LabeledPairs:
+    """``pairs`` with each image, at random one in two, mirrored left to right and its query replaced
+    by its mirror query (the answer stays: it is the mirror query's answer on the mirrored state)."""
+    flip = rng.random(len(pairs)) < 0.5
+    images = pairs.images.copy()
+    images[flip] = pairs.images[flip][:, :, ::-1]
+    query_ids = np.where(flip, np.asarray(query_mirror)[pairs.query_ids], pairs.query_ids)
+    return LabeledPairs(images, query_ids, pairs.labels)
 
 
 def split_811(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -212,14 +228,18 @@ def fit_supervised(model: ConditionClassifier, pairs: LabeledPairs, cfg: Supervi
     best_loss, best_state, history = float("inf"), copy.deepcopy(model.state_dict()), []
     vocab_size = model.config.vocab_size
     weights = balanced_weights(train, vocab_size) if cfg.class_weight == "balanced" else None
+    if cfg.augment in MIRROR_AUGMENTS and cfg.query_mirror is None:
+        raise ValueError(f"augment {cfg.augment!r} needs the task's mirror queries (query_mirror)")
     epoch = 0
     for epoch in range(1, cfg.epochs + 1):
         model.train()
         order = rng.permutation(len(train))
         for start in range(0, len(train), cfg.batch_size):
             batch = train.take(order[start:start + cfg.batch_size])
-            if cfg.augment == "rot90":
+            if cfg.augment in ("rot90", "dihedral"):
                 batch = rotated(batch, rng)
+            if cfg.augment in MIRROR_AUGMENTS:
+                batch = mirrored(batch, rng, cfg.query_mirror)
             with autocast(precision, device_of(model).type):
                 loss = pair_cross_entropy(model, batch, weights)
             optimizer.zero_grad(set_to_none=True)

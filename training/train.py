@@ -73,6 +73,7 @@ import json
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -80,7 +81,7 @@ import torch
 from tqdm import tqdm
 
 from cerl_deploy.jsonio import write_json
-from cerl_deploy.tasks import get_task, vlm_template
+from cerl_deploy.tasks import get_task, make_env, vlm_template
 from cerl_deploy.tasks.episodes import EVAL_SEED_BASE
 from cerl_deploy.tasks.env_spec import env_config
 from cerl_deploy.errors import CerlError, ExpertUnavailable
@@ -101,7 +102,7 @@ from training.ppo import update_expanded, update_factorized
 from training.precision import prepare_model, resolve_precision
 from training.rollout import RolloutRunner, make_vector_env
 from training.run_files import MetricsLog, read_json, read_metrics
-from training.supervised import LabeledPairs, fit_supervised
+from training.supervised import MIRROR_AUGMENTS, LabeledPairs, fit_supervised
 
 def default_tree(task: str) -> Path:
     """The paper's tree for a task: package data of its task folder (works from any install)."""
@@ -158,11 +159,26 @@ def _write_config(cfg: TrainArgs, tree: TreeSpec, out: Path, resume: bool) -> No
     write_json(path, config)
 
 
+def with_query_mirror(cfg: TrainArgs, spec: TreeSpec) -> TrainArgs:
+    """For the mirror augmentations: the task's ``MIRROR_QUERIES`` as query ids of the tree."""
+    if cfg.supervised.augment not in MIRROR_AUGMENTS:
+        return cfg
+    mirror = type(make_env(cfg.task, image_size=16)).MIRROR_QUERIES
+    ids = {query: i for i, query in enumerate(spec.vocabulary)}
+    for query in spec.vocabulary:
+        if mirror.get(query) not in ids:
+            raise CerlError(f"--sup-augment {cfg.supervised.augment}: the tree's query {query!r} has no mirror "
+                            f"query among the tree's ({cfg.task} declares how a left-right mirror maps its own)")
+    query_mirror = tuple(ids[mirror[query]] for query in spec.vocabulary)
+    return replace(cfg, supervised=replace(cfg.supervised, query_mirror=query_mirror))
+
+
 def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool = True) -> dict:
     cfg = args.resolved()
     device = resolve_device(cfg.device)  # before anything is written: a missing GPU is a one-line error
     out = Path(cfg.out)
     spec = TreeSpec.load(tree_path or default_tree(cfg.task))
+    cfg = with_query_mirror(cfg, spec)
     expert = run_expert(cfg, spec)  # checks the noise queries and the prompt before anything is written
     with contextlib.ExitStack() as resources:  # closed in reverse order, whatever fails
         client = getattr(expert, "client", None)

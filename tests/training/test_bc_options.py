@@ -1,4 +1,5 @@
-"""BC's options against issue 21: --bc-labels all, --bc-explore, --sup-class-weight balanced, --sup-augment rot90."""
+"""BC's options against issue 21: --bc-labels all, --bc-explore, --sup-class-weight balanced, --sup-augment
+rot90 / mirror / dihedral."""
 
 import numpy as np
 import pytest
@@ -11,9 +12,10 @@ from training.experts import LabelingSession
 from training.imitation import collect_expert_episodes
 from training.label_store import LabelStore
 from training.model import ClassifierConfig, ConditionClassifier
-from training.supervised import (LabeledPairs, SupervisedConfig, balanced_weights, fit_supervised, pair_cross_entropy,
-                                 rotated)
-from training.train import default_tree
+from training.supervised import (LabeledPairs, SupervisedConfig, balanced_weights, evaluate_pairs, fit_supervised,
+                                 mirrored, pair_cross_entropy, rotated)
+from cerl_deploy.tasks.babyai.env import TARGET_LEFT, TARGET_RIGHT
+from training.train import default_tree, with_query_mirror
 from cerl_deploy import experts
 
 
@@ -108,6 +110,79 @@ def test_a_quarter_turn_of_the_babyai_room_keeps_every_answer(task):
         assert [env.answer(q) for q in vocabulary] == before, seed
 
 
+@pytest.mark.parametrize("task", ["babyai-goto", "babyai-pickup"])
+def test_a_mirrored_babyai_room_answers_each_query_as_its_mirror_query(task):
+    """What makes mirror answer-preserving: the room mirrored left to right (agent, heading and
+    object) answers each query as the original answers its MIRROR_QUERIES partner."""
+    env = make_env(task, image_size=64)
+    level, mirror = env.unwrapped.level, env.unwrapped.MIRROR_QUERIES
+    vocabulary = list(env.unwrapped.ORACLE)
+    assert sorted(mirror) == sorted(vocabulary) and all(mirror[mirror[q]] == q for q in vocabulary)
+    swapped = 0
+    for seed in range(30):
+        env.reset(seed=seed)
+        before = {q: env.answer(q) for q in vocabulary}
+        (tx, ty), (ax, ay) = level.target.cur_pos, level.agent_pos
+        flip = lambda x, y: (7 - x, y)  # noqa: E731  (left to right on the 8x8 grid)
+        level.grid.set(tx, ty, None)
+        level.grid.set(*flip(tx, ty), level.target)
+        level.target.cur_pos = flip(tx, ty)
+        level.agent_pos, level.agent_dir = flip(ax, ay), (2, 1, 0, 3)[level.agent_dir]  # east <-> west
+        env.unwrapped._plans = (None, {})
+        assert {q: env.answer(mirror[q]) for q in vocabulary} == before, seed
+        swapped += before[TARGET_LEFT] != before[TARGET_RIGHT]
+    assert swapped > 5  # the swap was exercised, not only queries that keep their answer
+
+
+def test_the_tree_gets_the_tasks_mirror_as_query_ids():
+    from cerl_deploy.errors import CerlError
+
+    spec = TreeSpec.load(default_tree("babyai-goto"))
+    mirror = with_query_mirror(TrainArgs(task="babyai-goto", sup_augment="dihedral").resolved(), spec).supervised.query_mirror
+    left, right = spec.vocabulary.index(TARGET_LEFT), spec.vocabulary.index(TARGET_RIGHT)
+    assert (mirror[left], mirror[right]) == (right, left) and all(mirror[mirror[i]] == i for i in range(len(mirror)))
+    assert with_query_mirror(TrainArgs(task="babyai-goto").resolved(), spec).supervised.query_mirror is None
+    lopsided = TreeSpec.from_dict({"type": "sequence", "name": "Root", "children": [
+        {"type": "condition", "name": "Left", "function": TARGET_LEFT},
+        {"type": "action", "name": "Turn", "function": "turn left"}]})
+    with pytest.raises(CerlError, match="the tree's query .*left side.* has no mirror query among the tree's"):
+        with_query_mirror(TrainArgs(task="babyai-goto", sup_augment="mirror").resolved(), lopsided)
+
+
+def test_mirrored_flips_half_the_images_and_swaps_their_queries():
+    rng = np.random.default_rng(1)
+    pairs = LabeledPairs(rng.integers(0, 255, (200, 8, 8, 3), dtype=np.uint8), np.arange(200) % 3,
+                         np.arange(200) % 2 == 0)
+    out = mirrored(pairs, np.random.default_rng(2), query_mirror=(1, 0, 2))
+    flipped = np.array([not np.array_equal(a, b) for a, b in zip(pairs.images, out.images)])
+    assert 70 < flipped.sum() < 130 and np.array_equal(out.labels, pairs.labels)
+    assert np.array_equal(out.images[flipped], pairs.images[flipped][:, :, ::-1])
+    assert np.array_equal(out.query_ids[flipped], np.array([1, 0, 2])[pairs.query_ids[flipped]])
+    assert np.array_equal(out.query_ids[~flipped], pairs.query_ids[~flipped])
+
+
+def block_pairs(n: int, query: int, rng) -> LabeledPairs:
+    """A bright block in the left or right half of a dark image; query 0 asks "left?", 1 "right?"."""
+    left = rng.random(n) < 0.5
+    images = np.full((n, 12, 12, 3), 20, np.uint8)
+    for i, row in enumerate(rng.integers(0, 9, n)):
+        column = rng.integers(0, 3) if left[i] else rng.integers(7, 10)  # the mirror images of the left ones
+        images[i, row:row + 3, column:column + 3] = 220
+    return LabeledPairs(images, np.full(n, query), left if query == 0 else ~left)
+
+
+@pytest.mark.parametrize("augment, accuracy", [("mirror", (0.95, 1.0)), ("none", (0.0, 0.6))])
+def test_mirror_teaches_the_right_query_from_left_labels_alone(augment, accuracy):
+    rng = np.random.default_rng(0)
+    torch.manual_seed(0)
+    model = ConditionClassifier(ClassifierConfig(vocab_size=2, image_size=12))
+    cfg = SupervisedConfig(epochs=20, patience=20, lr=1e-3, augment=augment,
+                           query_mirror=(1, 0) if augment == "mirror" else None)
+    fit_supervised(model, block_pairs(240, query=0, rng=rng), cfg, np.random.default_rng(0), "fp32")
+    _, right = evaluate_pairs(model, block_pairs(200, query=1, rng=rng), "fp32")  # never labelled
+    assert accuracy[0] <= right <= accuracy[1]
+
+
 def test_fit_with_the_options_learns_a_separable_query():
     # the label is whether the image is bright: all options still fit it
     rng = np.random.default_rng(0)
@@ -129,7 +204,28 @@ def test_the_options_are_validated_and_resolved():
     assert (default.bc_labels, default.supervised.class_weight, default.supervised.augment) == ("visited", "none", "none")
     with pytest.raises(ValueError, match="changes the answers of frozenlake-4x4"):
         TrainArgs(task="frozenlake-4x4", sup_augment="rot90").resolved()
+    with pytest.raises(ValueError, match="--sup-augment mirror needs the task's mirror queries"):
+        TrainArgs(task="frozenlake-4x4", sup_augment="mirror").resolved()
     with pytest.raises(ValueError, match="bc_labels"):
         TrainArgs(task="numberline", bc_labels="some").resolved()
     with pytest.raises(ValueError, match="--bc-explore is a probability from 0 to below 1, got 1.0"):
         TrainArgs(task="numberline", bc_explore=1.0).resolved()
+
+
+def test_cerl_train_with_the_dihedral_augmentation_records_the_mirror(tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from training.cli import main
+
+    out = tmp_path / "run"
+    result = CliRunner().invoke(main, ["--env", "babyai-goto", "--method", "bc", "--budget", "40", "--image-size", "16",
+                                       "--sup-epochs", "2", "--eval-episodes", "2", "--sup-augment", "dihedral",
+                                       "--bc-explore", "0.2", "--precision", "fp32", "--quiet", "--no-tensorboard",
+                                       "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    config = json.loads((out / "config.json").read_text())
+    spec = TreeSpec.load(default_tree("babyai-goto"))
+    assert config["supervised"]["augment"] == "dihedral" and config["bc_explore"] == 0.2
+    assert config["supervised"]["query_mirror"][spec.vocabulary.index(TARGET_LEFT)] == spec.vocabulary.index(TARGET_RIGHT)

@@ -183,6 +183,13 @@ class BabyAIOneObjectEnv(CerlEnv):
 
     action_names = ("turn left", "turn right", "go forward", "pick up", "drop", "toggle")
     truncate_terminal_step = True  # minigrid's step: truncated once step_count reaches max_steps
+    # The room mirrored left to right (agent, heading, object) swaps the agent's left and right:
+    # a query's answer there is its partner's here; the others keep theirs. Used by the supervised
+    # fit's mirror augmentation (tests/training/test_bc_options.py checks it against the oracle).
+    MIRROR_QUERIES = {TARGET_LEFT: TARGET_RIGHT, TARGET_RIGHT: TARGET_LEFT,
+                      EXPLORE_LEFT: EXPLORE_RIGHT, EXPLORE_RIGHT: EXPLORE_LEFT,
+                      TARGET_AHEAD: TARGET_AHEAD, FRONT_CLEAR: FRONT_CLEAR, TARGET_IN_FRONT: TARGET_IN_FRONT,
+                      EXPLORE_FORWARD: EXPLORE_FORWARD}
 
     def __init__(self, mission: str = "goto", image_size: int = 128, max_steps: int = 64,
                  render_mode: str | None = "rgb_array"):
