@@ -209,11 +209,8 @@ def _run_on_ray(out: Path, todo: list[Trial], profile, threads, cpus_per_trial, 
     if started:
         if address:
             _join_cluster(ray, address, verbose)
-        else:  # workers import this very checkout, whatever the worker's working directory
-            root = str(Path(__file__).resolve().parents[1])
-            path = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)
-            ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=verbose > 0,
-                     runtime_env={"env_vars": {"PYTHONPATH": path}})
+        else:
+            start_local_ray(num_cpus, verbose)
     if gpus_per_trial and "device" in _train_fields():  # cerl-train's --device, where this version has it
         overrides = {**overrides, "device": "cuda"}
     try:
@@ -245,6 +242,21 @@ def _run_on_ray(out: Path, todo: list[Trial], profile, threads, cpus_per_trial, 
     finally:
         if started:
             ray.shutdown()
+
+
+def start_local_ray(num_cpus: int | None, verbose: int) -> None:
+    """Ray on this machine, for this sweep. Its workers import this very checkout, whatever their
+    working directory. They run at the sweep's own priority: Ray starts workers at niceness 15
+    unless told otherwise, and then any other process on the machine, another training run
+    included, takes the cores from the trials (a trial took 20x longer beside three nice-0 runs)."""
+    import ray
+
+    # read by the raylet that init starts; the user's own value wins
+    os.environ.setdefault("RAY_worker_niceness", str(os.getpriority(os.PRIO_PROCESS, 0)))
+    root = str(Path(__file__).resolve().parents[1])
+    path = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)
+    ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=verbose > 0,
+             runtime_env={"env_vars": {"PYTHONPATH": path}})
 
 
 def _join_cluster(ray, address: str, verbose: int) -> None:

@@ -268,3 +268,20 @@ def test_an_address_where_no_cluster_listens_fails_in_one_line_without_calling_r
         _join_cluster(FakeRay(), f"127.0.0.1:{port}", verbose=0)
     with pytest.raises(CerlError, match="expected HOST:PORT"):
         _join_cluster(FakeRay(), "head-node", verbose=0)
+
+
+def test_a_local_sweeps_trials_run_at_the_sweeps_priority():
+    import os
+    import subprocess
+
+    pytest.importorskip("ray")
+    script = ("import os, ray\n"
+              "from training.sweep import start_local_ray\n"
+              "start_local_ray(1, verbose=0)\n"
+              "print(ray.get(ray.remote(lambda: os.getpriority(os.PRIO_PROCESS, 0)).remote()))\n"
+              "ray.shutdown()\n")
+    env = {k: v for k, v in os.environ.items() if k != "RAY_worker_niceness"}  # Ray's own default: 15
+    result = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env={**env, "PYTHONPATH": str(ROOT)},
+                            capture_output=True, text=True, timeout=240)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert int(result.stdout.split()[-1]) == os.getpriority(os.PRIO_PROCESS, 0)
