@@ -34,7 +34,8 @@ def markdown(d: Diagnosis) -> str:
     """The report: summary, per-query accuracy and confusion, labels bought, repetition."""
     rep = d.repetition
     lines = [
-        f"# Diagnosis: {d.method} on {d.task}" + (f", {d.budget} labels" if d.budget is not None else ""),
+        f"# Diagnosis: {d.method} on {d.task}" + (f", budget {d.budget} labels ({d.label_total} bought)"
+                                                   if d.budget is not None and d.labels is not None else ""),
         "",
         f"Run folder `{d.run_dir}`; {d.episodes} fixed evaluation episodes, played once driven by the expert "
         "(the oracle's answers) and once by the learner (the model, greedy). On every state the oracle labels "
