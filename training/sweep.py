@@ -251,8 +251,8 @@ def start_local_ray(num_cpus: int | None, verbose: int) -> None:
     included, takes the cores from the trials (a trial took 20x longer beside three nice-0 runs)."""
     import ray
 
-    # read by the raylet that init starts; the user's own value wins
-    os.environ.setdefault("RAY_worker_niceness", str(os.getpriority(os.PRIO_PROCESS, 0)))
+    # an increment over the raylet's niceness (the sweep's), read by the raylet that init starts; the user's value wins
+    os.environ.setdefault("RAY_worker_niceness", "0")
     root = str(Path(__file__).resolve().parents[1])
     path = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)
     ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=verbose > 0,
@@ -334,7 +334,7 @@ def summarize(trials: list[Trial]) -> dict:
         run = {"task": t.task, "row": t.row, "budget": _budget_of(t), "seed": t.seed, "folder": str(t.folder),
                "success_rate": r["success_rate"], "success_ci95": [low, high], "eval_episodes": episodes,
                "decision_accuracy": r["decision_accuracy"], "labels_spent": r["labels_spent"],
-               "wall_time_s": r.get("wall_time_s")}
+               "wall_time_s": r.get("wall_time_s"), "resumed": bool(r.get("resumed"))}
         runs.append(run)
         groups.setdefault((t.task, t.row, run["budget"]), []).append(run)
     rows = [_group(task, row, budget, rs) for (task, row, budget), rs in groups.items()]
@@ -399,7 +399,7 @@ def markdown(summary: dict) -> str:
              f"| task | Table 1 row | {head}seed | success % [95% CI, Wilson] | decision accuracy % | labels | wall time (s) |",
              f"|---|---|{rule}---|---|---|---|---|"]
     for r in summary["runs"]:
-        wall = "-" if r["wall_time_s"] is None else f"{r['wall_time_s']:.0f}"
+        wall = "-" if r["wall_time_s"] is None else f"{r['wall_time_s']:.0f}" + (" (resumed)" if r.get("resumed") else "")
         lines.append(f"| {r['task']} | {r['row']} | {budget_cell(r)}{r['seed']} | {_percent(r['success_rate'])} "
                      f"{format_percent_interval(*r['success_ci95'])} | {_percent(r['decision_accuracy'], 2)} | "
                      f"{r['labels_spent']} | {wall} |")
@@ -421,6 +421,8 @@ def markdown(summary: dict) -> str:
             paper, verdict = "-", "-"
         lines.append(f"| {g['task']} | {g['row']} | {budget_cell(g)}{len(g['seeds'])} | {100 * g['mean']:.1f}{spread} | "
                      f"{t_ci} | {format_percent_interval(*g['pooled_wilson_ci95'])} | {paper} | {verdict} |")
+    if any(r.get("resumed") for r in summary["runs"]):
+        lines += ["", "(resumed): the run was killed and resumed; its wall time is the resumed process's only."]
     lines += ["", "`differs`: the paper's interval and ours (the wider of the two CIs) do not overlap."]
     if notes:
         lines.append(f"† {notes[0]}.")

@@ -60,10 +60,12 @@ def run_row(task: str, row: str, folder: Path, seed: int, profile: str, threads:
         if changed:
             raise CerlError(f"{folder}: a finished run with other settings ({', '.join(changed)}); use another --out")
         return read_json(report_path)
-    start = time.time()
-    report = train(replace(args, resume=(folder / "config.json").exists()), progress=progress)
+    start, resumed = time.time(), (folder / "config.json").exists()
+    report = train(replace(args, resume=resumed), progress=progress)
     sps = [m["sps"] for m in read_metrics(folder / "metrics.jsonl") if "sps" in m]
-    report.update(wall_time_s=round(time.time() - start, 1), mean_sps=round(sum(sps) / len(sps), 1) if sps else None)
+    # a resumed run's wall time is this process's only: the killed one's is not on record
+    report.update(wall_time_s=round(time.time() - start, 1), resumed=resumed,
+                  mean_sps=round(sum(sps) / len(sps), 1) if sps else None)
     write_json(report_path, report)
     return report
 

@@ -82,7 +82,10 @@ def test_resumed_sweep_reruns_only_the_interrupted_trial_and_buys_no_label_twice
         if t != killed:
             assert (t.folder / "report.json").stat().st_mtime_ns == mtime  # finished trials are not rerun
     assert killed.finished and (killed.folder / "model.pt").exists()
-    assert json.loads((killed.folder / "report.json").read_text())["labels_spent"] == 20
+    report = json.loads((killed.folder / "report.json").read_text())
+    assert report["labels_spent"] == 20 and report["resumed"] is True
+    assert not json.loads((trials[0].folder / "report.json").read_text())["resumed"]
+    assert "(resumed)" in (out / "sweep.md").read_text()
     latest = max((out / "tune").iterdir(), key=lambda p: p.name)
     assert [p.name for p in latest.glob("numberline-*")] == [f"numberline-{slug(CERL)}-budget20-seed1"]
     # and a sweep with nothing left to run submits no trial (no new Tune experiment)
@@ -285,3 +288,42 @@ def test_a_local_sweeps_trials_run_at_the_sweeps_priority():
                             capture_output=True, text=True, timeout=240)
     assert result.returncode == 0, result.stderr[-2000:]
     assert int(result.stdout.split()[-1]) == os.getpriority(os.PRIO_PROCESS, 0)
+
+
+@pytest.mark.slow
+def test_a_sweep_killed_mid_trial_finishes_when_rerun(tmp_path):
+    """The real thing: cerl-sweep SIGKILLed while a trial trains; the same command then keeps the
+    finished run, resumes the killed one from its folder and buys no label twice."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    pytest.importorskip("ray.tune")
+    out = tmp_path / "sweep"
+    tiny = ["--image-size", "16", "--num-envs", "2", "--rollout-steps", "16", "--eval-episodes", "4",
+            "--eval-interval", "50", "--iterations", "150", "--budget", "20", "--sup-epochs", "1", "--precision", "fp32"]
+    command = [sys.executable, "-m", "training.sweep_cli", "--env", "numberline", "--row", "BC", "--row", "CERL",
+               "--seed", "0", "--num-cpus", "1", "--quiet", "--out", str(out), *tiny]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    cerl = plan(out.resolve(), ["numberline"], ["BC", CERL], [0], [20])
+    first = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                             start_new_session=True)
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline:  # BC finished and CERL is past its imitation phase, into PPO
+            metrics = cerl[1].folder / "metrics.jsonl"
+            if cerl[0].finished and metrics.exists() and '"phase": "rl"' in metrics.read_text():
+                break
+            time.sleep(1)
+        else:
+            pytest.fail("the CERL trial never reached its RL phase")
+    finally:
+        os.killpg(first.pid, signal.SIGKILL)  # the sweep and everything it started
+        first.wait()
+    assert cerl[0].finished and not cerl[1].finished
+    bc_report = (cerl[0].folder / "report.json").stat().st_mtime_ns
+    second = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1200)
+    assert second.returncode == 0, second.stderr[-2000:]
+    assert cerl[1].finished and (cerl[0].folder / "report.json").stat().st_mtime_ns == bc_report
+    assert label_rows(cerl[1].folder) == json.loads((cerl[1].folder / "report.json").read_text())["labels_spent"] == 20
