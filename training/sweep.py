@@ -61,6 +61,7 @@ import math
 import os
 import re
 import socket
+import textwrap
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -498,9 +499,9 @@ def sweep_figure(summary: dict):
         labels.append(f"{label} (1 seed)" if counts == {1} else label)
     axes[0][0].set_yticks(range(len(keys)), labels)
     axes[0][0].invert_yaxis()
-    fig.suptitle("Table 1 rows: evaluation success (%). dots: seeds; bar: 95% CI (the wider of Student t over "
-                 "seeds and Wilson pooled over episodes; Wilson alone for 1 seed); x: paper (faded: not reproduced)",
-                 fontsize=9)
+    title = ("Table 1 rows: evaluation success (%). dots: seeds; bar: 95% CI (the wider of Student t over seeds and "
+             "Wilson pooled over episodes; Wilson alone for 1 seed); x: paper (faded: not reproduced)")
+    fig.suptitle("\n".join(textwrap.wrap(title, width=int(fig.get_figwidth() * 13))), fontsize=9)
     fig.tight_layout()
     return fig
 
@@ -551,7 +552,8 @@ def budget_figure(summary: dict):
                 ax.set_ylabel(what)
         bottom.set_xlabel("expert labels (budget)")
         top.legend(loc="lower right", fontsize=7)
-    fig.suptitle("Against the label budget: mean over seeds; band: 95% CI (success: the wider of t over seeds and "
-                 "pooled Wilson; accuracy: t over seeds)", fontsize=9)
+    title = ("Against the label budget: mean over seeds; band: 95% CI (success: the wider of t over seeds and "
+             "pooled Wilson; accuracy: t over seeds)")
+    fig.suptitle("\n".join(textwrap.wrap(title, width=int(fig.get_figwidth() * 13))), fontsize=9)
     fig.tight_layout()
     return fig
