@@ -15,6 +15,12 @@ from training.diagnose import SPLITS, Confusion, Diagnosis  # noqa: E402
 SPLIT_TITLES = {"expert": "expert-visited states", "learner": "learner-visited states"}
 
 
+def run_title(d: Diagnosis) -> str:
+    """``bc on babyai-goto, budget 3000 labels (3000 bought)``; no label count for a run without labels."""
+    labels = f", budget {d.budget} labels ({d.label_total} bought)" if d.budget is not None and d.labels is not None else ""
+    return f"{d.method} on {d.task}{labels}"
+
+
 def _pct(value: float | None, digits: int = 1) -> str:
     return "-" if value is None or value != value else f"{100 * value:.{digits}f}%"
 
@@ -34,8 +40,7 @@ def markdown(d: Diagnosis) -> str:
     """The report: summary, per-query accuracy and confusion, labels bought, repetition."""
     rep = d.repetition
     lines = [
-        f"# Diagnosis: {d.method} on {d.task}" + (f", budget {d.budget} labels ({d.label_total} bought)"
-                                                   if d.budget is not None and d.labels is not None else ""),
+        f"# Diagnosis: {run_title(d)}",
         "",
         f"Run folder `{d.run_dir}`; {d.episodes} fixed evaluation episodes, played once driven by the expert "
         "(the oracle's answers) and once by the learner (the model, greedy). On every state the oracle labels "
@@ -118,7 +123,7 @@ def plot(d: Diagnosis, png_path: str | Path) -> dict:
     axes[0].set_yticklabels([_short(name, 34) for name in d.names], fontsize=8)
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8, frameon=False)
-    title = f"{d.method} on {d.task}" + (f", {d.budget} labels" if d.budget is not None else "")
+    title = run_title(d)
     fig.suptitle(f"{title}: per-query accuracy on {d.episodes} evaluation episodes", fontsize=10)
     fig.tight_layout(rect=(0, 0.06, 1, 1))
     fig.savefig(png_path)
