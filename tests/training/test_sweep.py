@@ -25,8 +25,9 @@ def local_ray():
     """One small local Ray for the module (its start-up costs seconds on a shared 2-core machine)."""
     ray = pytest.importorskip("ray")
     pytest.importorskip("ray.tune")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
-             runtime_env={"env_vars": {"PYTHONPATH": str(ROOT)}})
+    from training.sweep import start_local_ray
+
+    start_local_ray(2, verbose=0)  # as cerl-sweep does: the trials at this process's priority, not 15 below
     yield ray
     ray.shutdown()
 
