@@ -22,9 +22,11 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields, replace
 
+from gymnasium.envs.registration import load_env_creator
+
 from cerl_deploy.experts import EXPERTS
 from cerl_deploy.experts.noise import LabelNoise
-from cerl_deploy.tasks import is_builtin
+from cerl_deploy.tasks import get_task, is_builtin
 from cerl_deploy.tasks.registry import task_values
 from cerl_deploy.experts.vlm.config import VLMConfig
 from training.imitation import DaggerConfig
@@ -233,6 +235,14 @@ def _check_stopping(method: str, merged: TrainArgs) -> None:
         raise ValueError(f"--stop-at-success is a percentage from 0 to 100, got {merged.stop_at_success}")
 
 
+def task_mirror_queries(task: str) -> dict[str, str] | None:
+    """A built-in task's ``MIRROR_QUERIES`` (each query -> its mirror query), from its env class;
+    None for a task whose env declares none, and for own tasks."""
+    if not is_builtin(task):
+        return None
+    return getattr(load_env_creator(get_task(task).entry_point), "MIRROR_QUERIES", None)
+
+
 def _check_bc_options(args: TrainArgs) -> None:
     """BC's label and fit options (issue 21's measured options; the paper's settings by default)."""
     if args.bc_labels not in BC_LABELS:
@@ -243,9 +253,9 @@ def _check_bc_options(args: TrainArgs) -> None:
         raise ValueError(f"sup_class_weight must be one of {CLASS_WEIGHTS}, got {args.sup_class_weight!r}")
     if args.sup_augment not in AUGMENTS:
         raise ValueError(f"sup_augment must be one of {AUGMENTS}, got {args.sup_augment!r}")
-    if args.sup_augment in MIRROR_AUGMENTS and args.task not in ROTATION_INVARIANT_TASKS:
+    if args.sup_augment in MIRROR_AUGMENTS and task_mirror_queries(args.task) is None:
         raise ValueError(f"--sup-augment {args.sup_augment} needs the task's mirror queries (which query a left-right "
-                         f"mirror turns into which); {', '.join(ROTATION_INVARIANT_TASKS)} declare them")
+                         f"mirror turns into which); {args.task} declares none")
     if args.sup_augment == "rot90" and is_builtin(args.task) and args.task not in ROTATION_INVARIANT_TASKS:
         raise ValueError(f"--sup-augment rot90 changes the answers of {args.task}'s queries; it applies to "
                          f"{', '.join(ROTATION_INVARIANT_TASKS)} and own tasks")

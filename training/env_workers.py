@@ -38,7 +38,7 @@ class WorkerVectorEnv(gym.vector.VectorEnv):
         env.close()
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self.groups = [group for group in np.array_split(np.arange(self.num_envs), workers)]
+        self.groups = np.array_split(np.arange(self.num_envs), workers)
         ctx = multiprocessing.get_context(context)
         self._pipes, self._processes = [], []
         for group in self.groups:

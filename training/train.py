@@ -81,13 +81,13 @@ import torch
 from tqdm import tqdm
 
 from cerl_deploy.jsonio import write_json
-from cerl_deploy.tasks import get_task, make_env, vlm_template
+from cerl_deploy.tasks import get_task, vlm_template
 from cerl_deploy.tasks.episodes import EVAL_SEED_BASE
 from cerl_deploy.tasks.env_spec import env_config
 from cerl_deploy.errors import CerlError, ExpertUnavailable
 from cerl_deploy.tree import TreeSpec
 from training.checkpoint import Checkpoint
-from training.config import TrainArgs
+from training.config import TrainArgs, task_mirror_queries
 from training.device import resolve_device
 from training.early_stopping import EvaluationStopping
 from training.evaluate import EvalResult, evaluate
@@ -163,7 +163,7 @@ def with_query_mirror(cfg: TrainArgs, spec: TreeSpec) -> TrainArgs:
     """For the mirror augmentations: the task's ``MIRROR_QUERIES`` as query ids of the tree."""
     if cfg.supervised.augment not in MIRROR_AUGMENTS:
         return cfg
-    mirror = type(make_env(cfg.task, image_size=16)).MIRROR_QUERIES
+    mirror = task_mirror_queries(cfg.task)
     ids = {query: i for i, query in enumerate(spec.vocabulary)}
     for query in spec.vocabulary:
         if mirror.get(query) not in ids:
