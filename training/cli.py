@@ -18,8 +18,7 @@ from cerl_deploy.tasks.env_spec import env_options, pop_options, resolve_task  #
 from cerl_deploy.experts import EXPERTS  # noqa: E402
 from cerl_deploy.experts.vlm.options import noise_from_options, noise_options, pop_vlm_config, vlm_options  # noqa: E402
 from training import options  # noqa: E402
-from training.config import BC_LABELS, INITS, METHODS, TrainArgs  # noqa: E402
-from training.supervised import AUGMENTS, CLASS_WEIGHTS  # noqa: E402
+from training.config import INITS, METHODS, TrainArgs  # noqa: E402
 from training.precision import PRECISIONS  # noqa: E402
 from training.rollout import VECTOR_ENVS  # noqa: E402
 
@@ -80,16 +79,7 @@ OPTION_GROUPS = [
 @click.option("--stop-patience", type=click.IntRange(min=1), default=None, metavar="N",
               help="RL: stop after N evaluations without a new best model (default: never).")
 @click.option("--sup-epochs", type=click.IntRange(min=1), default=None, help="Maximum supervised epochs.")
-@click.option("--sup-class-weight", type=click.Choice(CLASS_WEIGHTS), default="none", show_default=True,
-              help="balanced: weigh both answers of every query alike in the BC / DAgger loss.")
-@click.option("--sup-augment", type=click.Choice(AUGMENTS), default="none", show_default=True,
-              help="rot90: turn BC / DAgger training images by random multiples of 90 degrees (BabyAI, own tasks); "
-                   "mirror: mirror one in two left to right, swapping left and right queries; dihedral: both (BabyAI).")
-@click.option("--bc-labels", type=click.Choice(BC_LABELS), default="visited", show_default=True,
-              help="What BC's expert episodes label: the visited queries, or all queries of each state (each a label).")
-@click.option("--bc-explore", type=float, default=0.0, show_default=True, metavar="P",
-              help="BC's expert episodes take a random action of the tree's with probability P at each step "
-                   "(labels stay the expert's; every episode is kept).")
+@options.supervised_settings
 @click.option("--precision", type=click.Choice(PRECISIONS), default="auto", show_default=True)
 @options.threads
 @click.option("--device", default="auto", show_default=True, metavar="auto|cpu|cuda[:N]",

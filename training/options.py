@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import click
 
-from training.config import PROFILES
+from training.config import BC_LABELS, PROFILES
 from training.model import MAX_IMAGE_SIZE, MIN_IMAGE_SIZE
+from training.supervised import AUGMENTS, CLASS_WEIGHTS
 
 profile = click.option("--profile", type=click.Choice(list(PROFILES)), default="cpu", show_default=True,
                        help="paper = Table 5; cpu = minutes on a 2-core CPU.")
@@ -35,6 +36,20 @@ value_loss = click.option(
 normalize_rewards = click.option(
     "--normalize-rewards/--raw-rewards", default=None,
     help="Scale PPO rewards by the running std of the discounted return (default: the profile's).")
+sup_class_weight = click.option(
+    "--sup-class-weight", type=click.Choice(CLASS_WEIGHTS), default="none", show_default=True,
+    help="balanced: weigh both answers of every query alike in the BC / DAgger loss.")
+sup_augment = click.option(
+    "--sup-augment", type=click.Choice(AUGMENTS), default="none", show_default=True,
+    help="rot90: turn BC / DAgger training images by random multiples of 90 degrees (BabyAI, own tasks); "
+         "mirror: mirror one in two left to right, swapping left and right queries; dihedral: both (BabyAI).")
+bc_labels = click.option(
+    "--bc-labels", type=click.Choice(BC_LABELS), default="visited", show_default=True,
+    help="What BC's expert episodes label: the visited queries, or all queries of each state (each a label).")
+bc_explore = click.option(
+    "--bc-explore", type=click.FloatRange(0, 1, max_open=True), default=0.0, show_default=True, metavar="P",
+    help="BC's expert episodes take a random action of the tree's with probability P at each step "
+         "(labels stay the expert's; every episode is kept).")
 tensorboard = click.option(
     "--tensorboard/--no-tensorboard", default=True, show_default=True,
     help="Also write TensorBoard event files to OUT/tensorboard (needs the tensorboard package: "
@@ -45,5 +60,12 @@ def rl_settings(fn):
     """The RL settings a multi-run driver (training.compare, cerl-sweep) passes to every run."""
     for option in reversed((iterations, image_size, num_envs, minibatch_size, minibatches, eval_interval, value_loss,
                             normalize_rewards)):
+        fn = option(fn)
+    return fn
+
+
+def supervised_settings(fn):
+    """How the expert's labels are bought and learned (cerl-train, cerl-sweep): what to label, weights, augmentation."""
+    for option in reversed((sup_class_weight, sup_augment, bc_labels, bc_explore)):
         fn = option(fn)
     return fn

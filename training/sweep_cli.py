@@ -14,7 +14,7 @@ OPTION_GROUPS = [
     ("Runs", ("tasks", "rows", "seeds", "profile", "budgets", "precision")),
     ("PPO", ("iterations", "rollout_steps", "num_envs", "minibatch_size", "num_minibatches", "normalize_rewards",
              "value_loss", "image_size")),
-    ("Supervised", ("sup_epochs",)),
+    ("Supervised", ("sup_epochs", "sup_class_weight", "sup_augment", "bc_labels", "bc_explore")),
     ("Evaluation", ("eval_interval", "eval_episodes")),
     ("Ray", ("address", "num_cpus", "cpus_per_trial", "gpus_per_trial")),
     ("Output", ("out",)),
@@ -48,6 +48,7 @@ OPTION_GROUPS = [
 @click.option("--eval-episodes", type=click.IntRange(min=1), default=None,
               help="Evaluation episodes (seeds 1,000,000 + i; the first 100 are the paper's; default: the profile's 100).")
 @click.option("--sup-epochs", type=click.IntRange(min=1), default=None, help="Maximum supervised epochs.")
+@options.supervised_settings
 @click.option("--precision", type=click.Choice(PRECISIONS), default=None, help="Default: auto.")
 @json_option("the summary")
 @quiet_option

@@ -170,6 +170,18 @@ def test_cli_passes_the_training_options_and_prints_the_table(first_sweep):
     other = tiny[:at] + [2] + tiny[at + 1:]  # other settings than the finished runs'
     result = CliRunner().invoke(main, [str(a) for a in args + other])
     assert result.exit_code == 2 and "a finished run with other settings" in result.output
+    # the supervised options reach the trials' settings: a finished run without them does not match
+    result = CliRunner().invoke(main, [str(a) for a in args + tiny + ["--sup-class-weight", "balanced"]])
+    assert result.exit_code == 2 and "a finished run with other settings (supervised)" in result.output
+
+
+def test_an_augmentation_the_task_cannot_take_is_refused_before_ray_starts(tmp_path):
+    from training.sweep_cli import main
+
+    result = CliRunner().invoke(main, ["--env", "babyai-goto", "--env", "numberline", "--row", "BC",
+                                       "--sup-augment", "mirror", "--out", str(tmp_path / "sweep")])
+    assert result.exit_code == 2 and "--sup-augment mirror needs the task's mirror queries" in result.output
+    assert not (tmp_path / "sweep").exists()
 
 
 def test_the_plots_blackjack_references_are_the_exact_rates():
