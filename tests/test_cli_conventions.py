@@ -134,9 +134,10 @@ def test_renamed_flags_work_and_say_so_once(tmp_path):
 def test_renamed_flag_and_its_new_name_at_once_is_an_error(tmp_path):
     from cerl_deploy.cli.tree import main as tree_main
 
-    result = CliRunner().invoke(tree_main, ["to-xml", str(TREES / "numberline.json"), "--output", "a.xml",
-                                            "-o", "b.xml"])
+    result = CliRunner().invoke(tree_main, ["to-xml", str(TREES / "numberline.json"), "--output",
+                                            str(tmp_path / "a.xml"), "-o", str(tmp_path / "b.xml")])
     assert result.exit_code == 0  # -o is not the renamed spelling: only --output and --out collide
+    assert (tmp_path / "b.xml").read_text().startswith("<?xml") and not (tmp_path / "a.xml").exists()
     result = CliRunner().invoke(tree_main, ["to-xml", str(TREES / "numberline.json"), "--output",
                                             str(tmp_path / "a.xml"), "--out", str(tmp_path / "b.xml")])
     assert result.exit_code == 2 and "--output is the old name of --out: give --out once" in result.output
