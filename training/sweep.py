@@ -181,6 +181,9 @@ def sweep(out: str | Path, tasks, rows, seeds, profile: str = "cpu", *, budgets=
     failures = _run_on_ray(out, todo, profile, threads, cpus_per_trial, gpus_per_trial, address, num_cpus,
                            verbose, overrides) if todo else []
     summary = summarize(trials)
+    # a trial neither finished nor failed did not run to its end: Tune was stopped (Ctrl-C, SIGTERM)
+    summary["unfinished"] = [t.name for t in trials
+                             if not t.finished and not any(line.startswith(f"{t.name}: ") for line in failures)]
     write_json(out / "sweep.json", summary)
     write_text(out / "sweep.md", markdown(summary) + "\n")
     if summary["runs"]:
@@ -396,7 +399,10 @@ def markdown(summary: dict) -> str:
     def budget_cell(item: dict) -> str:
         return f"{item['budget']} | " if by_budget else ""
 
-    lines = ["### Runs", "",
+    unfinished = summary.get("unfinished") or []
+    lines = [f"**Unfinished: {len(unfinished)} trials** (the sweep was stopped; the same command continues it): "
+             + "; ".join(unfinished), ""] if unfinished else []
+    lines += ["### Runs", "",
              f"| task | Table 1 row | {head}seed | success % [95% CI, Wilson] | decision accuracy % | labels | wall time (s) |",
              f"|---|---|{rule}---|---|---|---|---|"]
     for r in summary["runs"]:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from cerl_deploy.cli import Command, UserError, emit_json, json_option, quiet_option, reports_errors, text_echo, version_option
+from cerl_deploy.cli import Command, Interrupted, UserError, emit_json, json_option, quiet_option, reports_errors, text_echo, version_option
 from cerl_deploy.tasks import TASKS
 from training import options
 from training.precision import PRECISIONS
@@ -60,7 +60,8 @@ def main(tasks, rows, seeds, budgets, out, address, num_cpus, cpus_per_trial, gp
 
     A killed or failed sweep continues where it stopped when the same command is run again:
     finished runs are kept, started ones resume without buying their labels again.
-    Exit codes: 0 done, 1 some trials failed (listed; the table covers the others), 2 bad input or no Ray.
+    Exit codes: 0 done, 1 some trials failed (listed; the table covers the others), 2 bad input or no Ray,
+    130 stopped (Ctrl-C, SIGTERM) before every trial finished.
 
     \b
     Examples:
@@ -95,9 +96,12 @@ def main(tasks, rows, seeds, budgets, out, address, num_cpus, cpus_per_trial, gp
     figures = (", sweep.png" if summary["runs"] else "") + (", budgets.png" if summary["budget_curves"] else "")
     echo(f"wrote {out}/sweep.md, sweep.json{figures}")
     emit_json(json_path, summary, echo)
+    for line in failures:
+        click.echo(f"failed: {line}", err=True)
+    if summary["unfinished"]:
+        raise Interrupted(f"stopped before {len(summary['unfinished'])} of the sweep's trials finished; "
+                          f"run the same command again to continue them (finished runs are kept)")
     if failures:
-        for line in failures:
-            click.echo(f"failed: {line}", err=True)
         raise SystemExit(1)
 
 

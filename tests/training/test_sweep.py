@@ -340,3 +340,21 @@ def test_a_sweep_killed_mid_trial_finishes_when_rerun(tmp_path):
     assert second.returncode == 0, second.stderr[-2000:]
     assert cerl[1].finished and (cerl[0].folder / "report.json").stat().st_mtime_ns == bc_report
     assert label_rows(cerl[1].folder) == json.loads((cerl[1].folder / "report.json").read_text())["labels_spent"] == 20
+
+
+def test_a_sweep_stopped_before_its_trials_finished_says_so_and_exits_130(tmp_path, monkeypatch):
+    import training.sweep as sweep_module
+    from training.sweep_cli import main
+
+    # Tune returns from fit() when Ctrl-C stops it; here nothing runs at all, with no trial failed
+    monkeypatch.setattr(sweep_module, "_run_on_ray", lambda *args, **kwargs: [])
+    out = tmp_path / "sweep"
+    result = CliRunner().invoke(main, ["--env", "numberline", "--row", "BC", "--seed", "0", "--seed", "1",
+                                       "--out", str(out), "--quiet"])
+    assert result.exit_code == 130, result.output
+    assert result.output.strip().splitlines()[-1] == (
+        "Error: stopped before 2 of the sweep's trials finished; run the same command again to continue them "
+        "(finished runs are kept)")
+    summary = json.loads((out / "sweep.json").read_text())
+    assert summary["unfinished"] == ["numberline / BC / seed 0", "numberline / BC / seed 1"]
+    assert (out / "sweep.md").read_text().startswith("**Unfinished: 2 trials** (the sweep was stopped")
