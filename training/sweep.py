@@ -56,12 +56,15 @@ per env step than RL_f here (see "RL_f against RL_b" in docs/results.md).
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import math
 import os
 import re
+import signal
 import socket
 import textwrap
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -235,7 +238,8 @@ def _run_on_ray(out: Path, todo: list[Trial], profile, threads, cpus_per_trial, 
             run_config=tune.RunConfig(name=stamp, storage_path=str(out / "tune"), verbose=verbose,
                                       failure_config=tune.FailureConfig(max_failures=0, fail_fast=False)),
         )
-        results = tuner.fit()
+        with _sigterm_as_ctrl_c():
+            results = tuner.fit()
         failures = []
         for result in results:
             if result.error is not None:
@@ -246,6 +250,21 @@ def _run_on_ray(out: Path, todo: list[Trial], profile, threads, cpus_per_trial, 
     finally:
         if started:
             ray.shutdown()
+
+
+@contextlib.contextmanager
+def _sigterm_as_ctrl_c():
+    """SIGTERM (``kill``, a batch scheduler's first signal) stops the sweep as Ctrl-C does: Tune
+    stops its trials, saves its state and returns, so the sweep tabulates what finished and exits
+    130. Without this, Ray's own handler ends the process at once, with no word of what ran."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: os.kill(os.getpid(), signal.SIGINT))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def start_local_ray(num_cpus: int | None, verbose: int) -> None:

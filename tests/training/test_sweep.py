@@ -304,9 +304,12 @@ def test_a_local_sweeps_trials_run_at_the_sweeps_priority():
 
 
 @pytest.mark.slow
-def test_a_sweep_killed_mid_trial_finishes_when_rerun(tmp_path):
-    """The real thing: cerl-sweep SIGKILLed while a trial trains; the same command then keeps the
-    finished run, resumes the killed one from its folder and buys no label twice."""
+@pytest.mark.parametrize("signal_name", ["SIGKILL", "SIGTERM"])
+def test_a_sweep_killed_mid_trial_finishes_when_rerun(tmp_path, signal_name):
+    """The real thing: cerl-sweep killed while a trial trains (SIGKILL: the sweep and everything it
+    started, at once; SIGTERM: the sweep alone, which stops as Ctrl-C does, exit 130); the same
+    command then keeps the finished run, resumes the killed one from its folder and buys no label twice."""
+    import contextlib
     import os
     import signal
     import subprocess
@@ -320,8 +323,8 @@ def test_a_sweep_killed_mid_trial_finishes_when_rerun(tmp_path):
                "--seed", "0", "--num-cpus", "1", "--quiet", "--out", str(out), *tiny]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     cerl = plan(out.resolve(), ["numberline"], ["BC", CERL], [0], [20])
-    first = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                             start_new_session=True)
+    first = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, text=True, start_new_session=True,
+                             stderr=subprocess.PIPE if signal_name == "SIGTERM" else subprocess.DEVNULL)
     try:
         deadline = time.time() + 300
         while time.time() < deadline:  # BC finished and CERL is past its imitation phase, into PPO
@@ -331,8 +334,16 @@ def test_a_sweep_killed_mid_trial_finishes_when_rerun(tmp_path):
             time.sleep(1)
         else:
             pytest.fail("the CERL trial never reached its RL phase")
+        if signal_name == "SIGTERM":
+            first.send_signal(signal.SIGTERM)
+            stderr = first.communicate(timeout=120)[1]
+            assert first.returncode == 130, stderr[-2000:]
+            assert stderr.strip().splitlines()[-1] == ("Error: stopped before 1 of the sweep's trials finished; "
+                                                       "run the same command again to continue them (finished runs are kept)")
+            assert json.loads((out / "sweep.json").read_text())["unfinished"] == [cerl[1].name]
     finally:
-        os.killpg(first.pid, signal.SIGKILL)  # the sweep and everything it started
+        with contextlib.suppress(ProcessLookupError):  # the sweep and everything it started (after SIGTERM: what is left)
+            os.killpg(first.pid, signal.SIGKILL)
         first.wait()
     assert cerl[0].finished and not cerl[1].finished
     bc_report = (cerl[0].folder / "report.json").stat().st_mtime_ns
