@@ -150,6 +150,11 @@ class TrainArgs:
     """Stop PPO after this many evaluations without a new best model (RL methods; None: never)."""
     device: str = "auto"
     """torch device: ``auto`` (CUDA when available, else the CPU), ``cpu``, ``cuda`` or ``cuda:N``."""
+    critic_warmup: int = 0
+    """PPO iterations at the start of RL that fit the critic alone (RL methods): the image encoder
+    and the classifier keep the imitation phase's weights, so the first policy updates have a
+    fitted value baseline and the new critic's errors do not reach the shared encoder. 0: none, as
+    in the paper."""
 
     def resolved(self) -> "TrainArgs":
         """The full settings: this instance's over its profile's, then the task's and the method's."""
@@ -233,6 +238,10 @@ def _check_stopping(method: str, merged: TrainArgs) -> None:
         raise ValueError("--stop-evals needs --stop-at-success")
     if merged.stop_at_success is not None and not 0 <= merged.stop_at_success <= 100:
         raise ValueError(f"--stop-at-success is a percentage from 0 to 100, got {merged.stop_at_success}")
+    if merged.critic_warmup < 0:
+        raise ValueError(f"--critic-warmup is a number of PPO iterations, 0 or more, got {merged.critic_warmup}")
+    if method in ("bc", "dagger") and merged.critic_warmup:
+        raise ValueError(f"--critic-warmup applies to RL methods, not {method}")
 
 
 def task_mirror_queries(task: str) -> dict[str, str] | None:

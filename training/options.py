@@ -36,6 +36,9 @@ value_loss = click.option(
 normalize_rewards = click.option(
     "--normalize-rewards/--raw-rewards", default=None,
     help="Scale PPO rewards by the running std of the discounted return (default: the profile's).")
+critic_warmup = click.option(
+    "--critic-warmup", type=click.IntRange(min=0), default=None, metavar="N",
+    help="Fit the critic alone for the first N PPO iterations, the classifier kept as imitation left it (default 0).")
 sup_class_weight = click.option(
     "--sup-class-weight", type=click.Choice(CLASS_WEIGHTS), default="none", show_default=True,
     help="balanced: weigh both answers of every query alike in the BC / DAgger loss.")
@@ -59,7 +62,7 @@ tensorboard = click.option(
 def rl_settings(fn):
     """The RL settings a multi-run driver (training.compare, cerl-sweep) passes to every run."""
     for option in reversed((iterations, image_size, num_envs, minibatch_size, minibatches, eval_interval, value_loss,
-                            normalize_rewards)):
+                            normalize_rewards, critic_warmup)):
         fn = option(fn)
     return fn
 

@@ -13,6 +13,7 @@ the expert dataset D_sup.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -139,10 +140,31 @@ def _old_log_probs(batch, cfg: PPOConfig, precision: str, forward, device: torch
             rows, max(1, -(-len(rows) // cfg.minibatch_size)))])
 
 
+@contextlib.contextmanager
+def _critic_alone(model: ConditionClassifier):
+    """Inside the block only the critic's weights take gradients (Adam leaves the others, and
+    their moments, as they are)."""
+    others = [p for name, p in model.named_parameters() if not name.startswith("critic.") and p.requires_grad]
+    for p in others:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in others:
+            p.requires_grad_(True)
+
+
 def _run_epochs(model, optimizer, batch, cfg: PPOConfig, rng: np.random.Generator, precision: str,
-                expert: LabeledPairs | None, forward, timer: PhaseTimer | None) -> dict[str, float]:
+                expert: LabeledPairs | None, forward, timer: PhaseTimer | None, critic_only: bool = False) -> dict[str, float]:
     """The PPO epochs shared by both methods. ``forward(mb) -> (new_log_p, entropy, values)``;
-    ``timer`` gets the ER batches' forward time as ``time/er_s``."""
+    ``timer`` gets the ER batches' forward time as ``time/er_s``. ``critic_only`` (the critic's
+    warm-up): the loss is the value loss alone, and only the critic's weights move; every loss is
+    still computed and logged, and the random draws are the same."""
+    with _critic_alone(model) if critic_only else contextlib.nullcontext():
+        return _epochs(model, optimizer, batch, cfg, rng, precision, expert, forward, timer, critic_only)
+
+
+def _epochs(model, optimizer, batch, cfg: PPOConfig, rng, precision, expert, forward, timer, critic_only):
     timer = timer or PhaseTimer()
     model.train()
     device = device_of(model)
@@ -163,7 +185,10 @@ def _run_epochs(model, optimizer, batch, cfg: PPOConfig, rng: np.random.Generato
             stopped = cfg.target_kl is not None and kl > 1.5 * cfg.target_kl
             if stopped:
                 break
-            loss = pg + cfg.value_coef * v_loss - cfg.entropy_coef * entropy + cfg.er_coef * er
+            if critic_only:
+                loss = cfg.value_coef * v_loss
+            else:
+                loss = pg + cfg.value_coef * v_loss - cfg.entropy_coef * entropy + cfg.er_coef * er
             _step(model, optimizer, loss, cfg)
             steps += 1
         if stopped:
@@ -179,8 +204,10 @@ METRICS = ("loss/policy", "loss/value", "loss/entropy", "loss/er", "ppo/approx_k
 
 def update_factorized(model: ConditionClassifier, optimizer: torch.optim.Optimizer, batch: FactorizedBatch,
                       cfg: PPOConfig, rng: np.random.Generator, precision: str,
-                      expert: LabeledPairs | None = None, timer: PhaseTimer | None = None) -> dict[str, float]:
-    """RL_f: one rollout, ``cfg.epochs`` passes; the ratio is over the visited nodes of each step."""
+                      expert: LabeledPairs | None = None, timer: PhaseTimer | None = None,
+                      critic_only: bool = False) -> dict[str, float]:
+    """RL_f: one rollout, ``cfg.epochs`` passes; the ratio is over the visited nodes of each step.
+    ``critic_only``: fit the critic alone (:func:`_run_epochs`)."""
 
     device = device_of(model)
     images = torch.from_numpy(batch.images).to(device)  # the rollout's images cross to the device once
@@ -193,12 +220,13 @@ def update_factorized(model: ConditionClassifier, optimizer: torch.optim.Optimiz
         new_log_p = factorized_log_prob(logits, torch.from_numpy(batch.decisions[mb]).to(device), visited)
         return new_log_p, node_entropy(logits, visited), values
 
-    return _run_epochs(model, optimizer, batch, cfg, rng, precision, expert, forward, timer)
+    return _run_epochs(model, optimizer, batch, cfg, rng, precision, expert, forward, timer, critic_only)
 
 
 def update_expanded(model: ConditionClassifier, optimizer: torch.optim.Optimizer, batch: DecisionBatch,
                     cfg: PPOConfig, rng: np.random.Generator, precision: str,
-                    expert: LabeledPairs | None = None, timer: PhaseTimer | None = None) -> dict[str, float]:
+                    expert: LabeledPairs | None = None, timer: PhaseTimer | None = None,
+                    critic_only: bool = False) -> dict[str, float]:
     """RL_b: the same loss with one row per decision and the critic V(s, q)."""
 
     device = device_of(model)
@@ -215,4 +243,4 @@ def update_expanded(model: ConditionClassifier, optimizer: torch.optim.Optimizer
         ones = torch.ones(decisions.shape, device=device)
         return factorized_log_prob(logits, decisions, ones), node_entropy(logits, ones), values
 
-    return _run_epochs(model, optimizer, batch, cfg, rng, precision, expert, forward, timer)
+    return _run_epochs(model, optimizer, batch, cfg, rng, precision, expert, forward, timer, critic_only)

@@ -129,7 +129,7 @@ def changed_settings(before: dict, now: dict) -> list[str]:
 # Settings added after run folders were first written, with the behaviour of the versions before.
 _BEFORE_ADDED = {"normalize_rewards": False, "value_loss": "mse", "stop_evals": 1, "device": "auto",
                  "vector_env": "sync", "bc_labels": "visited", "bc_explore": 0.0, "class_weight": "none",
-                 "augment": "none"}
+                 "augment": "none", "critic_warmup": 0}
 
 
 def _differs(before: dict, now: dict, key: str) -> bool:
@@ -498,7 +498,7 @@ def _rl_phase(cfg: TrainArgs, spec, model, expert_pairs, session, log: MetricsLo
             sps = steps_per_env * cfg.num_envs / (time.perf_counter() - t0)
             with timer.phase("time/update_s"):
                 losses = update(model, optimizer, batch, cfg.ppo, np.random.default_rng([cfg.seed, iteration]), precision,
-                                er_pairs, timer=timer)
+                                er_pairs, timer=timer, critic_only=iteration < cfg.critic_warmup)
             row = {"phase": "rl", "iteration": iteration + 1, "env_steps": env_steps, "sps": round(sps, 1), "lr": lr,
                    "labels_spent": session.spent, **losses, **episodes.summary()}
             if (iteration + 1) % cfg.eval_interval == 0 or iteration + 1 == cfg.iterations:

@@ -91,6 +91,30 @@ def test_er_term_adds_lambda_times_the_expert_cross_entropy_gradient():
     torch.testing.assert_close(with_er - without, -lr * lam * grad, atol=1e-6, rtol=1e-3)
 
 
+def test_critic_warmup_moves_the_critic_alone_by_the_value_loss_gradient():
+    lr, value_coef = 1e-2, 0.5
+    batch = _batch()
+    rng = np.random.default_rng(5)
+    expert = LabeledPairs(rng.integers(0, 256, (32, 16, 16, 3), dtype=np.uint8), rng.integers(0, 4, 32),
+                          rng.random(32) < 0.5)
+    cfg = PPOConfig(epochs=1, minibatch_size=len(batch), max_grad_norm=1e9, er_coef=1.0, value_coef=value_coef)
+    base = _model()
+    model = copy.deepcopy(base)
+    logs = update_factorized(model, torch.optim.SGD(model.parameters(), lr=lr), batch, cfg, np.random.default_rng(3),
+                             "fp32", expert, critic_only=True)
+    # Expected: one SGD step on value_coef * the value loss, in the critic's weights only.
+    reference = copy.deepcopy(base)
+    _, values = reference.logits_and_value(torch.from_numpy(batch.images))
+    (value_coef * 0.5 * (values - torch.from_numpy(batch.returns)).pow(2).mean()).backward()
+    for (name, before), after, ref in zip(base.named_parameters(), model.parameters(), reference.parameters()):
+        if name.startswith("critic."):
+            torch.testing.assert_close(after.detach(), before.detach() - lr * ref.grad, atol=1e-6, rtol=1e-4)
+        else:
+            assert torch.equal(after, before), name  # encoder, queries and classifier: as imitation left them
+    assert all(p.requires_grad for p in model.parameters())
+    assert logs["loss/er"] > 0 and logs["ppo/gradient_steps"] == 1  # still computed and logged
+
+
 def test_target_kl_stops_the_updates_before_the_minibatch_that_passes_it():
     model = _model()
     batch = _batch(n=8)

@@ -36,6 +36,18 @@ def test_small_cerl_run_through_the_cli(tmp_path):
     assert f"95% CI {format_percent_interval(*interval)}, Wilson" in result.output
 
 
+def test_a_critic_warmup_as_long_as_the_rl_phase_leaves_the_classifier_as_bc_left_it(tmp_path):
+    result = train(tmp_path / "run", "--env", "numberline", "--method", "cerl", "--budget", "40", "--iterations", "2",
+                   "--critic-warmup", "2")
+    assert result.exit_code == 0, result.output
+    init = Checkpoint.load(tmp_path / "run" / "init.pt").model.state_dict()
+    final = Checkpoint.load(tmp_path / "run" / "model.pt").model.state_dict()
+    assert [k for k in init if not torch.equal(init[k], final[k])] == [k for k in init if k.startswith("critic.")]
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["critic_warmup"] == 2
+    _one_line_exit_2(train(tmp_path / "bc", "--env", "numberline", "--method", "bc", "--critic-warmup", "1"),
+                     "--critic-warmup applies to RL methods, not bc")
+
+
 def test_every_metric_name_written_is_one_the_module_documents(tmp_path):
     import re
 
