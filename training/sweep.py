@@ -21,7 +21,8 @@ invocation go to ``OUT/tune/<UTC time>/`` (trial logs, ``result.json``).
 Outputs, in ``OUT``: ``sweep.md`` (one line per run, success with its 95% Wilson interval over the
 evaluation episodes; then per task and row the mean, std and 95% Student-t interval over seeds, the
 pooled Wilson interval and the paper's Table 1 value, marked where the intervals separate),
-``sweep.json`` (the same numbers), ``sweep.png`` (per-seed success, our intervals, the paper's value).
+``sweep.json`` (the same numbers, and under ``unfinished`` the trials a Ctrl-C or SIGTERM stopped),
+``sweep.png`` (per-seed success, our intervals, the paper's value).
 
 Where it runs:
 
