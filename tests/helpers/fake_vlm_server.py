@@ -41,6 +41,7 @@ import io
 import json
 import re
 import socket
+import sys
 import threading
 import time
 from collections import deque
@@ -150,6 +151,14 @@ def verdict_content(label: bool, thought: str = "") -> str:
 
 
 # --- the server ----------------------------------------------------------------------------------
+class _QuietServer(ThreadingHTTPServer):
+    """A client that hung up before its answer (a timeout test, on purpose) is not an error to print."""
+
+    def handle_error(self, request, client_address) -> None:
+        if not isinstance(sys.exc_info()[1], ConnectionError):
+            super().handle_error(request, client_address)
+
+
 class FakeVLMServer:
     """See the module docstring. Use as a context manager, or :meth:`start` and :meth:`close`."""
 
@@ -174,7 +183,7 @@ class FakeVLMServer:
         self.max_in_flight = 0
         self._lock = threading.Lock()
         self._release = threading.Event()
-        self._httpd = ThreadingHTTPServer((host, port), _handler(self))
+        self._httpd = _QuietServer((host, port), _handler(self))
         self._httpd.daemon_threads = True
         self._thread: threading.Thread | None = None
 
