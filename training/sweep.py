@@ -488,22 +488,30 @@ def sweep_figure(summary: dict):
 
     import matplotlib.pyplot as plt
 
-    by_budget = len({g.get("budget") for g in summary["rows"]}) > 1
+    # one line per row and budget only where a task's row has several budgets (a budget curve), not
+    # where the tasks' own default budgets differ (then every task's row shares one line)
+    budgets_of: dict[tuple, set] = {}
+    for g in summary["rows"]:
+        budgets_of.setdefault((g["task"], g["row"]), set()).add(g.get("budget"))
+    by_budget = any(len(b) > 1 for b in budgets_of.values())
+
+    def key_of(item: dict) -> tuple:
+        return item["row"], item.get("budget") if by_budget else None
+
     order = {row: i for i, row in enumerate(ROWS)}
-    keys = sorted({(g["row"], g.get("budget")) for g in summary["rows"]},
+    keys = sorted({key_of(g) for g in summary["rows"]},
                   key=lambda k: (order.get(k[0], len(order)), -1 if k[1] is None else k[1]))
     tasks = list(dict.fromkeys(g["task"] for g in summary["rows"]))
     fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks) + 2.5, 0.5 * len(keys) + 1.6), dpi=110,
                              sharey=True, squeeze=False)
     for ax, task in zip(axes[0], tasks):
         for y, (row, budget) in enumerate(keys):
-            g = next((g for g in summary["rows"] if (g["task"], g["row"], g.get("budget")) == (task, row, budget)), None)
+            g = next((g for g in summary["rows"] if g["task"] == task and key_of(g) == (row, budget)), None)
             if g is None:
                 continue
             lo, hi = g["ci95"]
             ax.plot([100 * lo, 100 * hi], [y, y], color="C0", lw=4, alpha=0.4, solid_capstyle="butt")
-            seeds = [100 * r["success_rate"] for r in summary["runs"]
-                     if (r["task"], r["row"], r.get("budget")) == (task, row, budget)]
+            seeds = [100 * r["success_rate"] for r in summary["runs"] if r["task"] == task and key_of(r) == (row, budget)]
             ax.scatter(seeds, [y] * len(seeds), color="C0", s=14, zorder=3)
             ax.scatter([100 * g["mean"]], [y], color="C0", marker="|", s=200, zorder=3)
             if "paper" in g:
@@ -520,7 +528,7 @@ def sweep_figure(summary: dict):
         ax.grid(axis="x", alpha=0.3)
     labels = []
     for row, budget in keys:
-        counts = {len(g["seeds"]) for g in summary["rows"] if (g["row"], g.get("budget")) == (row, budget)}
+        counts = {len(g["seeds"]) for g in summary["rows"] if key_of(g) == (row, budget)}
         label = f"{row} @ {budget} labels" if by_budget else row
         labels.append(f"{label} (1 seed)" if counts == {1} else label)
     axes[0][0].set_yticks(range(len(keys)), labels)

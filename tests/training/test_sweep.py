@@ -231,6 +231,21 @@ def test_a_sweep_over_budgets_tabulates_and_plots_against_the_budget(tmp_path):
     assert [len(ax.lines) for ax in fig.axes] == [1, 1]
 
 
+def test_tasks_with_their_own_default_budgets_share_one_line_per_row_in_the_plot(tmp_path):
+    from training.sweep import sweep_figure
+
+    trials = []
+    for task, budget in (("frozenlake-4x4", 1000), ("babyai-goto", 3000)):  # each its profile's budget
+        for seed in (0, 1):
+            t = Trial(task, CERL, seed, tmp_path / task / slug(CERL) / f"seed{seed}")
+            fake_run(t.folder, 0.9, seed=seed)
+            t.folder.joinpath("config.json").write_text(json.dumps({"budget": budget}))
+            trials.append(t)
+    fig = sweep_figure(summarize(trials))
+    assert [tick.get_text() for tick in fig.axes[0].get_yticklabels()] == [CERL]
+    assert [len(ax.collections) for ax in fig.axes] == [3, 3]  # seeds, mean, paper: on the one line
+
+
 def test_budgets_are_a_grid_axis_with_one_folder_each(first_sweep):
     from training.sweep import sweep
 
