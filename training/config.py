@@ -186,6 +186,7 @@ class TrainArgs:
         merged = replace(PROFILES[self.profile], **given)
         if self.requested_method is None:  # the user's settings (a resolved instance was checked already)
             _check_stopping(method, merged)
+            _check_critic_warmup(method, merged)
         _check_bc_options(self)
         if self.env_workers is not None and not 1 <= self.env_workers <= merged.num_envs:
             raise ValueError(f"--env-workers is from 1 to the number of envs ({merged.num_envs}), got {self.env_workers}")
@@ -238,6 +239,10 @@ def _check_stopping(method: str, merged: TrainArgs) -> None:
         raise ValueError("--stop-evals needs --stop-at-success")
     if merged.stop_at_success is not None and not 0 <= merged.stop_at_success <= 100:
         raise ValueError(f"--stop-at-success is a percentage from 0 to 100, got {merged.stop_at_success}")
+
+
+def _check_critic_warmup(method: str, merged: TrainArgs) -> None:
+    """The critic's warm-up is a schedule of the RL phase."""
     if merged.critic_warmup < 0:
         raise ValueError(f"--critic-warmup is a number of PPO iterations, 0 or more, got {merged.critic_warmup}")
     if method in ("bc", "dagger") and merged.critic_warmup:

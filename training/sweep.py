@@ -257,7 +257,8 @@ def _run_on_ray(out: Path, todo: list[Trial], profile, threads, cpus_per_trial, 
 def _sigterm_as_ctrl_c():
     """SIGTERM (``kill``, a batch scheduler's first signal) stops the sweep as Ctrl-C does: Tune
     stops its trials, saves its state and returns, so the sweep tabulates what finished and exits
-    130. Without this, Ray's own handler ends the process at once, with no word of what ran."""
+    130. Without this, Ray's own handler ends the process at once, with no word of what ran. (Not
+    ``cerl_deploy.cli.interrupt_on_sigterm``, which raises KeyboardInterrupt: Tune listens for SIGINT.)"""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
