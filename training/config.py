@@ -31,7 +31,7 @@ from cerl_deploy.tasks.registry import task_values
 from cerl_deploy.experts.vlm.config import VLMConfig
 from training.imitation import DaggerConfig
 from training.ppo import PPOConfig
-from training.supervised import AUGMENTS, CLASS_WEIGHTS, MIRROR_AUGMENTS, ROTATION_INVARIANT_TASKS, SupervisedConfig
+from training.supervised import AUGMENTS, CLASS_WEIGHTS, MIRROR_AUGMENTS, MIRROR_QUERY_TABLES, ROTATION_INVARIANT_TASKS, SupervisedConfig
 
 METHODS = ("bc", "dagger", "rl_f", "rl_b", "cerl")
 BC_LABELS = ("visited", "all")
@@ -249,12 +249,13 @@ def _check_critic_warmup(method: str, merged: TrainArgs) -> None:
         raise ValueError(f"--critic-warmup applies to RL methods, not {method}")
 
 
-def task_mirror_queries(task: str) -> dict[str, str] | None:
-    """A built-in task's ``MIRROR_QUERIES`` (each query -> its mirror query), from its env class;
-    None for a task whose env declares none, and for own tasks."""
+def task_mirror_queries(task: str, augment: str = "mirror") -> dict[str, str] | None:
+    """For a mirror augmentation, a built-in task's query table (each query -> its mirror query;
+    ``MIRROR_QUERY_TABLES`` names the env class attribute); None for a task whose env declares
+    none, and for own tasks."""
     if not is_builtin(task):
         return None
-    return getattr(load_env_creator(get_task(task).entry_point), "MIRROR_QUERIES", None)
+    return getattr(load_env_creator(get_task(task).entry_point), MIRROR_QUERY_TABLES[augment], None)
 
 
 def _check_bc_options(args: TrainArgs) -> None:
@@ -267,8 +268,9 @@ def _check_bc_options(args: TrainArgs) -> None:
         raise ValueError(f"sup_class_weight must be one of {CLASS_WEIGHTS}, got {args.sup_class_weight!r}")
     if args.sup_augment not in AUGMENTS:
         raise ValueError(f"sup_augment must be one of {AUGMENTS}, got {args.sup_augment!r}")
-    if args.sup_augment in MIRROR_AUGMENTS and task_mirror_queries(args.task) is None:
-        raise ValueError(f"--sup-augment {args.sup_augment} needs the task's mirror queries (which query a left-right "
+    if args.sup_augment in MIRROR_AUGMENTS and task_mirror_queries(args.task, args.sup_augment) is None:
+        axis = "main-diagonal" if args.sup_augment == "transpose" else "left-right"
+        raise ValueError(f"--sup-augment {args.sup_augment} needs the task's mirror queries (which query a {axis} "
                          f"mirror turns into which); {args.task} declares none")
     if args.sup_augment == "rot90" and is_builtin(args.task) and args.task not in ROTATION_INVARIANT_TASKS:
         raise ValueError(f"--sup-augment rot90 changes the answers of {args.task}'s queries; it applies to "

@@ -45,7 +45,8 @@ sup_class_weight = click.option(
 sup_augment = click.option(
     "--sup-augment", type=click.Choice(AUGMENTS), default="none", show_default=True,
     help="rot90: turn BC / DAgger training images by random multiples of 90 degrees (BabyAI, own tasks); "
-         "mirror: mirror one in two left to right, swapping left and right queries; dihedral: both (BabyAI).")
+         "mirror: mirror one in two left to right, swapping left and right queries; dihedral: both (BabyAI); "
+         "transpose: mirror one in two over the main diagonal, swapping right for down and left for up (FrozenLake).")
 bc_labels = click.option(
     "--bc-labels", type=click.Choice(BC_LABELS), default="visited", show_default=True,
     help="What BC's expert episodes label: the visited queries, or all queries of each state (each a label).")

@@ -76,10 +76,13 @@ class SupervisedConfig:
     whose every answer survives that turn: BabyAI's top-down room, where offsets relative to the
     agent's heading turn with it; not FrozenLake, whose queries name screen directions);
     ``mirror``: one image in two mirrored left to right, its query swapped for ``query_mirror``'s
-    (left for right); ``dihedral``: both, the room's eight symmetries."""
+    (left for right); ``dihedral``: both, the room's eight symmetries; ``transpose``: one image in
+    two mirrored over its main diagonal (rows for columns), its query swapped for ``query_mirror``'s
+    (FrozenLake: right for down, left for up; start and goal stay in their corners)."""
     query_mirror: tuple[int, ...] | None = None
-    """For ``mirror`` and ``dihedral``: query id -> the id whose answer the mirrored image has (the
-    task's ``MIRROR_QUERIES`` over the tree's vocabulary, set by :func:`training.train.train`)."""
+    """For the mirrors (``MIRROR_AUGMENTS``): query id -> the id whose answer the mirrored image has
+    (the task's ``MIRROR_QUERIES``, or ``TRANSPOSE_QUERIES`` for ``transpose``, over the tree's
+    vocabulary; set by :func:`training.train.train`)."""
 
     def __post_init__(self) -> None:
         if self.select not in ("accuracy", "loss"):
@@ -91,8 +94,11 @@ class SupervisedConfig:
 
 
 CLASS_WEIGHTS = ("none", "balanced")
-AUGMENTS = ("none", "rot90", "mirror", "dihedral")
-MIRROR_AUGMENTS = ("mirror", "dihedral")
+AUGMENTS = ("none", "rot90", "mirror", "dihedral", "transpose")
+MIRROR_QUERY_TABLES = {"mirror": "MIRROR_QUERIES", "dihedral": "MIRROR_QUERIES", "transpose": "TRANSPOSE_QUERIES"}
+"""The augmentations that mirror images, each with the env class attribute that maps every query to
+the query whose answer the mirrored state has."""
+MIRROR_AUGMENTS = tuple(MIRROR_QUERY_TABLES)
 ROTATION_INVARIANT_TASKS = ("babyai-goto", "babyai-pickup")
 """Built-in tasks whose answers all survive a 90-degree turn of the image (``augment="rot90"``)."""
 
@@ -144,6 +150,16 @@ def mirrored(pairs: LabeledPairs, rng: np.random.Generator, query_mirror: tuple[
     flip = rng.random(len(pairs)) < 0.5
     images = pairs.images.copy()
     images[flip] = pairs.images[flip][:, :, ::-1]
+    query_ids = np.where(flip, np.asarray(query_mirror)[pairs.query_ids], pairs.query_ids)
+    return LabeledPairs(images, query_ids, pairs.labels)
+
+
+def transposed(pairs: LabeledPairs, rng: np.random.Generator, query_mirror: tuple[int, ...]) -> LabeledPairs:
+    """``pairs`` with each image, at random one in two, mirrored over its main diagonal (square
+    images) and its query replaced by its partner over that diagonal (the answer stays)."""
+    flip = rng.random(len(pairs)) < 0.5
+    images = pairs.images.copy()
+    images[flip] = pairs.images[flip].transpose(0, 2, 1, 3)
     query_ids = np.where(flip, np.asarray(query_mirror)[pairs.query_ids], pairs.query_ids)
     return LabeledPairs(images, query_ids, pairs.labels)
 
@@ -238,8 +254,10 @@ def fit_supervised(model: ConditionClassifier, pairs: LabeledPairs, cfg: Supervi
             batch = train.take(order[start:start + cfg.batch_size])
             if cfg.augment in ("rot90", "dihedral"):
                 batch = rotated(batch, rng)
-            if cfg.augment in MIRROR_AUGMENTS:
+            if cfg.augment in ("mirror", "dihedral"):
                 batch = mirrored(batch, rng, cfg.query_mirror)
+            if cfg.augment == "transpose":
+                batch = transposed(batch, rng, cfg.query_mirror)
             with autocast(precision, device_of(model).type):
                 loss = pair_cross_entropy(model, batch, weights)
             optimizer.zero_grad(set_to_none=True)

@@ -160,15 +160,15 @@ def _write_config(cfg: TrainArgs, tree: TreeSpec, out: Path, resume: bool) -> No
 
 
 def with_query_mirror(cfg: TrainArgs, spec: TreeSpec) -> TrainArgs:
-    """For the mirror augmentations: the task's ``MIRROR_QUERIES`` as query ids of the tree."""
+    """For the mirror augmentations: the task's mirror query table as query ids of the tree."""
     if cfg.supervised.augment not in MIRROR_AUGMENTS:
         return cfg
-    mirror = task_mirror_queries(cfg.task)
+    mirror = task_mirror_queries(cfg.task, cfg.supervised.augment)
     ids = {query: i for i, query in enumerate(spec.vocabulary)}
     for query in spec.vocabulary:
         if mirror.get(query) not in ids:
             raise CerlError(f"--sup-augment {cfg.supervised.augment}: the tree's query {query!r} has no mirror "
-                            f"query among the tree's ({cfg.task} declares how a left-right mirror maps its own)")
+                            f"query among the tree's ({cfg.task} declares how the mirror maps its own)")
     query_mirror = tuple(ids[mirror[query]] for query in spec.vocabulary)
     return replace(cfg, supervised=replace(cfg.supervised, query_mirror=query_mirror))
 

@@ -165,3 +165,37 @@ def test_frames_of_sizes_that_do_not_divide_are_drawn_afresh():
     env = RandomFrozenLakeEnv(size=4, image_size=100)
     obs, _ = env.reset(seed=3)
     assert np.array_equal(obs, resize_frame(env.lake.render(), 100))
+
+
+@pytest.mark.parametrize("size", [4, 8])
+def test_a_transposed_map_answers_each_query_as_its_transpose_query(size):
+    """What makes the transpose augmentation answer-preserving: the map mirrored over its main
+    diagonal, the agent with it, answers each query as the original answers its
+    TRANSPOSE_QUERIES partner; and its frame is the original frame transposed, but for the cells of
+    the three sprites that are not symmetric (the elf, the start's stool, the goal's flag)."""
+    from gymnasium.envs.toy_text.frozen_lake import generate_random_map
+
+    table = RandomFrozenLakeEnv.TRANSPOSE_QUERIES
+    vocabulary = list(RandomFrozenLakeEnv.ORACLE)
+    assert sorted(table) == sorted(vocabulary) and all(table[table[q]] == q for q in vocabulary)
+    env = RandomFrozenLakeEnv(size=size, image_size=64)
+    env.reset(seed=0)
+    rng = np.random.default_rng(size)
+    swapped = 0
+    for seed in range(40):
+        desc = generate_random_map(size, p=0.8, seed=seed)
+        free = [(r, c) for r in range(size) for c in range(size) if desc[r][c] != "H"]
+        row, col = free[rng.integers(len(free))]
+        env.set_map(desc)
+        env.lake.s = row * size + col
+        before, frame = {q: env.answer(q) for q in vocabulary}, env._observe().copy()
+        env.set_map(["".join(desc[r][c] for r in range(size)) for c in range(size)])
+        env.lake.s = col * size + row
+        assert {q: env.answer(table[q]) for q in vocabulary} == before, (seed, row, col)
+        differs = (np.abs(frame.transpose(1, 0, 2).astype(int) - env._observe()) > 40).any(axis=2)
+        cell = 64 // size
+        for r, c in ((col, row), (0, 0), (size - 1, size - 1)):  # the sprites of the elf, the stool and the goal
+            differs[r * cell:(r + 1) * cell, c * cell:(c + 1) * cell] = False
+        assert not differs.any(), seed
+        swapped += before["Does moving RIGHT lead to a non-hole tile?"] != before["Does moving DOWN lead to a non-hole tile?"]
+    assert swapped > 5  # the swap was exercised, not only queries that keep their answer

@@ -13,7 +13,7 @@ from training.imitation import collect_expert_episodes
 from training.label_store import LabelStore
 from training.model import ClassifierConfig, ConditionClassifier
 from training.supervised import (LabeledPairs, SupervisedConfig, balanced_weights, evaluate_pairs, fit_supervised,
-                                 mirrored, pair_cross_entropy, rotated)
+                                 mirrored, pair_cross_entropy, rotated, transposed)
 from cerl_deploy.tasks.babyai.env import TARGET_LEFT, TARGET_RIGHT
 from training.train import default_tree, with_query_mirror
 from cerl_deploy import experts
@@ -159,6 +159,29 @@ def test_mirrored_flips_half_the_images_and_swaps_their_queries():
     assert np.array_equal(out.images[flipped], pairs.images[flipped][:, :, ::-1])
     assert np.array_equal(out.query_ids[flipped], np.array([1, 0, 2])[pairs.query_ids[flipped]])
     assert np.array_equal(out.query_ids[~flipped], pairs.query_ids[~flipped])
+
+
+def test_transposed_mirrors_half_the_images_over_the_diagonal_and_swaps_their_queries():
+    rng = np.random.default_rng(1)
+    pairs = LabeledPairs(rng.integers(0, 255, (200, 8, 8, 3), dtype=np.uint8), np.arange(200) % 3,
+                         np.arange(200) % 2 == 0)
+    out = transposed(pairs, np.random.default_rng(2), query_mirror=(1, 0, 2))
+    flipped = np.array([not np.array_equal(a, b) for a, b in zip(pairs.images, out.images)])
+    assert 70 < flipped.sum() < 130 and np.array_equal(out.labels, pairs.labels)
+    assert np.array_equal(out.images[flipped], np.swapaxes(pairs.images[flipped], 1, 2))
+    assert np.array_equal(out.query_ids[flipped], np.array([1, 0, 2])[pairs.query_ids[flipped]])
+    assert np.array_equal(out.query_ids[~flipped], pairs.query_ids[~flipped])
+
+
+def test_frozenlakes_tree_gets_the_transpose_as_query_ids():
+    spec = TreeSpec.load(default_tree("frozenlake-8x8"))
+    table = with_query_mirror(TrainArgs(task="frozenlake-8x8", sup_augment="transpose").resolved(),
+                              spec).supervised.query_mirror
+    right = spec.vocabulary.index("Does moving RIGHT lead to a non-hole tile?")
+    down = spec.vocabulary.index("Does moving DOWN lead to a non-hole tile?")
+    assert (table[right], table[down]) == (down, right) and sorted(table) == list(range(len(spec.vocabulary)))
+    with pytest.raises(ValueError, match="--sup-augment transpose needs the task's mirror queries .*main-diagonal"):
+        TrainArgs(task="babyai-goto", sup_augment="transpose").resolved()
 
 
 def block_pairs(n: int, query: int, rng) -> LabeledPairs:

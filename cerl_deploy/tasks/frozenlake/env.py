@@ -198,6 +198,17 @@ class RandomFrozenLakeEnv(CerlEnv):
 
     action_names = ("LEFT", "DOWN", "RIGHT", "UP")
     truncate_terminal_step = True  # gymnasium's TimeLimit
+    # The map mirrored over its main diagonal (rows for columns) keeps the start and the goal in
+    # their corners and turns every move into its partner (right <-> down, left <-> up), so a query's
+    # answer there is its partner's here. Used by the supervised fit's transpose augmentation
+    # (tests/envs/test_frozenlake.py checks it against the oracle).
+    TRANSPOSE_QUERIES = {
+        **{f"Does moving {a} lead to a non-hole tile?": f"Does moving {b} lead to a non-hole tile?"
+           for a, b in (("LEFT", "UP"), ("UP", "LEFT"), ("RIGHT", "DOWN"), ("DOWN", "RIGHT"))},
+        **{valid_path_query(a, back_a): valid_path_query(b, back_b)
+           for (a, back_a), (b, back_b) in ((("LEFT", "RIGHT"), ("UP", "DOWN")), (("UP", "DOWN"), ("LEFT", "RIGHT")),
+                                            (("RIGHT", "LEFT"), ("DOWN", "UP")), (("DOWN", "UP"), ("RIGHT", "LEFT")))},
+    }
 
     def __init__(self, size: int = 4, image_size: int = 128, max_steps: int | None = None,
                  render_mode: str | None = "rgb_array"):
