@@ -31,7 +31,8 @@ from cerl_deploy.tasks.registry import task_values
 from cerl_deploy.experts.vlm.config import VLMConfig
 from training.imitation import DaggerConfig
 from training.ppo import PPOConfig
-from training.supervised import AUGMENTS, CLASS_WEIGHTS, MIRROR_AUGMENTS, MIRROR_QUERY_TABLES, ROTATION_INVARIANT_TASKS, SupervisedConfig
+from training.supervised import (AUGMENTS, CLASS_WEIGHTS, MIRROR_AUGMENTS, MIRROR_QUERY_TABLES, PATIENCE_FROM,
+                                 ROTATION_INVARIANT_TASKS, SupervisedConfig)
 
 METHODS = ("bc", "dagger", "rl_f", "rl_b", "cerl")
 BC_LABELS = ("visited", "all")
@@ -101,6 +102,9 @@ class TrainArgs:
     sup_augment: str = "none"
     """``none`` or ``rot90`` (:attr:`~training.supervised.SupervisedConfig.augment`; BabyAI and own tasks): sets
     ``supervised.augment``."""
+    sup_patience_from: str = "start"
+    """``start`` or ``above-base-rate`` (:attr:`~training.supervised.SupervisedConfig.patience_from`): sets
+    ``supervised.patience_from``."""
     bc_labels: str = "visited"
     """What BC's expert episodes label: ``visited`` (the queries the expert's traversal visits, the
     paper's D_sup) or ``all`` (every query of the tree on each of those states; each is a label)."""
@@ -195,7 +199,7 @@ class TrainArgs:
                                                        num_minibatches=self.num_minibatches,
                                                        target_kl=self.target_kl, value_loss=self.value_loss))
         supervised = replace(merged.supervised, class_weight=self.sup_class_weight, augment=self.sup_augment,
-                             **_given(epochs=self.sup_epochs))
+                             patience_from=self.sup_patience_from, **_given(epochs=self.sup_epochs))
         return replace(
             merged, method=method, requested_method=self.requested_method or self.method, init=init, er_coef=er,
             budget=_pick(self.budget, values.budget), iterations=_pick(self.iterations, values.rl_iterations),
@@ -224,7 +228,7 @@ class TrainArgs:
 
 
 NESTED_SHORTHANDS = ("minibatch_size", "num_minibatches", "value_loss", "target_kl", "sup_epochs", "sup_class_weight",
-                     "sup_augment", "resume")
+                     "sup_augment", "sup_patience_from", "resume")
 """Fields that set a nested setting (or how to run, ``resume``): not keys of ``config.json``."""
 NOT_OPTIONS = ("requested_method", "anneal_lr", "gamma", "gae_lambda", "ppo", "supervised", "dagger", "vlm")
 """Fields no ``cerl-train`` option sets: the profile's or the resolution's (``vlm``: built from
@@ -266,6 +270,8 @@ def _check_bc_options(args: TrainArgs) -> None:
         raise ValueError(f"--bc-explore is a probability from 0 to below 1, got {args.bc_explore}")
     if args.sup_class_weight not in CLASS_WEIGHTS:
         raise ValueError(f"sup_class_weight must be one of {CLASS_WEIGHTS}, got {args.sup_class_weight!r}")
+    if args.sup_patience_from not in PATIENCE_FROM:
+        raise ValueError(f"sup_patience_from must be one of {PATIENCE_FROM}, got {args.sup_patience_from!r}")
     if args.sup_augment not in AUGMENTS:
         raise ValueError(f"sup_augment must be one of {AUGMENTS}, got {args.sup_augment!r}")
     if args.sup_augment in MIRROR_AUGMENTS and task_mirror_queries(args.task, args.sup_augment) is None:

@@ -371,5 +371,6 @@ def run_settings(config: dict, image_size: int) -> dict:
     supervised = config.get("supervised") if isinstance(config.get("supervised"), dict) else {}
     return {"seed": config.get("seed"), "image_size": image_size, "bc_labels": config.get("bc_labels", "visited"),
             "bc_explore": config.get("bc_explore", 0.0), "sup_epochs": supervised.get("epochs"), "sup_class_weight": supervised.get("class_weight", "none"),
-            "sup_augment": supervised.get("augment", "none"), "er_coef": config.get("er_coef"),
+            "sup_augment": supervised.get("augment", "none"),
+            "sup_patience_from": supervised.get("patience_from", "start"), "er_coef": config.get("er_coef"),
             "init": config.get("init")}

@@ -31,12 +31,18 @@ class EarlyStopping:
     """``accuracy`` (ties broken by the lower loss) or ``loss``."""
     min_delta: float = 0.0
     """With ``select="loss"``: how much lower the loss must be to count as an improvement."""
+    floor: float | None = None
+    """If given, the patience starts at the first epoch whose accuracy beats it (the per-query base
+    rates' validation accuracy, :func:`training.supervised.base_rate_accuracy`): a fit that still
+    answers every query with its majority answer has not started to read the images, however long
+    it takes to leave that plateau (FrozenLake 8x8 at 3,000 labels: 20 to more than 30 epochs)."""
     best_epoch: int = field(default=0, init=False)
     """Epoch of the weights to keep (0 before the first update)."""
     improved_epoch: int = field(default=0, init=False)
     """Last epoch that reset the patience."""
     _best: tuple[float, float] | None = field(default=None, init=False, repr=False)  # (accuracy, loss) kept
     _bar: float | None = field(default=None, init=False, repr=False)  # the score an improvement must beat
+    _above_floor: bool = field(default=False, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.select not in ("accuracy", "loss"):
@@ -52,6 +58,10 @@ class EarlyStopping:
         if self._counts(accuracy, loss):
             self.improved_epoch = epoch
             self._bar = accuracy if self.select == "accuracy" else loss
+        if self.floor is not None and not self._above_floor:
+            self._above_floor = accuracy > self.floor + ACCURACY_TOLERANCE
+            if not self._above_floor:
+                self.improved_epoch = epoch  # still on the plateau: the patience has not started
         return keep, epoch - self.improved_epoch >= self.patience
 
     def _better(self, accuracy: float, loss: float) -> bool:

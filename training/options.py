@@ -10,7 +10,7 @@ import click
 
 from training.config import BC_LABELS, PROFILES
 from training.model import MAX_IMAGE_SIZE, MIN_IMAGE_SIZE
-from training.supervised import AUGMENTS, CLASS_WEIGHTS
+from training.supervised import AUGMENTS, CLASS_WEIGHTS, PATIENCE_FROM
 
 profile = click.option("--profile", type=click.Choice(list(PROFILES)), default="cpu", show_default=True,
                        help="paper = Table 5; cpu = minutes on a 2-core CPU.")
@@ -47,6 +47,10 @@ sup_augment = click.option(
     help="rot90: turn BC / DAgger training images by random multiples of 90 degrees (BabyAI, own tasks); "
          "mirror: mirror one in two left to right, swapping left and right queries; dihedral: both (BabyAI); "
          "transpose: mirror one in two over the main diagonal, swapping right for down and left for up (FrozenLake).")
+sup_patience_from = click.option(
+    "--sup-patience-from", type=click.Choice(PATIENCE_FROM), default="start", show_default=True,
+    help="When BC / DAgger's early-stopping patience starts: at the first epoch (Table 5), or at the first "
+         "whose validation accuracy beats the per-query base rates (a fit stuck on them goes on).")
 bc_labels = click.option(
     "--bc-labels", type=click.Choice(BC_LABELS), default="visited", show_default=True,
     help="What BC's expert episodes label: the visited queries, or all queries of each state (each a label).")
@@ -70,6 +74,6 @@ def rl_settings(fn):
 
 def supervised_settings(fn):
     """How the expert's labels are bought and learned (cerl-train, cerl-sweep): what to label, weights, augmentation."""
-    for option in reversed((sup_class_weight, sup_augment, bc_labels, bc_explore)):
+    for option in reversed((sup_class_weight, sup_augment, sup_patience_from, bc_labels, bc_explore)):
         fn = option(fn)
     return fn

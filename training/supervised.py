@@ -57,6 +57,10 @@ class SupervisedConfig:
     """Stop after this many epochs without a higher validation accuracy (``select="accuracy"``; the
     loss only breaks ties between the epochs kept) or a lower loss (``select="loss"``); the best
     weights are kept (:mod:`training.early_stopping`)."""
+    patience_from: str = "start"
+    """When the patience starts: ``start`` (Table 5: the first epoch) or ``above-base-rate`` (the
+    first epoch whose validation accuracy beats the per-query base rates, so that a fit stuck on
+    them for ``patience`` epochs goes on to ``epochs`` instead of stopping with the base rates)."""
     lr: float = 1e-4
     """Adam learning rate."""
     select: str = "accuracy"
@@ -91,9 +95,12 @@ class SupervisedConfig:
             raise ValueError(f"class_weight must be one of {CLASS_WEIGHTS}, got {self.class_weight!r}")
         if self.augment not in AUGMENTS:
             raise ValueError(f"augment must be one of {AUGMENTS}, got {self.augment!r}")
+        if self.patience_from not in PATIENCE_FROM:
+            raise ValueError(f"patience_from must be one of {PATIENCE_FROM}, got {self.patience_from!r}")
 
 
 CLASS_WEIGHTS = ("none", "balanced")
+PATIENCE_FROM = ("start", "above-base-rate")
 AUGMENTS = ("none", "rot90", "mirror", "dihedral", "transpose")
 MIRROR_QUERY_TABLES = {"mirror": "MIRROR_QUERIES", "dihedral": "MIRROR_QUERIES", "transpose": "TRANSPOSE_QUERIES"}
 """The augmentations that mirror images, each with the env class attribute that maps every query to
@@ -131,6 +138,18 @@ def balanced_weights(pairs: LabeledPairs, vocab_size: int) -> np.ndarray:
     one_answer = (counts > 0).sum(axis=1) < 2
     weights[one_answer] = np.where(counts[one_answer] > 0, 1.0, 0.0)
     return weights
+
+
+def base_rate_accuracy(train: LabeledPairs, val: LabeledPairs) -> float:
+    """Accuracy on ``val`` of answering each query with its majority answer in ``train`` (False
+    for a query ``train`` lacks, and on ties): what a fit scores before it reads the images."""
+    if len(val) == 0:
+        return float("nan")
+    vocab = int(max(train.query_ids.max(initial=-1), val.query_ids.max(initial=-1))) + 1
+    true_counts = np.bincount(train.query_ids, weights=train.labels, minlength=vocab)
+    totals = np.bincount(train.query_ids, minlength=vocab)
+    majority = true_counts * 2 > totals
+    return float(np.mean(majority[val.query_ids] == val.labels))
 
 
 def rotated(pairs: LabeledPairs, rng: np.random.Generator) -> LabeledPairs:
@@ -240,7 +259,9 @@ def fit_supervised(model: ConditionClassifier, pairs: LabeledPairs, cfg: Supervi
     train_idx, val_idx, test_idx = split.indices(len(pairs), rng)
     train, val, test = pairs.take(train_idx), pairs.take(val_idx), pairs.take(test_idx)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    stopper = EarlyStopping(cfg.patience, cfg.select)
+    val_or_train = val if len(val) else train
+    floor = base_rate_accuracy(train, val_or_train) if cfg.patience_from == "above-base-rate" else None
+    stopper = EarlyStopping(cfg.patience, cfg.select, floor=floor)
     best_loss, best_state, history = float("inf"), copy.deepcopy(model.state_dict()), []
     vocab_size = model.config.vocab_size
     weights = balanced_weights(train, vocab_size) if cfg.class_weight == "balanced" else None

@@ -13,7 +13,8 @@ from training.imitation import collect_expert_episodes
 from training.label_store import LabelStore
 from training.model import ClassifierConfig, ConditionClassifier
 from training.supervised import (LabeledPairs, SupervisedConfig, balanced_weights, evaluate_pairs, fit_supervised,
-                                 mirrored, pair_cross_entropy, rotated, transposed)
+                                 base_rate_accuracy, mirrored, pair_cross_entropy, rotated, transposed,
+                                 PATIENCE_FROM)
 from cerl_deploy.tasks.babyai.env import TARGET_LEFT, TARGET_RIGHT
 from training.train import default_tree, with_query_mirror
 from cerl_deploy import experts
@@ -161,6 +162,35 @@ def test_mirrored_flips_half_the_images_and_swaps_their_queries():
     assert np.array_equal(out.query_ids[~flipped], pairs.query_ids[~flipped])
 
 
+def test_base_rate_accuracy_answers_each_query_with_its_training_majority():
+    train = LabeledPairs(np.zeros((7, 2, 2, 3), np.uint8), np.array([0, 0, 0, 1, 1, 2, 2]),
+                         np.array([True, True, False, False, False, True, False]))
+    # majority: 0 True, 1 False, 2 a tie (False), 3 absent (False)
+    val = LabeledPairs(np.zeros((5, 2, 2, 3), np.uint8), np.array([0, 0, 1, 2, 3]),
+                       np.array([True, False, False, True, False]))
+    assert base_rate_accuracy(train, val) == 3 / 5
+
+
+def test_patience_from_the_base_rates_lets_a_slow_fit_leave_the_plateau():
+    """A query whose answer only a small patch of the image gives: with lr 1e-4 the fit sits on
+    the base rates longer than a patience of 3 epochs; counted from the first epoch above them it
+    learns the patch."""
+    rng = np.random.default_rng(0)
+    n = 400
+    on = rng.random(n) < 0.25
+    images = rng.integers(0, 60, (n, 12, 12, 3)).astype(np.uint8)
+    images[on, 5:7, 5:7] = 200
+    pairs = LabeledPairs(images, np.zeros(n, np.int64), on)
+    accuracy = {}
+    for start in PATIENCE_FROM:
+        torch.manual_seed(0)
+        model = ConditionClassifier(ClassifierConfig(vocab_size=1, image_size=12))
+        cfg = SupervisedConfig(epochs=60, patience=3, patience_from=start)
+        accuracy[start] = fit_supervised(model, pairs, cfg, np.random.default_rng(0), "fp32")
+    assert accuracy["start"].val_accuracy <= 0.8 and accuracy["start"].epochs_run < 10
+    assert accuracy["above-base-rate"].val_accuracy >= 0.95
+
+
 def test_transposed_mirrors_half_the_images_over_the_diagonal_and_swaps_their_queries():
     rng = np.random.default_rng(1)
     pairs = LabeledPairs(rng.integers(0, 255, (200, 8, 8, 3), dtype=np.uint8), np.arange(200) % 3,
@@ -231,6 +261,10 @@ def test_the_options_are_validated_and_resolved():
         TrainArgs(task="frozenlake-4x4", sup_augment="mirror").resolved()
     with pytest.raises(ValueError, match="bc_labels"):
         TrainArgs(task="numberline", bc_labels="some").resolved()
+    with pytest.raises(ValueError, match="sup_patience_from must be one of"):
+        TrainArgs(task="numberline", sup_patience_from="never").resolved()
+    assert TrainArgs(task="numberline", sup_patience_from="above-base-rate").resolved().supervised.patience_from == \
+        "above-base-rate"
     with pytest.raises(ValueError, match="--bc-explore is a probability from 0 to below 1, got 1.0"):
         TrainArgs(task="numberline", bc_explore=1.0).resolved()
 
