@@ -100,7 +100,7 @@ class TrainArgs:
     sup_class_weight: str = "none"
     """``none`` or ``balanced`` (:attr:`~training.supervised.SupervisedConfig.class_weight`): sets ``supervised.class_weight``."""
     sup_augment: str = "none"
-    """``none`` or ``rot90`` (:attr:`~training.supervised.SupervisedConfig.augment`; BabyAI and own tasks): sets
+    """One of :data:`~training.supervised.AUGMENTS` (:attr:`~training.supervised.SupervisedConfig.augment`): sets
     ``supervised.augment``."""
     sup_patience_from: str = "start"
     """``start`` or ``above-base-rate`` (:attr:`~training.supervised.SupervisedConfig.patience_from`): sets

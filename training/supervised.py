@@ -259,8 +259,8 @@ def fit_supervised(model: ConditionClassifier, pairs: LabeledPairs, cfg: Supervi
     train_idx, val_idx, test_idx = split.indices(len(pairs), rng)
     train, val, test = pairs.take(train_idx), pairs.take(val_idx), pairs.take(test_idx)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    val_or_train = val if len(val) else train
-    floor = base_rate_accuracy(train, val_or_train) if cfg.patience_from == "above-base-rate" else None
+    scored = val if len(val) else train  # what early stopping scores (tiny data: no validation rows)
+    floor = base_rate_accuracy(train, scored) if cfg.patience_from == "above-base-rate" else None
     stopper = EarlyStopping(cfg.patience, cfg.select, floor=floor)
     best_loss, best_state, history = float("inf"), copy.deepcopy(model.state_dict()), []
     vocab_size = model.config.vocab_size
@@ -284,7 +284,7 @@ def fit_supervised(model: ConditionClassifier, pairs: LabeledPairs, cfg: Supervi
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-        val_loss, val_acc = evaluate_pairs(model, val if len(val) else train, precision)
+        val_loss, val_acc = evaluate_pairs(model, scored, precision)
         history.append({"epoch": epoch, "val_loss": val_loss, "val_accuracy": val_acc})
         if on_epoch is not None:
             on_epoch(history[-1])
@@ -294,6 +294,6 @@ def fit_supervised(model: ConditionClassifier, pairs: LabeledPairs, cfg: Supervi
         if stop:
             break
     model.load_state_dict(best_state)
-    _, val_acc = evaluate_pairs(model, val if len(val) else train, precision)
+    _, val_acc = evaluate_pairs(model, scored, precision)
     _, test_acc = evaluate_pairs(model, test, precision)
     return FitResult(epoch, stopper.best_epoch, best_loss, val_acc, test_acc, (len(train), len(val), len(test)), history)
