@@ -36,8 +36,9 @@ def _short(text: str, width: int = 70) -> str:
     return text if len(text) <= width else text[: width - 3] + "..."
 
 
-def markdown(d: Diagnosis) -> str:
-    """The report: summary, per-query accuracy and confusion, labels bought, repetition."""
+def markdown(d: Diagnosis, plot_name: str | None = None) -> str:
+    """The report: summary, per-query accuracy and confusion, labels bought, repetition; with
+    ``plot_name``, a link to the plot (a file beside the report)."""
     rep = d.repetition
     lines = [
         f"# Diagnosis: {run_title(d)}",
@@ -53,6 +54,7 @@ def markdown(d: Diagnosis) -> str:
         f"| decision accuracy (visited decisions) | {_pct(d.decision_accuracy('expert'), 2)} | "
         f"{_pct(d.decision_accuracy('learner'), 2)} |",
         "",
+        *([f"![per-query accuracy]({plot_name})", ""] if plot_name else []),
         "## Repetition against first-visit errors (learner-driven)",
         "",
         f"- {rep.decisions} visited decisions, {rep.wrong} wrong: {rep.wrong_first_visits} on a first visit of "
@@ -135,6 +137,6 @@ def write_report(d: Diagnosis, run_dir: str | Path) -> tuple[Path, Path]:
     """``diagnosis.md`` and ``diagnosis.png`` in the run folder."""
     run = Path(run_dir)
     md, png = run / "diagnosis.md", run / "diagnosis.png"
-    write_text(md, markdown(d))
+    write_text(md, markdown(d, png.name))
     plot(d, png)
     return md, png

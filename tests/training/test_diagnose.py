@@ -118,6 +118,7 @@ def test_cli_writes_the_report_the_plot_and_json(bc_run, tmp_path):
     assert "# Diagnosis: bc on numberline, budget 20 labels (20 bought)" in md and "TP / FP / FN / TN" in md
     assert "Settings: seed 0, image_size 16, bc_labels visited, bc_explore 0.0, sup_epochs 2" in md
     assert (bc_run / "diagnosis.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "![per-query accuracy](diagnosis.png)" in md  # the report shows its plot
     data = json.loads(json_path.read_text())
     assert data["task"] == "numberline" and len(data["queries"]) == 2 and data["label_total"] == 20
     quiet = CliRunner().invoke(diagnose_main, [str(bc_run), "--episodes", "1", "--quiet"])
