@@ -150,14 +150,18 @@ def test_the_tree_gets_the_tasks_mirror_as_query_ids():
         with_query_mirror(TrainArgs(task="babyai-goto", sup_augment="mirror").resolved(), lopsided)
 
 
-def test_mirrored_flips_half_the_images_and_swaps_their_queries():
+@pytest.mark.parametrize("augment, mirror_image", [
+    (mirrored, lambda images: images[:, :, ::-1]),  # left to right
+    (transposed, lambda images: np.swapaxes(images, 1, 2)),  # over the main diagonal
+])
+def test_the_mirrors_flip_half_the_images_and_swap_their_queries(augment, mirror_image):
     rng = np.random.default_rng(1)
     pairs = LabeledPairs(rng.integers(0, 255, (200, 8, 8, 3), dtype=np.uint8), np.arange(200) % 3,
                          np.arange(200) % 2 == 0)
-    out = mirrored(pairs, np.random.default_rng(2), query_mirror=(1, 0, 2))
+    out = augment(pairs, np.random.default_rng(2), query_mirror=(1, 0, 2))
     flipped = np.array([not np.array_equal(a, b) for a, b in zip(pairs.images, out.images)])
     assert 70 < flipped.sum() < 130 and np.array_equal(out.labels, pairs.labels)
-    assert np.array_equal(out.images[flipped], pairs.images[flipped][:, :, ::-1])
+    assert np.array_equal(out.images[flipped], mirror_image(pairs.images[flipped]))
     assert np.array_equal(out.query_ids[flipped], np.array([1, 0, 2])[pairs.query_ids[flipped]])
     assert np.array_equal(out.query_ids[~flipped], pairs.query_ids[~flipped])
 
@@ -189,18 +193,6 @@ def test_patience_from_the_base_rates_lets_a_slow_fit_leave_the_plateau():
         accuracy[start] = fit_supervised(model, pairs, cfg, np.random.default_rng(0), "fp32")
     assert accuracy["start"].val_accuracy <= 0.8 and accuracy["start"].epochs_run < 10
     assert accuracy["above-base-rate"].val_accuracy >= 0.95
-
-
-def test_transposed_mirrors_half_the_images_over_the_diagonal_and_swaps_their_queries():
-    rng = np.random.default_rng(1)
-    pairs = LabeledPairs(rng.integers(0, 255, (200, 8, 8, 3), dtype=np.uint8), np.arange(200) % 3,
-                         np.arange(200) % 2 == 0)
-    out = transposed(pairs, np.random.default_rng(2), query_mirror=(1, 0, 2))
-    flipped = np.array([not np.array_equal(a, b) for a, b in zip(pairs.images, out.images)])
-    assert 70 < flipped.sum() < 130 and np.array_equal(out.labels, pairs.labels)
-    assert np.array_equal(out.images[flipped], np.swapaxes(pairs.images[flipped], 1, 2))
-    assert np.array_equal(out.query_ids[flipped], np.array([1, 0, 2])[pairs.query_ids[flipped]])
-    assert np.array_equal(out.query_ids[~flipped], pairs.query_ids[~flipped])
 
 
 def test_frozenlakes_tree_gets_the_transpose_as_query_ids():
