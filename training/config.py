@@ -253,7 +253,7 @@ def _check_critic_warmup(method: str, merged: TrainArgs) -> None:
         raise ValueError(f"--critic-warmup applies to RL methods, not {method}")
 
 
-def task_mirror_queries(task: str, augment: str = "mirror") -> dict[str, str] | None:
+def task_mirror_queries(task: str, augment: str) -> dict[str, str] | None:
     """For a mirror augmentation, a built-in task's query table (each query -> its mirror query;
     ``MIRROR_QUERY_TABLES`` names the env class attribute); None for a task whose env declares
     none, and for own tasks."""

@@ -166,19 +166,19 @@ def rotated(pairs: LabeledPairs, rng: np.random.Generator) -> LabeledPairs:
 def mirrored(pairs: LabeledPairs, rng: np.random.Generator, query_mirror: tuple[int, ...]) -> LabeledPairs:
     """``pairs`` with each image, at random one in two, mirrored left to right and its query replaced
     by its mirror query (the answer stays: it is the mirror query's answer on the mirrored state)."""
-    flip = rng.random(len(pairs)) < 0.5
-    images = pairs.images.copy()
-    images[flip] = pairs.images[flip][:, :, ::-1]
-    query_ids = np.where(flip, np.asarray(query_mirror)[pairs.query_ids], pairs.query_ids)
-    return LabeledPairs(images, query_ids, pairs.labels)
+    return _mirror_half(pairs, rng, query_mirror, lambda images: images[:, :, ::-1])
 
 
 def transposed(pairs: LabeledPairs, rng: np.random.Generator, query_mirror: tuple[int, ...]) -> LabeledPairs:
     """``pairs`` with each image, at random one in two, mirrored over its main diagonal (square
     images) and its query replaced by its partner over that diagonal (the answer stays)."""
+    return _mirror_half(pairs, rng, query_mirror, lambda images: images.transpose(0, 2, 1, 3))
+
+
+def _mirror_half(pairs: LabeledPairs, rng: np.random.Generator, query_mirror: tuple[int, ...], mirror) -> LabeledPairs:
     flip = rng.random(len(pairs)) < 0.5
     images = pairs.images.copy()
-    images[flip] = pairs.images[flip].transpose(0, 2, 1, 3)
+    images[flip] = mirror(pairs.images[flip])
     query_ids = np.where(flip, np.asarray(query_mirror)[pairs.query_ids], pairs.query_ids)
     return LabeledPairs(images, query_ids, pairs.labels)
 
