@@ -157,7 +157,11 @@ def test_cerl_train_stops_on_a_signal_within_seconds_and_resumes(tmp_path, sig):
     # The stop itself is proven below (exit 130, fewer than 12 iterations done); the bound only
     # catches a hang: a few seconds on an idle machine, 14.5 s measured with the cores saturated.
     assert elapsed < 25, elapsed
-    assert proc.returncode == 130, (stdout, stderr)
+    # 130, or death by SIGINT, which a shell reports as 130 too. Seen once in about 30 runs, with
+    # the one-line message below printed; the likely cause: CPython ends itself with SIGINT at exit
+    # when a KeyboardInterrupt left a C extension's PyRun_* call, even one the CLI caught later
+    # (the interpreter's "unhandled KeyboardInterrupt" flag stays set; bpo-1054041, gh-128130).
+    assert proc.returncode in (130, -signal.SIGINT), (stdout, stderr)
     lines = stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"Error: {sig.name}: stopped") and "--resume" in lines[0], stderr
     rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]

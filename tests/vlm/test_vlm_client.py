@@ -132,16 +132,16 @@ def test_5xx_are_retried_with_growing_backoff_and_a_bound(server, make_client, f
 
 def test_a_hanging_server_times_out_and_a_dropped_connection_is_retried(server, make_client, frozenlake):
     env, obs, context = frozenlake
-    client = make_client(timeout_s=0.3)
+    client = make_client(timeout_s=1.0)  # room for the good third answer on a loaded machine
     server.faults.extend(["hang", "drop"])
     t0 = time.monotonic()
     answer = client.ask(prompt_for(env, next(iter(env.ORACLE)), context), obs)
     assert answer.label == env.answer(next(iter(env.ORACLE)))
-    assert 0.3 <= time.monotonic() - t0 < 3
+    assert 1.0 <= time.monotonic() - t0 < 5
     assert len(server.exchanges) == 3 and client.usage.http_retries == 2
 
     server.default_fault = "hang"
-    with pytest.raises(ServerUnavailable, match=r"4 attempts failed, the last with no response within 0.3 s"):
+    with pytest.raises(ServerUnavailable, match=r"4 attempts failed, the last with no response within 1 s"):
         client.ask("any", obs)
 
 

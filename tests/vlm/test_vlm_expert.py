@@ -155,16 +155,19 @@ def test_images_of_requests_reach_the_server_unchanged(server, make_client, stor
     assert all(np.array_equal(e.image, requests[0].image) for e in server.exchanges)
 
 
-@pytest.mark.parametrize("fault", ["deep", "bigint", "inf-usage", "number-parts", "huge", "drip:0.05"])
+@pytest.mark.parametrize("fault", ["deep", "bigint", "inf-usage", "number-parts", "huge", "drip:0.5"])
 def test_a_hostile_answer_mid_batch_keeps_the_labels_bought_with_it(server, make_client, store, fault):
     server.faults.extend([None] * 5 + [fault])  # five good answers, then hostile for good
     server.default_fault = fault
-    client = make_client(concurrency=1, max_attempts=1, parse_attempts=1, timeout_s=0.5, max_response_bytes=1 << 20)
+    # With one attempt a good answer slower than the deadline is a failure too, so the deadline
+    # leaves a loaded CI machine room (0.5 s once cut a good answer); the drip still outlasts it.
+    client = make_client(concurrency=1, max_attempts=1, parse_attempts=1, timeout_s=3.0, max_response_bytes=1 << 20)
     session = LabelingSession(VLMExpert(client, get_task("frozenlake-4x4").prompt_template()), store, budget=50)
     requests = frozenlake_requests(1)
     with pytest.raises(ExpertUnavailable) as exc:
         session.label(requests)
     assert "\n" not in str(exc.value) and client.usage.failures == 1
+    assert fault.startswith("drip") or "no response within" not in str(exc.value), exc.value
     assert store.count() == 5 == session.spent  # the five bought before it are kept
     assert [r.label for r in store.iter_rows()] == [r.oracle() for r in requests[:5]]
 
