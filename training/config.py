@@ -96,7 +96,12 @@ class TrainArgs:
     supervised: SupervisedConfig | None = None
     """BC's (and DAgger's) supervised fitting: batch size, epochs, patience, learning rate (the profile's)."""
     dagger: DaggerConfig | None = None
-    """DAgger's label quota per iteration. Default: the task's value for the profile."""
+    """DAgger's label quota per iteration (the task's value for the profile) and its mixture schedule."""
+    dagger_beta0: float | None = None
+    """DAgger's beta_0, the expert's share of the first iteration's ticks (None: the paper's 1.0): sets
+    ``dagger.beta0``."""
+    dagger_alpha: float | None = None
+    """DAgger's decay, beta_i = min(1, beta_0 * alpha**i) (None: the paper's 0.95): sets ``dagger.alpha``."""
     sup_class_weight: str = "none"
     """``none`` or ``balanced`` (:attr:`~training.supervised.SupervisedConfig.class_weight`): sets ``supervised.class_weight``."""
     sup_augment: str = "none"
@@ -200,10 +205,13 @@ class TrainArgs:
                                                        target_kl=self.target_kl, value_loss=self.value_loss))
         supervised = replace(merged.supervised, class_weight=self.sup_class_weight, augment=self.sup_augment,
                              patience_from=self.sup_patience_from, **_given(epochs=self.sup_epochs))
+        dagger = replace(_pick(self.dagger, DaggerConfig(quota=values.dagger_quota)),
+                         **_given(beta0=self.dagger_beta0, alpha=self.dagger_alpha))
+        _check_dagger_options(method, init, dagger, self)
         return replace(
             merged, method=method, requested_method=self.requested_method or self.method, init=init, er_coef=er,
             budget=_pick(self.budget, values.budget), iterations=_pick(self.iterations, values.rl_iterations),
-            dagger=_pick(self.dagger, DaggerConfig(quota=values.dagger_quota)), ppo=ppo, supervised=supervised,
+            dagger=dagger, ppo=ppo, supervised=supervised, dagger_beta0=dagger.beta0, dagger_alpha=dagger.alpha,
             expert_noise_query=tuple((str(q), float(r)) for q, r in self.expert_noise_query),
             minibatch_size=ppo.minibatch_size, num_minibatches=ppo.num_minibatches, value_loss=ppo.value_loss,
             target_kl=ppo.target_kl, sup_epochs=supervised.epochs, stop_evals=_pick(merged.stop_evals, 1),
@@ -228,7 +236,7 @@ class TrainArgs:
 
 
 NESTED_SHORTHANDS = ("minibatch_size", "num_minibatches", "value_loss", "target_kl", "sup_epochs", "sup_class_weight",
-                     "sup_augment", "sup_patience_from", "resume")
+                     "sup_augment", "sup_patience_from", "dagger_beta0", "dagger_alpha", "resume")
 """Fields that set a nested setting (or how to run, ``resume``): not keys of ``config.json``."""
 NOT_OPTIONS = ("requested_method", "anneal_lr", "gamma", "gae_lambda", "ppo", "supervised", "dagger", "vlm")
 """Fields no ``cerl-train`` option sets: the profile's or the resolution's (``vlm``: built from
@@ -251,6 +259,17 @@ def _check_critic_warmup(method: str, merged: TrainArgs) -> None:
         raise ValueError(f"--critic-warmup is a number of PPO iterations, 0 or more, got {merged.critic_warmup}")
     if method in ("bc", "dagger") and merged.critic_warmup:
         raise ValueError(f"--critic-warmup applies to RL methods, not {method}")
+
+
+def _check_dagger_options(method: str, init: str, dagger: DaggerConfig, args: TrainArgs) -> None:
+    """The mixture schedule is DAgger's: an option for it on a run without DAgger is a mistake."""
+    if not 0.0 <= dagger.beta0 <= 1.0:
+        raise ValueError(f"--dagger-beta0 is a probability from 0 to 1, got {dagger.beta0}")
+    if not 0.0 < dagger.alpha <= 1.0:
+        raise ValueError(f"--dagger-alpha is a decay above 0 and at most 1, got {dagger.alpha}")
+    given = (args.dagger_beta0, args.dagger_alpha) != (None, None)
+    if given and args.requested_method is None and "dagger" not in (method, init):
+        raise ValueError("--dagger-beta0 and --dagger-alpha apply to --method dagger or --init dagger")
 
 
 def task_mirror_queries(task: str, augment: str) -> dict[str, str] | None:

@@ -58,6 +58,13 @@ bc_explore = click.option(
     "--bc-explore", type=click.FloatRange(0, 1, max_open=True), default=0.0, show_default=True, metavar="P",
     help="BC's expert episodes take a random action of the tree's with probability P at each step "
          "(labels stay the expert's; every episode is kept).")
+dagger_beta0 = click.option(
+    "--dagger-beta0", type=click.FloatRange(0, 1), default=None, metavar="B",
+    help="DAgger: probability that the expert, not the learner, acts at a tick in the first iteration "
+         "(default 1.0, the paper's; lower puts more of the budget on the learner's own states).")
+dagger_alpha = click.option(
+    "--dagger-alpha", type=click.FloatRange(0, 1, min_open=True), default=None, metavar="A",
+    help="DAgger: the expert's share decays as B * A**iteration (default 0.95, the paper's).")
 tensorboard = click.option(
     "--tensorboard/--no-tensorboard", default=True, show_default=True,
     help="Also write TensorBoard event files to OUT/tensorboard (needs the tensorboard package: "
@@ -74,6 +81,7 @@ def rl_settings(fn):
 
 def supervised_settings(fn):
     """How the expert's labels are bought and learned (cerl-train, cerl-sweep): what to label, weights, augmentation."""
-    for option in reversed((sup_class_weight, sup_augment, sup_patience_from, bc_labels, bc_explore)):
+    for option in reversed((sup_class_weight, sup_augment, sup_patience_from, bc_labels, bc_explore, dagger_beta0,
+                            dagger_alpha)):
         fn = option(fn)
     return fn

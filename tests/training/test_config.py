@@ -114,3 +114,25 @@ def test_the_vlm_options_are_generated_from_vlmconfig():
     for param in params:
         field = vlm_fields[param.name.removeprefix("vlm_")]
         assert param.default == (None if field.default is dataclasses.MISSING else field.default), param.name
+
+
+def test_the_dagger_mixture_options_set_the_schedule_and_default_to_the_papers():
+    from training.imitation import DaggerConfig
+
+    default = TrainArgs(task="frozenlake-4x4", method="dagger").resolved()
+    assert default.dagger == DaggerConfig(quota=100, beta0=1.0, alpha=0.95)  # Algorithm 2's
+    mine = TrainArgs(task="frozenlake-4x4", method="rl_f", init="dagger", dagger_beta0=0.25, dagger_alpha=0.8).resolved()
+    assert mine.dagger == DaggerConfig(quota=100, beta0=0.25, alpha=0.8)
+    assert mine.resolved() == mine  # a resolved instance resolves to itself (--resume compares them)
+    assert mine.to_dict()["dagger"] == {"quota": 100, "beta0": 0.25, "alpha": 0.8}
+
+
+@pytest.mark.parametrize("settings, message", [
+    (dict(method="cerl", dagger_beta0=0.5), "apply to --method dagger or --init dagger"),
+    (dict(method="bc", dagger_alpha=0.9), "apply to --method dagger or --init dagger"),
+    (dict(method="dagger", dagger_beta0=1.5), "probability from 0 to 1"),
+    (dict(method="dagger", dagger_alpha=0.0), "above 0 and at most 1"),
+])
+def test_the_dagger_mixture_options_refuse_runs_without_dagger_and_bad_values(settings, message):
+    with pytest.raises(ValueError, match=message):
+        TrainArgs(task="frozenlake-4x4", **settings).resolved()

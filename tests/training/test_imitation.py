@@ -220,3 +220,29 @@ def test_resumed_dagger_refits_the_learner_first_and_keeps_the_quota_boundaries(
     assert fits[0] == 45  # the fresh learner is fitted on the stored 45 labels before it acts
     assert [r["labels_spent"] for r in records] == [60, 90, 95]
     assert [r["iteration"] for r in records] == [1, 2, 3]
+
+
+def test_a_learner_driven_dagger_labels_what_the_learners_traversal_visits(tmp_path, monkeypatch):
+    """beta0 = 0: the learner acts at every tick and the expert labels what its traversal visited.
+    A learner answering False everywhere visits the four "non-hole" queries and never a "path"
+    query, which the expert's own traversal (beta0 = 1) reaches on nearly every tick."""
+    import training.imitation as imitation
+    from cerl_deploy.executor import Executor
+
+    vocab = FROZENLAKE.vocabulary
+    monkeypatch.setattr(imitation, "_learner_probs", lambda model, obs: np.zeros(len(vocab)))
+    all_false = {vocab[v.query_id] for v in Executor(FROZENLAKE).tick_probs(np.zeros(len(vocab))).visits}
+    assert len(all_false) == 4 and all("non-hole" in q for q in all_false)
+    bought = {}
+    for beta0 in (0.0, 1.0):
+        model = ConditionClassifier(ClassifierConfig(vocab_size=len(vocab), image_size=16))
+        with LabelStore.open(tmp_path / f"labels-{beta0}.sqlite") as store:
+            session = LabelingSession(OracleExpert(), store, budget=16)  # the learner's episodes end at the step limit
+            records = []
+            run_dagger(model, "frozenlake-4x4", FROZENLAKE, session, DaggerConfig(quota=8, beta0=beta0, alpha=1.0),
+                       SupervisedConfig(epochs=1), image_size=16, seed=0, precision="fp32",
+                       on_iteration=records.append)
+            assert [r["beta"] for r in records] == [beta0, beta0] and store.count() == 16
+            bought[beta0] = {row.query for row in store.iter_rows()}
+    assert bought[0.0] == all_false
+    assert bought[1.0] - all_false  # the expert's ticks go on to the path queries
