@@ -373,4 +373,12 @@ def run_settings(config: dict, image_size: int) -> dict:
             "bc_explore": config.get("bc_explore", 0.0), "sup_epochs": supervised.get("epochs"), "sup_class_weight": supervised.get("class_weight", "none"),
             "sup_augment": supervised.get("augment", "none"),
             "sup_patience_from": supervised.get("patience_from", "start"), "er_coef": config.get("er_coef"),
-            "init": config.get("init")}
+            "init": config.get("init"), **_dagger_settings(config)}
+
+
+def _dagger_settings(config: dict) -> dict:
+    """DAgger's mixture schedule, for runs that ran DAgger."""
+    dagger = config.get("dagger") if isinstance(config.get("dagger"), dict) else {}
+    if "dagger" not in (config.get("method"), config.get("init")) or not dagger:
+        return {}
+    return {"dagger_beta0": dagger.get("beta0", 1.0), "dagger_alpha": dagger.get("alpha", 0.95)}

@@ -196,3 +196,13 @@ def test_cli_help_and_version():
     assert "Examples:" in help_text and "--json" in help_text and "--quiet" in help_text
     version = runner.invoke(diagnose_main, ["--version"])
     assert version.exit_code == 0 and version.output.startswith("cerl-diagnose ")
+
+
+def test_the_report_names_daggers_mixture_schedule_for_dagger_runs_only():
+    from training.config import TrainArgs
+    from training.diagnose import run_settings
+
+    dagger = TrainArgs(task="frozenlake-4x4", method="rl_f", init="dagger", dagger_beta0=0.5).resolved().to_dict()
+    assert run_settings(dagger, 64)["dagger_beta0"] == 0.5 and run_settings(dagger, 64)["dagger_alpha"] == 0.95
+    bc = TrainArgs(task="frozenlake-4x4", method="cerl").resolved().to_dict()
+    assert "dagger_beta0" not in run_settings(bc, 64)
