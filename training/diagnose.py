@@ -44,6 +44,7 @@ from cerl_deploy.tasks.episodes import EVAL_SEED_BASE, image_digest
 from cerl_deploy.executor import Executor
 from cerl_deploy.tree import TreeSpec
 from training.checkpoint import Checkpoint
+from training.imitation import DaggerConfig
 from training.model import ConditionClassifier
 from training.precision import inference_threads
 from training.run_files import read_json
@@ -381,4 +382,4 @@ def _dagger_settings(config: dict) -> dict:
     dagger = config.get("dagger") if isinstance(config.get("dagger"), dict) else {}
     if "dagger" not in (config.get("method"), config.get("init")) or not dagger:
         return {}
-    return {"dagger_beta0": dagger.get("beta0", 1.0), "dagger_alpha": dagger.get("alpha", 0.95)}
+    return {"dagger_beta0": dagger.get("beta0", DaggerConfig.beta0), "dagger_alpha": dagger.get("alpha", DaggerConfig.alpha)}

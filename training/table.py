@@ -39,6 +39,17 @@ ROWS: dict[str, dict] = {
 }
 
 
+DAGGER_OPTIONS = ("dagger_beta0", "dagger_alpha")
+"""DAgger's schedule: in a multi-row sweep it is the DAgger rows' (``cerl-train`` refuses it elsewhere)."""
+
+
+def row_overrides(row: str, overrides: dict) -> dict:
+    """The overrides that ``row`` takes: all, less DAgger's schedule on a row that runs no DAgger."""
+    if "dagger" in (ROWS[row].get("method"), ROWS[row].get("init")):
+        return overrides
+    return {k: v for k, v in overrides.items() if k not in DAGGER_OPTIONS}
+
+
 def slug(row: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in row.lower()).strip("_")
 
@@ -52,7 +63,8 @@ def run_row(task: str, row: str, folder: Path, seed: int, profile: str, threads:
     """
     from training.train import changed_settings, default_tree, run_config, train
 
-    args = TrainArgs(task=task, seed=seed, out=str(folder), profile=profile, threads=threads, **ROWS[row], **overrides)
+    args = TrainArgs(task=task, seed=seed, out=str(folder), profile=profile, threads=threads, **ROWS[row],
+                     **row_overrides(row, overrides))
     report_path = folder / "report.json"
     if report_path.exists():
         config = run_config(args.resolved(), TreeSpec.load(default_tree(task)))

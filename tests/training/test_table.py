@@ -54,3 +54,14 @@ def test_cli_json_prints_every_report_on_stdout_alone(tmp_path, monkeypatch):
     assert result.exit_code == 0, result.output
     assert json.loads(result.stdout) == {"numberline": {"BC": report}}
     assert seen == [False]  # -q: no progress bars in the runs
+
+
+def test_a_sweeps_dagger_schedule_reaches_the_dagger_rows_and_no_other():
+    from training.config import TrainArgs
+    from training.table import ROWS, row_overrides
+
+    schedule = {"dagger_beta0": 0.5, "dagger_alpha": 0.9, "iterations": 3}
+    betas = {row: TrainArgs(task="frozenlake-4x4", **ROWS[row], **row_overrides(row, schedule)).resolved().dagger.beta0
+             for row in ROWS}  # no row refuses the sweep's settings
+    assert {row for row, beta in betas.items() if beta == 0.5} == {"DAgger", "init_DA + RL_f + ER 0.1"}
+    assert all(row_overrides(row, schedule)["iterations"] == 3 for row in ROWS)
