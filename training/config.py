@@ -102,6 +102,8 @@ class TrainArgs:
     ``dagger.beta0``."""
     dagger_alpha: float | None = None
     """DAgger's decay, beta_i = min(1, beta_0 * alpha**i) (None: the paper's 0.95): sets ``dagger.alpha``."""
+    dagger_quota: int | None = None
+    """DAgger's labels per iteration (None: the task's value for the profile): sets ``dagger.quota``."""
     sup_class_weight: str = "none"
     """``none`` or ``balanced`` (:attr:`~training.supervised.SupervisedConfig.class_weight`): sets ``supervised.class_weight``."""
     sup_augment: str = "none"
@@ -206,12 +208,13 @@ class TrainArgs:
         supervised = replace(merged.supervised, class_weight=self.sup_class_weight, augment=self.sup_augment,
                              patience_from=self.sup_patience_from, **_given(epochs=self.sup_epochs))
         dagger = replace(_pick(self.dagger, DaggerConfig(quota=values.dagger_quota)),
-                         **_given(beta0=self.dagger_beta0, alpha=self.dagger_alpha))
+                         **_given(beta0=self.dagger_beta0, alpha=self.dagger_alpha, quota=self.dagger_quota))
         _check_dagger_options(method, init, dagger, self)
         return replace(
             merged, method=method, requested_method=self.requested_method or self.method, init=init, er_coef=er,
             budget=_pick(self.budget, values.budget), iterations=_pick(self.iterations, values.rl_iterations),
             dagger=dagger, ppo=ppo, supervised=supervised, dagger_beta0=dagger.beta0, dagger_alpha=dagger.alpha,
+            dagger_quota=dagger.quota,
             expert_noise_query=tuple((str(q), float(r)) for q, r in self.expert_noise_query),
             minibatch_size=ppo.minibatch_size, num_minibatches=ppo.num_minibatches, value_loss=ppo.value_loss,
             target_kl=ppo.target_kl, sup_epochs=supervised.epochs, stop_evals=_pick(merged.stop_evals, 1),
@@ -236,7 +239,8 @@ class TrainArgs:
 
 
 NESTED_SHORTHANDS = ("minibatch_size", "num_minibatches", "value_loss", "target_kl", "sup_epochs", "sup_class_weight",
-                     "sup_augment", "sup_patience_from", "dagger_beta0", "dagger_alpha", "resume")
+                     "sup_augment", "sup_patience_from", "dagger_beta0", "dagger_alpha", "dagger_quota",
+                     "resume")
 """Fields that set a nested setting (or how to run, ``resume``): not keys of ``config.json``."""
 NOT_OPTIONS = ("requested_method", "anneal_lr", "gamma", "gae_lambda", "ppo", "supervised", "dagger", "vlm")
 """Fields no ``cerl-train`` option sets: the profile's or the resolution's (``vlm``: built from
@@ -267,9 +271,11 @@ def _check_dagger_options(method: str, init: str, dagger: DaggerConfig, args: Tr
         raise ValueError(f"--dagger-beta0 is a probability from 0 to 1, got {dagger.beta0}")
     if not 0.0 < dagger.alpha <= 1.0:
         raise ValueError(f"--dagger-alpha is a decay above 0 and at most 1, got {dagger.alpha}")
-    given = (args.dagger_beta0, args.dagger_alpha) != (None, None)
+    if dagger.quota < 1:
+        raise ValueError(f"--dagger-quota is a number of labels, 1 or more, got {dagger.quota}")
+    given = (args.dagger_beta0, args.dagger_alpha, args.dagger_quota) != (None, None, None)
     if given and args.requested_method is None and "dagger" not in (method, init):
-        raise ValueError("--dagger-beta0 and --dagger-alpha apply to --method dagger or --init dagger")
+        raise ValueError("--dagger-beta0, --dagger-alpha and --dagger-quota apply to --method dagger or --init dagger")
 
 
 def task_mirror_queries(task: str, augment: str) -> dict[str, str] | None:

@@ -382,4 +382,5 @@ def _dagger_settings(config: dict) -> dict:
     dagger = config.get("dagger") if isinstance(config.get("dagger"), dict) else {}
     if "dagger" not in (config.get("method"), config.get("init")) or not dagger:
         return {}
-    return {"dagger_beta0": dagger.get("beta0", DaggerConfig.beta0), "dagger_alpha": dagger.get("alpha", DaggerConfig.alpha)}
+    return {"dagger_beta0": dagger.get("beta0", DaggerConfig.beta0), "dagger_alpha": dagger.get("alpha", DaggerConfig.alpha),
+            "dagger_quota": dagger.get("quota", DaggerConfig.quota)}

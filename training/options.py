@@ -65,6 +65,11 @@ dagger_beta0 = click.option(
 dagger_alpha = click.option(
     "--dagger-alpha", type=click.FloatRange(0, 1, min_open=True), default=None, metavar="A",
     help="DAgger: the expert's share decays as B * A**iteration (default 0.95, the paper's).")
+dagger_quota = click.option(
+    "--dagger-quota", type=click.IntRange(1), default=None, metavar="N",
+    help="DAgger: labels bought per iteration, the last one getting what remains (default: the task's, "
+         "a tenth of the profile's budget). With --dagger-alpha near 0, the budget less N goes to the "
+         "states of the learner fitted on the first N.")
 tensorboard = click.option(
     "--tensorboard/--no-tensorboard", default=True, show_default=True,
     help="Also write TensorBoard event files to OUT/tensorboard (needs the tensorboard package: "
@@ -82,6 +87,6 @@ def rl_settings(fn):
 def supervised_settings(fn):
     """How the expert's labels are bought and learned (cerl-train, cerl-sweep): what to label, weights, augmentation."""
     for option in reversed((sup_class_weight, sup_augment, sup_patience_from, bc_labels, bc_explore, dagger_beta0,
-                            dagger_alpha)):
+                            dagger_alpha, dagger_quota)):
         fn = option(fn)
     return fn

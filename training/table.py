@@ -39,7 +39,7 @@ ROWS: dict[str, dict] = {
 }
 
 
-DAGGER_OPTIONS = ("dagger_beta0", "dagger_alpha")
+DAGGER_OPTIONS = ("dagger_beta0", "dagger_alpha", "dagger_quota")
 """DAgger's schedule: in a multi-row sweep it is the DAgger rows' (``cerl-train`` refuses it elsewhere)."""
 
 

@@ -127,11 +127,24 @@ def test_the_dagger_mixture_options_set_the_schedule_and_default_to_the_papers()
     assert mine.to_dict()["dagger"] == {"quota": 100, "beta0": 0.25, "alpha": 0.8}
 
 
+def test_a_dagger_quota_near_the_budget_is_bc_then_the_learners_states():
+    """--dagger-quota 2400 --dagger-alpha 0.001 on 3,000 labels: two iterations, the first the
+    expert's traversal alone (beta 1), the second (600 labels) the learner's (beta 0.001)."""
+    from training.imitation import dagger_beta
+
+    args = TrainArgs(task="babyai-pickup", method="rl_f", init="dagger", dagger_quota=2400, dagger_alpha=0.001).resolved()
+    assert args.budget == 3000 and args.dagger.quota == 2400 and args.to_dict()["dagger"]["quota"] == 2400
+    assert args.resolved() == args
+    assert [dagger_beta(args.dagger, i) for i in range(2)] == [1.0, 0.001]
+
+
 @pytest.mark.parametrize("settings, message", [
     (dict(method="cerl", dagger_beta0=0.5), "apply to --method dagger or --init dagger"),
     (dict(method="bc", dagger_alpha=0.9), "apply to --method dagger or --init dagger"),
     (dict(method="dagger", dagger_beta0=1.5), "probability from 0 to 1"),
     (dict(method="dagger", dagger_alpha=0.0), "above 0 and at most 1"),
+    (dict(method="rl_f", init="bc", dagger_quota=50), "apply to --method dagger or --init dagger"),
+    (dict(method="dagger", dagger_quota=0), "1 or more"),
 ])
 def test_the_dagger_mixture_options_refuse_runs_without_dagger_and_bad_values(settings, message):
     with pytest.raises(ValueError, match=message):

@@ -203,6 +203,7 @@ def test_the_report_names_daggers_mixture_schedule_for_dagger_runs_only():
     from training.diagnose import run_settings
 
     dagger = TrainArgs(task="frozenlake-4x4", method="rl_f", init="dagger", dagger_beta0=0.5).resolved().to_dict()
-    assert run_settings(dagger, 64)["dagger_beta0"] == 0.5 and run_settings(dagger, 64)["dagger_alpha"] == 0.95
+    settings = run_settings(dagger, 64)
+    assert (settings["dagger_beta0"], settings["dagger_alpha"], settings["dagger_quota"]) == (0.5, 0.95, 100)
     bc = TrainArgs(task="frozenlake-4x4", method="cerl").resolved().to_dict()
     assert "dagger_beta0" not in run_settings(bc, 64)
