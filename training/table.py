@@ -41,13 +41,21 @@ ROWS: dict[str, dict] = {
 
 DAGGER_OPTIONS = ("dagger_beta0", "dagger_alpha", "dagger_quota")
 """DAgger's schedule: in a multi-row sweep it is the DAgger rows' (``cerl-train`` refuses it elsewhere)."""
+RL_PHASE_OPTIONS = ("critic_warmup",)
+"""Schedules of the RL phase: in a multi-row sweep they are the RL rows' (``cerl-train`` refuses them on BC
+and DAgger)."""
 
 
 def row_overrides(row: str, overrides: dict) -> dict:
-    """The overrides that ``row`` takes: all, less DAgger's schedule on a row that runs no DAgger."""
-    if "dagger" in (ROWS[row].get("method"), ROWS[row].get("init")):
-        return overrides
-    return {k: v for k, v in overrides.items() if k not in DAGGER_OPTIONS}
+    """The overrides that ``row`` takes: all, less DAgger's schedule on a row that runs no DAgger and
+    the RL phase's on a row without one."""
+    settings = ROWS[row]
+    dropped = set()
+    if "dagger" not in (settings.get("method"), settings.get("init")):
+        dropped.update(DAGGER_OPTIONS)
+    if settings["method"] in ("bc", "dagger"):
+        dropped.update(RL_PHASE_OPTIONS)
+    return {k: v for k, v in overrides.items() if k not in dropped}
 
 
 def slug(row: str) -> str:

@@ -65,3 +65,12 @@ def test_a_sweeps_dagger_schedule_reaches_the_dagger_rows_and_no_other():
              for row in ROWS}  # no row refuses the sweep's settings
     assert {row for row, beta in betas.items() if beta == 0.5} == {"DAgger", "init_DA + RL_f + ER 0.1"}
     assert all(row_overrides(row, schedule)["iterations"] == 3 for row in ROWS)
+
+
+def test_a_sweeps_critic_warmup_reaches_the_rl_rows_and_no_other():
+    from training.config import TrainArgs
+    from training.table import ROWS, row_overrides
+
+    warmups = {row: TrainArgs(task="frozenlake-4x4", **ROWS[row], **row_overrides(row, {"critic_warmup": 2}))
+               .resolved().critic_warmup for row in ROWS}  # BC and DAgger would refuse it
+    assert {row for row, warmup in warmups.items() if warmup == 2} == set(ROWS) - {"BC", "DAgger"}
