@@ -29,7 +29,7 @@ from cerl_deploy.experts.noise import LabelNoise
 from cerl_deploy.tasks import get_task, is_builtin
 from cerl_deploy.tasks.registry import task_values
 from cerl_deploy.experts.vlm.config import VLMConfig
-from training.imitation import DaggerConfig
+from training.imitation import DAGGER_REPEATS, DaggerConfig
 from training.ppo import PPOConfig
 from training.supervised import (AUGMENTS, CLASS_WEIGHTS, MIRROR_AUGMENTS, MIRROR_QUERY_TABLES, PATIENCE_FROM,
                                  ROTATION_INVARIANT_TASKS, SupervisedConfig)
@@ -104,6 +104,9 @@ class TrainArgs:
     """DAgger's decay, beta_i = min(1, beta_0 * alpha**i) (None: the paper's 0.95): sets ``dagger.alpha``."""
     dagger_quota: int | None = None
     """DAgger's labels per iteration (None: the task's value for the profile): sets ``dagger.quota``."""
+    dagger_repeats: str | None = None
+    """``keep`` or ``once`` (:attr:`~training.imitation.DaggerConfig.repeats`; None: ``keep``, Algorithm 2's):
+    sets ``dagger.repeats``."""
     sup_class_weight: str = "none"
     """``none`` or ``balanced`` (:attr:`~training.supervised.SupervisedConfig.class_weight`): sets ``supervised.class_weight``."""
     sup_augment: str = "none"
@@ -208,13 +211,14 @@ class TrainArgs:
         supervised = replace(merged.supervised, class_weight=self.sup_class_weight, augment=self.sup_augment,
                              patience_from=self.sup_patience_from, **_given(epochs=self.sup_epochs))
         dagger = replace(_pick(self.dagger, DaggerConfig(quota=values.dagger_quota)),
-                         **_given(beta0=self.dagger_beta0, alpha=self.dagger_alpha, quota=self.dagger_quota))
+                         **_given(beta0=self.dagger_beta0, alpha=self.dagger_alpha, quota=self.dagger_quota,
+                                  repeats=self.dagger_repeats))
         _check_dagger_options(method, init, dagger, self)
         return replace(
             merged, method=method, requested_method=self.requested_method or self.method, init=init, er_coef=er,
             budget=_pick(self.budget, values.budget), iterations=_pick(self.iterations, values.rl_iterations),
             dagger=dagger, ppo=ppo, supervised=supervised, dagger_beta0=dagger.beta0, dagger_alpha=dagger.alpha,
-            dagger_quota=dagger.quota,
+            dagger_quota=dagger.quota, dagger_repeats=dagger.repeats,
             expert_noise_query=tuple((str(q), float(r)) for q, r in self.expert_noise_query),
             minibatch_size=ppo.minibatch_size, num_minibatches=ppo.num_minibatches, value_loss=ppo.value_loss,
             target_kl=ppo.target_kl, sup_epochs=supervised.epochs, stop_evals=_pick(merged.stop_evals, 1),
@@ -240,7 +244,7 @@ class TrainArgs:
 
 NESTED_SHORTHANDS = ("minibatch_size", "num_minibatches", "value_loss", "target_kl", "sup_epochs", "sup_class_weight",
                      "sup_augment", "sup_patience_from", "dagger_beta0", "dagger_alpha", "dagger_quota",
-                     "resume")
+                     "dagger_repeats", "resume")
 """Fields that set a nested setting (or how to run, ``resume``): not keys of ``config.json``."""
 NOT_OPTIONS = ("requested_method", "anneal_lr", "gamma", "gae_lambda", "ppo", "supervised", "dagger", "vlm")
 """Fields no ``cerl-train`` option sets: the profile's or the resolution's (``vlm``: built from
@@ -273,9 +277,12 @@ def _check_dagger_options(method: str, init: str, dagger: DaggerConfig, args: Tr
         raise ValueError(f"--dagger-alpha is a decay above 0 and at most 1, got {dagger.alpha}")
     if dagger.quota < 1:
         raise ValueError(f"--dagger-quota is a number of labels, 1 or more, got {dagger.quota}")
-    given = (args.dagger_beta0, args.dagger_alpha, args.dagger_quota) != (None, None, None)
+    if dagger.repeats not in DAGGER_REPEATS:
+        raise ValueError(f"--dagger-repeats is one of {', '.join(DAGGER_REPEATS)}, got {dagger.repeats!r}")
+    given = any(v is not None for v in (args.dagger_beta0, args.dagger_alpha, args.dagger_quota, args.dagger_repeats))
     if given and args.requested_method is None and "dagger" not in (method, init):
-        raise ValueError("--dagger-beta0, --dagger-alpha and --dagger-quota apply to --method dagger or --init dagger")
+        raise ValueError("--dagger-beta0, --dagger-alpha, --dagger-quota and --dagger-repeats apply to --method "
+                         "dagger or --init dagger")
 
 
 def task_mirror_queries(task: str, augment: str) -> dict[str, str] | None:

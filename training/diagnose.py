@@ -383,4 +383,4 @@ def _dagger_settings(config: dict) -> dict:
     if "dagger" not in (config.get("method"), config.get("init")) or not dagger:
         return {}
     return {"dagger_beta0": dagger.get("beta0", DaggerConfig.beta0), "dagger_alpha": dagger.get("alpha", DaggerConfig.alpha),
-            "dagger_quota": dagger.get("quota", DaggerConfig.quota)}
+            "dagger_quota": dagger.get("quota", DaggerConfig.quota), "dagger_repeats": dagger.get("repeats", DaggerConfig.repeats)}

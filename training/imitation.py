@@ -58,10 +58,12 @@ class CollectStats:
 class _EpisodeLabeler:
     """Labels the queries of one episode, remembering the (image, query id, label) rows."""
 
-    def __init__(self, env, session: LabelingSession, vocabulary: tuple[str, ...], episode: int, limit: int):
+    def __init__(self, env, session: LabelingSession, vocabulary: tuple[str, ...], episode: int, limit: int,
+                 once: bool = False):
         self.env, self.session, self.vocabulary, self.episode = env, session, vocabulary, episode
         self.limit = limit  # session.spent may not exceed this within the phase
         self.rows: list[tuple[np.ndarray, int, bool]] = []
+        self.seen: set[tuple[bytes, int]] | None = set() if once else None  # (image, query) pairs kept so far
 
     def label(self, obs: np.ndarray, query_id: int, step: int) -> bool:
         request = LabelRequest.from_env(self.env, obs, self.vocabulary[query_id], episode=self.episode, step=step)
@@ -71,7 +73,10 @@ class _EpisodeLabeler:
             label = self.session.label([request])[0]
         except BudgetExhausted:
             raise _QuotaReached from None
-        self.rows.append((obs, query_id, label))
+        if self.seen is None or (key := (obs.tobytes(), query_id)) not in self.seen:
+            self.rows.append((obs, query_id, label))
+            if self.seen is not None:
+                self.seen.add(key)
         return label
 
     def pairs(self) -> LabeledPairs:
@@ -242,6 +247,12 @@ class DaggerConfig:
     """Initial probability that the expert, not the learner, acts at a tick."""
     alpha: float = 0.95
     """Decay: beta_i = min(1, beta0 * alpha**i)."""
+    repeats: str = "keep"
+    """``keep``: every labelled visit joins the aggregate (Algorithm 2); ``once``: an (image, query) pair
+    joins it once per episode, so a learner stuck on one state until the step limit adds it once."""
+
+
+DAGGER_REPEATS = ("keep", "once")
 
 
 def dagger_beta(cfg: DaggerConfig, iteration: int) -> float:
@@ -281,7 +292,7 @@ def run_dagger(model: ConditionClassifier, task: str, spec: TreeSpec, session: L
         limit = min(session.spent + session.remaining, (iteration + 1) * max(1, cfg.quota))
         while session.spent < limit and idle < max_idle_episodes:
             spent_before = session.spent
-            labeler = _EpisodeLabeler(env, session, spec.vocabulary, episode, limit)
+            labeler = _EpisodeLabeler(env, session, spec.vocabulary, episode, limit, once=cfg.repeats == "once")
             steps = _dagger_episode(env, executor, action_index, labeler, model, rng, beta, next(seeds))
             episode += 1
             stats.episodes += 1

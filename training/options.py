@@ -9,6 +9,7 @@ from __future__ import annotations
 import click
 
 from training.config import BC_LABELS, PROFILES
+from training.imitation import DAGGER_REPEATS
 from training.model import MAX_IMAGE_SIZE, MIN_IMAGE_SIZE
 from training.supervised import AUGMENTS, CLASS_WEIGHTS, PATIENCE_FROM
 
@@ -70,6 +71,11 @@ dagger_quota = click.option(
     help="DAgger: labels bought per iteration, the last one getting what remains (default: the task's, "
          "a tenth of the profile's budget). With --dagger-alpha near 0, the budget less N goes to the "
          "states of the learner fitted on the first N.")
+dagger_repeats = click.option(
+    "--dagger-repeats", type=click.Choice(DAGGER_REPEATS), default=None,
+    help="DAgger: keep every labelled visit in the aggregate (keep, Algorithm 2's; the default) or each "
+         "(image, query) pair once per episode (once: a learner stuck on one state adds it once, not once "
+         "per step until the step limit).")
 tensorboard = click.option(
     "--tensorboard/--no-tensorboard", default=True, show_default=True,
     help="Also write TensorBoard event files to OUT/tensorboard (needs the tensorboard package: "
@@ -87,6 +93,6 @@ def rl_settings(fn):
 def supervised_settings(fn):
     """How the expert's labels are bought and learned (cerl-train, cerl-sweep): what to label, weights, augmentation."""
     for option in reversed((sup_class_weight, sup_augment, sup_patience_from, bc_labels, bc_explore, dagger_beta0,
-                            dagger_alpha, dagger_quota)):
+                            dagger_alpha, dagger_quota, dagger_repeats)):
         fn = option(fn)
     return fn

@@ -39,7 +39,7 @@ ROWS: dict[str, dict] = {
 }
 
 
-DAGGER_OPTIONS = ("dagger_beta0", "dagger_alpha", "dagger_quota")
+DAGGER_OPTIONS = ("dagger_beta0", "dagger_alpha", "dagger_quota", "dagger_repeats")
 """DAgger's schedule: in a multi-row sweep it is the DAgger rows' (``cerl-train`` refuses it elsewhere)."""
 RL_PHASE_OPTIONS = ("critic_warmup",)
 """Schedules of the RL phase: in a multi-row sweep they are the RL rows' (``cerl-train`` refuses them on BC

@@ -129,7 +129,7 @@ def changed_settings(before: dict, now: dict) -> list[str]:
 # Settings added after run folders were first written, with the behaviour of the versions before.
 _BEFORE_ADDED = {"normalize_rewards": False, "value_loss": "mse", "stop_evals": 1, "device": "auto",
                  "vector_env": "sync", "bc_labels": "visited", "bc_explore": 0.0, "class_weight": "none",
-                 "augment": "none", "critic_warmup": 0, "patience_from": "start"}
+                 "augment": "none", "critic_warmup": 0, "patience_from": "start", "repeats": "keep"}
 
 
 def _differs(before: dict, now: dict, key: str) -> bool:

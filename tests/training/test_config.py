@@ -120,11 +120,11 @@ def test_the_dagger_mixture_options_set_the_schedule_and_default_to_the_papers()
     from training.imitation import DaggerConfig
 
     default = TrainArgs(task="frozenlake-4x4", method="dagger").resolved()
-    assert default.dagger == DaggerConfig(quota=100, beta0=1.0, alpha=0.95)  # Algorithm 2's
+    assert default.dagger == DaggerConfig(quota=100, beta0=1.0, alpha=0.95, repeats="keep")  # Algorithm 2's
     mine = TrainArgs(task="frozenlake-4x4", method="rl_f", init="dagger", dagger_beta0=0.25, dagger_alpha=0.8).resolved()
     assert mine.dagger == DaggerConfig(quota=100, beta0=0.25, alpha=0.8)
     assert mine.resolved() == mine  # a resolved instance resolves to itself (--resume compares them)
-    assert mine.to_dict()["dagger"] == {"quota": 100, "beta0": 0.25, "alpha": 0.8}
+    assert mine.to_dict()["dagger"] == {"quota": 100, "beta0": 0.25, "alpha": 0.8, "repeats": "keep"}
 
 
 def test_a_dagger_quota_near_the_budget_is_bc_then_the_learners_states():
@@ -145,6 +145,8 @@ def test_a_dagger_quota_near_the_budget_is_bc_then_the_learners_states():
     (dict(method="dagger", dagger_alpha=0.0), "above 0 and at most 1"),
     (dict(method="rl_f", init="bc", dagger_quota=50), "apply to --method dagger or --init dagger"),
     (dict(method="dagger", dagger_quota=0), "1 or more"),
+    (dict(method="cerl", dagger_repeats="once"), "apply to --method dagger or --init dagger"),
+    (dict(method="dagger", dagger_repeats="twice"), "one of keep, once"),
 ])
 def test_the_dagger_mixture_options_refuse_runs_without_dagger_and_bad_values(settings, message):
     with pytest.raises(ValueError, match=message):

@@ -202,8 +202,9 @@ def test_the_report_names_daggers_mixture_schedule_for_dagger_runs_only():
     from training.config import TrainArgs
     from training.diagnose import run_settings
 
-    dagger = TrainArgs(task="frozenlake-4x4", method="rl_f", init="dagger", dagger_beta0=0.5).resolved().to_dict()
+    dagger = TrainArgs(task="frozenlake-4x4", method="rl_f", init="dagger", dagger_beta0=0.5,
+                       dagger_repeats="once").resolved().to_dict()
     settings = run_settings(dagger, 64)
-    assert (settings["dagger_beta0"], settings["dagger_alpha"], settings["dagger_quota"]) == (0.5, 0.95, 100)
+    assert [settings[f"dagger_{k}"] for k in ("beta0", "alpha", "quota", "repeats")] == [0.5, 0.95, 100, "once"]
     bc = TrainArgs(task="frozenlake-4x4", method="cerl").resolved().to_dict()
     assert "dagger_beta0" not in run_settings(bc, 64)

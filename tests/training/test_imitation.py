@@ -246,3 +246,26 @@ def test_a_learner_driven_dagger_labels_what_the_learners_traversal_visits(tmp_p
             bought[beta0] = {row.query for row in store.iter_rows()}
     assert bought[0.0] == all_false
     assert bought[1.0] - all_false  # the expert's ticks go on to the path queries
+
+
+def test_dagger_repeats_once_adds_a_stuck_learners_state_once_per_episode(tmp_path, monkeypatch):
+    """A learner answering False everywhere stands still on FrozenLake until the step limit: Algorithm
+    2's aggregate (keep) holds its first state once per step, --dagger-repeats once holds it once."""
+    import training.imitation as imitation
+
+    vocab = FROZENLAKE.vocabulary
+    monkeypatch.setattr(imitation, "_learner_probs", lambda model, obs: np.zeros(len(vocab)))
+    kept = {}
+    for repeats in ("keep", "once"):
+        model = ConditionClassifier(ClassifierConfig(vocab_size=len(vocab), image_size=16))
+        with LabelStore.open(tmp_path / f"labels-{repeats}.sqlite") as store:
+            session = LabelingSession(OracleExpert(), store, budget=16)
+            pairs, stats = run_dagger(model, "frozenlake-4x4", FROZENLAKE, session,
+                                      DaggerConfig(quota=8, beta0=0.0, alpha=1.0, repeats=repeats),
+                                      SupervisedConfig(epochs=1), image_size=16, seed=0, precision="fp32")
+            assert store.count() == 16
+        distinct = {(image.tobytes(), int(q)) for image, q in zip(pairs.images, pairs.query_ids)}
+        kept[repeats] = (len(pairs), len(distinct), stats.env_steps)
+    (keep, keep_distinct, steps), (once, once_distinct, _) = kept["keep"], kept["once"]
+    assert keep == 4 * steps and keep_distinct == 16  # the 4 visited queries at every step
+    assert once == once_distinct == 16

@@ -60,7 +60,8 @@ def test_a_sweeps_dagger_schedule_reaches_the_dagger_rows_and_no_other():
     from training.config import TrainArgs
     from training.table import ROWS, row_overrides
 
-    schedule = {"dagger_beta0": 0.5, "dagger_alpha": 0.9, "dagger_quota": 40, "iterations": 3}
+    schedule = {"dagger_beta0": 0.5, "dagger_alpha": 0.9, "dagger_quota": 40, "dagger_repeats": "once",
+                "iterations": 3}
     betas = {row: TrainArgs(task="frozenlake-4x4", **ROWS[row], **row_overrides(row, schedule)).resolved().dagger.beta0
              for row in ROWS}  # no row refuses the sweep's settings
     assert {row for row, beta in betas.items() if beta == 0.5} == {"DAgger", "init_DA + RL_f + ER 0.1"}
