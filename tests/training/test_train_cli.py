@@ -230,3 +230,13 @@ def test_json_alone_prints_the_final_report_on_stdout_and_task_still_works(tmp_p
     assert "bc on numberline" in result.stderr
     assert [l for l in result.stderr.splitlines() if l.startswith("deprecated:")] == [
         "deprecated: --task is now --env (--task goes in the next release)"]
+
+
+def test_a_dagger_folder_written_before_dagger_repeats_resumes_as_keep():
+    from training.config import TrainArgs
+    from training.train import changed_settings
+
+    keep = TrainArgs(task="frozenlake-4x4", method="dagger").resolved().to_dict()
+    once = TrainArgs(task="frozenlake-4x4", method="dagger", dagger_repeats="once").resolved().to_dict()
+    older = {**keep, "dagger": {k: v for k, v in keep["dagger"].items() if k != "repeats"}}
+    assert changed_settings(older, keep) == [] and changed_settings(older, once) == ["dagger"]
