@@ -236,7 +236,7 @@ def test_a_dagger_folder_written_before_dagger_repeats_resumes_as_keep():
     from training.config import TrainArgs
     from training.train import changed_settings
 
-    keep = TrainArgs(task="frozenlake-4x4", method="dagger").resolved().to_dict()
+    keep = json.loads(json.dumps(TrainArgs(task="frozenlake-4x4", method="dagger").resolved().to_dict()))  # as on disk
     once = TrainArgs(task="frozenlake-4x4", method="dagger", dagger_repeats="once").resolved().to_dict()
     older = {**keep, "dagger": {k: v for k, v in keep["dagger"].items() if k != "repeats"}}
     assert changed_settings(older, keep) == [] and changed_settings(older, once) == ["dagger"]
