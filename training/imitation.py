@@ -73,11 +73,18 @@ class _EpisodeLabeler:
             label = self.session.label([request])[0]
         except BudgetExhausted:
             raise _QuotaReached from None
-        if self.seen is None or (key := (obs.tobytes(), query_id)) not in self.seen:
+        if self._keeps(obs, query_id):
             self.rows.append((obs, query_id, label))
-            if self.seen is not None:
-                self.seen.add(key)
         return label
+
+    def _keeps(self, obs: np.ndarray, query_id: int) -> bool:
+        if self.seen is None:
+            return True
+        key = (obs.tobytes(), query_id)
+        if key in self.seen:
+            return False
+        self.seen.add(key)
+        return True
 
     def pairs(self) -> LabeledPairs:
         return LabeledPairs.from_rows(self.rows)
