@@ -553,7 +553,7 @@ def plot_budgets(summary: dict, path: Path) -> None:
 def budget_figure(summary: dict):
     """Per task (columns): success (top) and decision accuracy (bottom) against the label budget
     (log scale), one line per row, the mean over seeds with its 95% interval (the paper's Figure 3)."""
-    import training.plots  # noqa: F401  (first: it selects the headless backend)
+    from training.plots import seeds_text  # first: it selects the headless backend
 
     import matplotlib.pyplot as plt
 
@@ -568,8 +568,7 @@ def budget_figure(summary: dict):
             color = f"C{rows.index(curve['row'])}"
             points = curve["points"]
             budgets = [g["budget"] for g in points]
-            seeds = max(len(g["seeds"]) for g in points)
-            label = f"{curve['row']} ({seeds} seed{'s' if seeds > 1 else ''})"
+            label = f"{curve['row']} ({seeds_text([len(g['seeds']) for g in points])})"
             for ax, mean_key, ci_key in ((top, "mean", "ci95"), (bottom, "decision_accuracy_mean",
                                                                    "decision_accuracy_t_ci95")):
                 means = [100 * g[mean_key] for g in points]

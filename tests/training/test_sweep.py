@@ -229,6 +229,7 @@ def test_a_sweep_over_budgets_tabulates_and_plots_against_the_budget(tmp_path):
     fig = budget_figure(summary)
     assert [ax.get_xscale() for ax in fig.axes] == ["log", "log"]
     assert [len(ax.lines) for ax in fig.axes] == [1, 1]
+    assert fig.axes[0].get_legend().get_texts()[0].get_text() == f"{CERL} (2 seeds)"
 
 
 def test_tasks_with_their_own_default_budgets_share_one_line_per_row_in_the_plot(tmp_path):
