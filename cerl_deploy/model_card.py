@@ -19,7 +19,7 @@ print :func:`render_markdown` of it. The card is plain JSON (:func:`cerl_deploy.
                       "mean_length", "model"} or null when the checkpoint has none
     deployed_model   {"precision", "int8_agreement_vs_fp32" (int8 only)}
     input            {"image_size", "shape", "resize_policy"}
-    parameters       {"deployed", "critic_training_only", "definition"}
+    parameters       {"deployed", "critic_training_only", "image_encoder" (table3 / pooled), "definition"}
     license, intended_use, out_of_scope, sources (the files the card was built from)
 
 Intervals are 95% Wilson score intervals (:func:`cerl_deploy.stats.wilson_interval`). Every part
@@ -98,6 +98,9 @@ def render_markdown(card: Any) -> str:
               + (f" (the critic's {_count(params['critic_training_only'])} are training-only, not in the bundle)"
                  if _is_number(params.get("critic_training_only")) else ""),
               f"  ({_text(params.get('definition'), 500)})",
+              *([f"- **Image encoder**: {_text(params['image_encoder'])}"
+                 + (" (the paper's Table 3)" if params["image_encoder"] == "table3" else "")]
+                if isinstance(params.get("image_encoder"), str) else []),
               f"- **License**: {_text(card.get('license'))}",
               f"- **Intended use**: {_text(card.get('intended_use'), 500)}",
               f"- **Out of scope**: {_text(card.get('out_of_scope'), 500)}"]

@@ -54,7 +54,7 @@ def build_card(ck, checkpoint_path: Path, *, precision: str, int8_agreement: flo
                            **({"int8_agreement_vs_fp32": int8_agreement} if int8_agreement is not None else {})},
         "input": _input(size, input_hw),
         "parameters": {"deployed": deployed, "critic_training_only": parameter_count(ck.model) - deployed,
-                       "definition": PARAMETER_DEFINITION},
+                       "image_encoder": ck.model.config.image_encoder, "definition": PARAMETER_DEFINITION},
         "license": LICENSE,
         "intended_use": intended_use(ck.task, size),
         "out_of_scope": OUT_OF_SCOPE,

@@ -25,7 +25,7 @@ from training.rollout import VECTOR_ENVS  # noqa: E402
 
 OPTION_GROUPS = [
     ("Task/env", ("env", "env_kwargs", "obs_key", "image_from", "action_map", "success_key", "oracle", "max_steps",
-                  "frames_dir", "tree_path", "image_size")),
+                  "frames_dir", "tree_path", "image_size", "image_encoder")),
     ("Method", ("method", "init", "er_coef", "seed", "profile")),
     ("Expert", ("expert", "expert_*", "budget")),
     ("VLM", ("vlm_*",)),
@@ -63,6 +63,7 @@ OPTION_GROUPS = [
 @click.option("--rollout-steps", type=click.IntRange(min=1), default=None, help="Env steps per PPO iteration.")
 @options.num_envs
 @options.image_size
+@options.image_encoder
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None, help="PPO learning rate.")
 @options.minibatch_size
 @options.minibatches

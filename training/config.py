@@ -30,6 +30,7 @@ from cerl_deploy.tasks import get_task, is_builtin
 from cerl_deploy.tasks.registry import task_values
 from cerl_deploy.experts.vlm.config import VLMConfig
 from training.imitation import DAGGER_REPEATS, DaggerConfig
+from training.model import IMAGE_ENCODERS
 from training.ppo import PPOConfig
 from training.supervised import (AUGMENTS, CLASS_WEIGHTS, MIRROR_AUGMENTS, MIRROR_QUERY_TABLES, PATIENCE_FROM,
                                  ROTATION_INVARIANT_TASKS, SupervisedConfig)
@@ -77,6 +78,9 @@ class TrainArgs:
     """Vectorized envs (one batched forward per vector step)."""
     image_size: int | None = None
     """Side of the square observation in pixels."""
+    image_encoder: str | None = None
+    """The classifier's image encoder (:data:`~training.model.IMAGE_ENCODERS`): ``table3``, the paper's (None
+    resolves to it), or ``pooled``, translation-invariant (:mod:`training.model`)."""
     eval_interval: int | None = None
     """PPO iterations between greedy evaluations."""
     eval_episodes: int | None = None
@@ -202,6 +206,8 @@ class TrainArgs:
             _check_stopping(method, merged)
             _check_critic_warmup(method, merged)
         _check_bc_options(self)
+        if self.image_encoder not in (None, *IMAGE_ENCODERS):
+            raise ValueError(f"image_encoder must be one of {IMAGE_ENCODERS}, got {self.image_encoder!r}")
         if self.env_workers is not None and not 1 <= self.env_workers <= merged.num_envs:
             raise ValueError(f"--env-workers is from 1 to the number of envs ({merged.num_envs}), got {self.env_workers}")
         values = task_values(self.task, self.profile)
@@ -217,6 +223,7 @@ class TrainArgs:
         return replace(
             merged, method=method, requested_method=self.requested_method or self.method, init=init, er_coef=er,
             budget=_pick(self.budget, values.budget), iterations=_pick(self.iterations, values.rl_iterations),
+            image_encoder=self.image_encoder or "table3",
             dagger=dagger, ppo=ppo, supervised=supervised, dagger_beta0=dagger.beta0, dagger_alpha=dagger.alpha,
             dagger_quota=dagger.quota, dagger_repeats=dagger.repeats,
             expert_noise_query=tuple((str(q), float(r)) for q, r in self.expert_noise_query),

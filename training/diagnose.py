@@ -370,7 +370,8 @@ def diagnose(run_dir: str | Path, episodes: int | None = None, make: Callable = 
 def run_settings(config: dict, image_size: int) -> dict:
     """What of ``config.json`` shapes the labels and the fit (absent keys: the defaults of older runs)."""
     supervised = config.get("supervised") if isinstance(config.get("supervised"), dict) else {}
-    return {"seed": config.get("seed"), "image_size": image_size, "bc_labels": config.get("bc_labels", "visited"),
+    return {"seed": config.get("seed"), "image_size": image_size, "image_encoder": config.get("image_encoder", "table3"),
+            "bc_labels": config.get("bc_labels", "visited"),
             "bc_explore": config.get("bc_explore", 0.0), "sup_epochs": supervised.get("epochs"), "sup_class_weight": supervised.get("class_weight", "none"),
             "sup_augment": supervised.get("augment", "none"),
             "sup_patience_from": supervised.get("patience_from", "start"), "er_coef": config.get("er_coef"),

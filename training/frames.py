@@ -130,8 +130,8 @@ def train_on_frames(frames_dir: Path, spec: TreeSpec, settings: dict, progress: 
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     precision = resolve_precision(cfg.precision, device)
-    model = prepare_model(ConditionClassifier(ClassifierConfig(vocab_size=len(spec.vocabulary), image_size=cfg.image_size)),
-                          device)
+    model = prepare_model(ConditionClassifier(ClassifierConfig(vocab_size=len(spec.vocabulary), image_size=cfg.image_size,
+                                                               image_encoder=cfg.image_encoder)), device)
     split = GrowingSplit()
     rng = np.random.default_rng([cfg.seed, 0xB0])
     log = MetricsLog(out / "metrics.jsonl", t0)

@@ -8,11 +8,19 @@ raw uint8 HWC images (and the exported ONNX graph does too).
 | part | layers |
 |---|---|
 | image encoder | Conv2d(3,64,k3,s3)+ReLU, Conv2d(64,64,k3,s1)+ReLU, Flatten, Linear(d_flat,64) |
+| image encoder, ``image_encoder="pooled"`` (not the paper's) | Conv2d(3,32,k3,s3)+ReLU, Conv2d(32,64,k3,s1,p1)+ReLU, Conv2d(64,64,k3,s2,p1)+ReLU, Conv2d(64,64,k3,s1,p1)+ReLU, [max; mean] over the positions, Linear(128,64) |
 | text encoder | Embedding(V,32) -> Linear(32,32) |
 | actor | Linear(96,64)+ReLU -> Linear(64,2) |
 | critic | Linear(64,64)+ReLU -> Linear(64,1) on the image feature (``critic="image"``, RL_f) or Linear(96,64)+ReLU -> Linear(64,1) on image+query (``critic="image_query"``, RL_b) |
 
 All linear layers and the embedding get orthogonal initialisation, as in the paper.
+
+Table 3's encoder flattens its feature map into one linear layer, so what it learns about a thing
+at one place of the image (the agent beside a hole) says nothing about the same thing elsewhere:
+every position is learned from its own labels. The ``pooled`` encoder is translation-invariant
+instead: four convolutions see about 27 pixels around each place (three 8-pixel tiles of a 64x64
+FrozenLake 8x8 frame), and their maximum and mean over all places are the image feature. It has
+a tenth of the weights and about the same multiply-adds (docs/results.md measures both).
 """
 
 from __future__ import annotations
@@ -23,11 +31,14 @@ import torch
 from torch import nn
 
 
-MIN_IMAGE_SIZE = 6
+MIN_IMAGE_SIZE = 9
+"""The smallest side Table 3's encoder takes: its two 3x3 convolutions (the first of stride 3) leave one position."""
 MAX_IMAGE_SIZE = 512
 """The classifier's largest input side: 117M weights (470 MB) at 512, 6.9M at the paper's 128."""
 MAX_VOCAB_SIZE = 65_536
 MAX_WIDTH = 4096
+IMAGE_ENCODERS = ("table3", "pooled")
+"""``table3``: the paper's (Table 3, the default); ``pooled``: translation-invariant (the module docstring)."""
 
 
 @dataclass(frozen=True)
@@ -46,8 +57,12 @@ class ClassifierConfig:
     """Hidden width of the actor and critic heads."""
     critic: str = "image"
     """``image``: V(s) on the image feature (RL_f); ``image_query``: V(s, q) (RL_b)."""
+    image_encoder: str = "table3"
+    """One of :data:`IMAGE_ENCODERS`: ``table3`` (the paper's) or ``pooled``."""
 
     def __post_init__(self) -> None:
+        if self.image_encoder not in IMAGE_ENCODERS:
+            raise ValueError(f"image_encoder must be one of {IMAGE_ENCODERS}, got {str(self.image_encoder)[:40]!r}")
         # A checkpoint's config is read from a file: bound every size before a layer is allocated
         # (the flattened image feature grows with the square of the side: 16384 would ask for
         # 10^11 weights).
@@ -66,6 +81,48 @@ def _conv_out(size: int) -> int:
     return after_stride3 - 2
 
 
+class GlobalPool(nn.Module):
+    """``[B, C, side, side] -> [B, 2C]``: each channel's maximum over the positions, then its mean.
+
+    Pooling windows as large as the map, not max / mean over axes: they export as ONNX MaxPool and
+    AveragePool, which onnxruntime's shape inference (run before int8 quantization) follows, where
+    it loses the shape of opset 18's ReduceMax.
+    """
+
+    def __init__(self, side: int):
+        super().__init__()
+        self.max = nn.MaxPool2d(side)
+        self.mean = nn.AvgPool2d(side)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.max(x), self.mean(x)], dim=1).flatten(1)
+
+
+def _pooled_side(size: int) -> int:
+    after_stride3 = (size - 3) // 3 + 1
+    return (after_stride3 - 1) // 2 + 1  # the stride-2 convolution, padded
+
+
+def build_image_encoder(config: ClassifierConfig) -> nn.Sequential:
+    """uint8-scaled ``[B, 3, H, W]`` -> ``[B, image_dim]`` (the module docstring's two encoders)."""
+    if config.image_encoder == "pooled":
+        return nn.Sequential(
+            nn.Conv2d(3, 32, kernel_size=3, stride=3), nn.ReLU(),
+            nn.Conv2d(32, 64, kernel_size=3, padding=1), nn.ReLU(),
+            nn.Conv2d(64, 64, kernel_size=3, stride=2, padding=1), nn.ReLU(),
+            nn.Conv2d(64, 64, kernel_size=3, padding=1), nn.ReLU(),
+            GlobalPool(_pooled_side(config.image_size)),
+            nn.Linear(2 * 64, config.image_dim),
+        )
+    side = _conv_out(config.image_size)
+    return nn.Sequential(
+        nn.Conv2d(3, 64, kernel_size=3, stride=3), nn.ReLU(),
+        nn.Conv2d(64, 64, kernel_size=3, stride=1), nn.ReLU(),
+        nn.Flatten(),
+        nn.Linear(64 * side * side, config.image_dim),
+    )
+
+
 class ConditionClassifier(nn.Module):
     """``forward(images) -> logits [B, V, 2]`` for uint8 images ``[B, H, W, 3]``."""
 
@@ -73,16 +130,8 @@ class ConditionClassifier(nn.Module):
         super().__init__()
         if config.critic not in ("image", "image_query"):
             raise ValueError(f"critic must be 'image' or 'image_query', got {config.critic!r}")
-        side = _conv_out(config.image_size)
-        if side < 1:
-            raise ValueError(f"image_size {config.image_size} is too small for the encoder (minimum 6)")
         self.config = config
-        self.image_encoder = nn.Sequential(
-            nn.Conv2d(3, 64, kernel_size=3, stride=3), nn.ReLU(),
-            nn.Conv2d(64, 64, kernel_size=3, stride=1), nn.ReLU(),
-            nn.Flatten(),
-            nn.Linear(64 * side * side, config.image_dim),
-        )
+        self.image_encoder = build_image_encoder(config)
         self.query_embedding = nn.Embedding(config.vocab_size, config.text_dim)
         self.query_proj = nn.Linear(config.text_dim, config.text_dim)
         joint = config.image_dim + config.text_dim

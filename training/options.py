@@ -10,7 +10,7 @@ import click
 
 from training.config import BC_LABELS, PROFILES
 from training.imitation import DAGGER_REPEATS
-from training.model import MAX_IMAGE_SIZE, MIN_IMAGE_SIZE
+from training.model import IMAGE_ENCODERS, MAX_IMAGE_SIZE, MIN_IMAGE_SIZE
 from training.supervised import AUGMENTS, CLASS_WEIGHTS, PATIENCE_FROM
 
 profile = click.option("--profile", type=click.Choice(list(PROFILES)), default="cpu", show_default=True,
@@ -21,6 +21,10 @@ iterations = click.option("--iterations", type=click.IntRange(min=1), default=No
                           help="PPO iterations (default: the profile's).")
 image_size = click.option("--image-size", type=click.IntRange(min=MIN_IMAGE_SIZE, max=MAX_IMAGE_SIZE), default=None,
                           help="Image side in pixels (default: the profile's).")
+image_encoder = click.option(
+    "--image-encoder", type=click.Choice(IMAGE_ENCODERS), default=None,
+    help="The classifier's image encoder: table3 (the paper's, the default) or pooled (translation-invariant: "
+         "convolutions, then their maximum and mean over the image, so what is learned at one place holds at all).")
 num_envs = click.option("--num-envs", type=click.IntRange(min=1), default=None,
                         help="Vectorized envs (default: the profile's).")
 minibatch_size = click.option(
@@ -84,7 +88,7 @@ tensorboard = click.option(
 
 def rl_settings(fn):
     """The RL settings a multi-run driver (training.compare, cerl-sweep) passes to every run."""
-    for option in reversed((iterations, image_size, num_envs, minibatch_size, minibatches, eval_interval, value_loss,
+    for option in reversed((iterations, image_size, image_encoder, num_envs, minibatch_size, minibatches, eval_interval, value_loss,
                             normalize_rewards, critic_warmup)):
         fn = option(fn)
     return fn

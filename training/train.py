@@ -129,7 +129,8 @@ def changed_settings(before: dict, now: dict) -> list[str]:
 # Settings added after run folders were first written, with the behaviour of the versions before.
 _BEFORE_ADDED = {"normalize_rewards": False, "value_loss": "mse", "stop_evals": 1, "device": "auto",
                  "vector_env": "sync", "bc_labels": "visited", "bc_explore": 0.0, "class_weight": "none",
-                 "augment": "none", "critic_warmup": 0, "patience_from": "start", "repeats": "keep"}
+                 "augment": "none", "critic_warmup": 0, "patience_from": "start", "repeats": "keep",
+                 "image_encoder": "table3"}
 
 
 def _differs(before: dict, now: dict, key: str) -> bool:
@@ -191,7 +192,7 @@ def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool =
         torch.manual_seed(cfg.seed)
         precision = resolve_precision(cfg.precision, device)
         model = prepare_model(ConditionClassifier(ClassifierConfig(
-            vocab_size=len(spec.vocabulary), image_size=cfg.image_size,
+            vocab_size=len(spec.vocabulary), image_size=cfg.image_size, image_encoder=cfg.image_encoder,
             critic="image_query" if cfg.method == "rl_b" else "image")), device)
         tensorboard = cfg.tensorboard and tensorboard_available()
         if cfg.tensorboard and not tensorboard and progress:

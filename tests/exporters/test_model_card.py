@@ -74,7 +74,7 @@ def test_the_card_holds_what_the_run_folder_says(tmp_path):
     deployed = int(build_metadata(ck)["cerl.parameter_count"])
     assert card["parameters"]["deployed"] == deployed == report["deployed_parameter_count"]
     assert card["parameters"]["critic_training_only"] == report["parameter_count"] - deployed == 64 * 64 + 64 + 64 + 1
-    assert report["parameter_count"] == parameter_count(ck.model)
+    assert report["parameter_count"] == parameter_count(ck.model) and card["parameters"]["image_encoder"] == "table3"
     assert card["license"] == "MIT" and "frozenlake-4x4" in card["intended_use"]
     assert card["sources"] == ["model.pt", "config.json", "metrics.jsonl", "report.json"]
     json.dumps(card, allow_nan=False)  # plain JSON
@@ -83,7 +83,8 @@ def test_the_card_holds_what_the_run_folder_says(tmp_path):
     for needle in ("# Model card: frozenlake-4x4", "**Labels bought**: 30 of a budget of 30",
                    "success rate 97.0% (95% CI 91.5-99.0%)", "decision accuracy 99.0%", "test accuracy 80.0% (95% CI",
                    "**Parameters**: " + f"{deployed:,} deployed (the critic's 4,225", "**License**: MIT",
-                   "int8 decisions agree with fp32 on 99.5%", "cerl (resolved rl_f, init bc"):
+                   "int8 decisions agree with fp32 on 99.5%", "cerl (resolved rl_f, init bc",
+                   "**Image encoder**: table3 (the paper's Table 3)"):
         assert needle in text, needle
 
 

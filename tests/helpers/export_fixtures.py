@@ -15,7 +15,7 @@ TASK = "frozenlake-4x4"
 IMAGE_SIZE = 32
 
 
-def make_checkpoint(image_size: int = IMAGE_SIZE, seed: int = 0):
+def make_checkpoint(image_size: int = IMAGE_SIZE, seed: int = 0, image_encoder: str = "table3"):
     """An untrained classifier with a rescaled head: p(true) spread over (0, 1), not stuck at 0.5."""
     import torch
     from torch import nn
@@ -26,7 +26,8 @@ def make_checkpoint(image_size: int = IMAGE_SIZE, seed: int = 0):
 
     torch.manual_seed(seed)
     spec = TreeSpec.load(FROZENLAKE_TREE)
-    model = ConditionClassifier(ClassifierConfig(vocab_size=len(spec.vocabulary), image_size=image_size)).eval()
+    model = ConditionClassifier(ClassifierConfig(vocab_size=len(spec.vocabulary), image_size=image_size,
+                                                 image_encoder=image_encoder)).eval()
     # Replace the (near-zero) last layer by a random direction of the hidden features, scaled so
     # that the logit difference has std 3 on real frames and centred so decisions split ~50/50.
     images = torch.from_numpy(real_images(64, image_size, seed_base=920_000 + seed))

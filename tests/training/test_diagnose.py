@@ -116,7 +116,7 @@ def test_cli_writes_the_report_the_plot_and_json(bc_run, tmp_path):
     assert result.exit_code == 0, result.output
     md = (bc_run / "diagnosis.md").read_text()
     assert "# Diagnosis: bc on numberline, budget 20 labels (20 bought)" in md and "TP / FP / FN / TN" in md
-    assert "Settings: seed 0, image_size 16, bc_labels visited, bc_explore 0.0, sup_epochs 2" in md
+    assert "Settings: seed 0, image_size 16, image_encoder table3, bc_labels visited, bc_explore 0.0, sup_epochs 2" in md
     assert (bc_run / "diagnosis.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "![per-query accuracy](diagnosis.png)" in md  # the report shows its plot
     data = json.loads(json_path.read_text())
