@@ -20,7 +20,8 @@ at one place of the image (the agent beside a hole) says nothing about the same 
 every position is learned from its own labels. The ``pooled`` encoder is translation-invariant
 instead: four convolutions see about 27 pixels around each place (three 8-pixel tiles of a 64x64
 FrozenLake 8x8 frame), and their maximum and mean over all places are the image feature. It has
-a tenth of the weights and about the same multiply-adds (docs/results.md measures both).
+109,154 deployed weights at any image size (Table 3: 1,525,090 at 64x64) and about the same
+multiply-adds (17.4 million per 64x64 image against 15.6 million); docs/results.md measures it.
 """
 
 from __future__ import annotations

@@ -88,8 +88,8 @@ tensorboard = click.option(
 
 def rl_settings(fn):
     """The RL settings a multi-run driver (training.compare, cerl-sweep) passes to every run."""
-    for option in reversed((iterations, image_size, image_encoder, num_envs, minibatch_size, minibatches, eval_interval, value_loss,
-                            normalize_rewards, critic_warmup)):
+    for option in reversed((iterations, image_size, image_encoder, num_envs, minibatch_size, minibatches, eval_interval,
+                            value_loss, normalize_rewards, critic_warmup)):
         fn = option(fn)
     return fn
 

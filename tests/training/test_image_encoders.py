@@ -14,6 +14,10 @@ from training.model import (IMAGE_ENCODERS, MIN_IMAGE_SIZE, ClassifierConfig, Co
                             deployed_parameter_count)
 
 
+HEADS = 8 * 32 + 32 * 32 + 32 + 96 * 64 + 64 + 64 * 2 + 2
+"""The query embedding and projection and the actor, for a vocabulary of 8: the same for both encoders."""
+
+
 def _model(encoder: str, image_size: int = 64, seed: int = 0) -> ConditionClassifier:
     torch.manual_seed(seed)
     return ConditionClassifier(ClassifierConfig(vocab_size=8, image_size=image_size, image_encoder=encoder)).eval()
@@ -28,17 +32,18 @@ def _blob_at(row: int, col: int, size: int = 64) -> torch.Tensor:
 
 
 def test_the_default_is_table_3_and_its_weights_are_the_papers():
-    assert ClassifierConfig(vocab_size=8).image_encoder == "table3" == TrainArgs(task="numberline").resolved().image_encoder
+    default = TrainArgs(task="numberline").resolved().image_encoder
+    assert ClassifierConfig(vocab_size=8).image_encoder == "table3" == default
     # Conv(3,64,k3,s3) + Conv(64,64,k3) + Linear(64*19*19, 64) at 64x64, then the query and actor layers
     conv = (3 * 9 * 64 + 64) + (64 * 9 * 64 + 64)
-    assert deployed_parameter_count(_model("table3")) == conv + 64 * 19 * 19 * 64 + 64 + 8 * 32 + 32 * 32 + 32 + 96 * 64 + 64 + 64 * 2 + 2
+    assert deployed_parameter_count(_model("table3")) == conv + 64 * 19 * 19 * 64 + 64 + HEADS == 1_525_090
 
 
 @pytest.mark.parametrize("size", [MIN_IMAGE_SIZE, 16, 64, 128])
 def test_pooled_weights_do_not_grow_with_the_image(size):
     pooled = _model("pooled", size)
     convs = (3 * 9 * 32 + 32) + (32 * 9 * 64 + 64) + 2 * (64 * 9 * 64 + 64)
-    assert deployed_parameter_count(pooled) == convs + 128 * 64 + 64 + 8 * 32 + 32 * 32 + 32 + 96 * 64 + 64 + 64 * 2 + 2
+    assert deployed_parameter_count(pooled) == convs + 128 * 64 + 64 + HEADS == 109_154
     images = torch.randint(0, 256, (3, size, size, 3), dtype=torch.uint8)
     assert pooled(images).shape == (3, 8, 2)
 
