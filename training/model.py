@@ -77,9 +77,13 @@ class ClassifierConfig:
         return asdict(self)
 
 
+def _after_stride3(size: int) -> int:
+    """Positions left by the first convolution of either encoder (3x3, stride 3, unpadded)."""
+    return (size - 3) // 3 + 1
+
+
 def _conv_out(size: int) -> int:
-    after_stride3 = (size - 3) // 3 + 1
-    return after_stride3 - 2
+    return _after_stride3(size) - 2
 
 
 class GlobalPool(nn.Module):
@@ -100,8 +104,7 @@ class GlobalPool(nn.Module):
 
 
 def _pooled_side(size: int) -> int:
-    after_stride3 = (size - 3) // 3 + 1
-    return (after_stride3 - 1) // 2 + 1  # the stride-2 convolution, padded
+    return (_after_stride3(size) - 1) // 2 + 1  # then the padded stride-2 convolution
 
 
 def build_image_encoder(config: ClassifierConfig) -> nn.Sequential:
