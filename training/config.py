@@ -126,6 +126,13 @@ class TrainArgs:
     """Probability that a step of BC's expert episodes takes a random action of the tree's instead of
     the expert's (the labels stay the expert's answers on the states reached; every episode is then
     kept). 0 is the paper's BC. Also the BC initialisation of CERL."""
+    loop_labels: int = 0
+    """Labels of the budget kept from the imitation phase for the RL phase's loop rounds
+    (:mod:`training.loop_labels`): after each evaluation but the last, the greedy policy plays
+    ``loop_episodes`` training episodes and the expert labels the states of the cycles it repeats;
+    the pairs join ER's. 0: none, as in the paper (RL methods with ER only)."""
+    loop_episodes: int = 50
+    """Greedy training episodes per loop round (``loop_labels`` above 0)."""
     precision: str = "auto"
     """``auto`` (bf16 where the CPU runs it natively), ``bf16`` or ``fp32``."""
     threads: int | None = None
@@ -220,6 +227,7 @@ class TrainArgs:
                          **_given(beta0=self.dagger_beta0, alpha=self.dagger_alpha, quota=self.dagger_quota,
                                   repeats=self.dagger_repeats))
         _check_dagger_options(method, init, dagger, self)
+        _check_loop_labels(method, er, _pick(self.budget, values.budget), merged, self)
         return replace(
             merged, method=method, requested_method=self.requested_method or self.method, init=init, er_coef=er,
             budget=_pick(self.budget, values.budget), iterations=_pick(self.iterations, values.rl_iterations),
@@ -290,6 +298,26 @@ def _check_dagger_options(method: str, init: str, dagger: DaggerConfig, args: Tr
     if given and args.requested_method is None and "dagger" not in (method, init):
         raise ValueError("--dagger-beta0, --dagger-alpha, --dagger-quota and --dagger-repeats apply to --method "
                          "dagger or --init dagger")
+
+
+def _check_loop_labels(method: str, er_coef: float, budget: int, merged: TrainArgs, args: TrainArgs) -> None:
+    """The loop rounds spend part of the budget during RL and reach the classifier through ER."""
+    if args.loop_labels < 0:
+        raise ValueError(f"--loop-labels is a number of labels, 0 or more, got {args.loop_labels}")
+    if args.loop_episodes < 1:
+        raise ValueError(f"--loop-episodes is a number of episodes, 1 or more, got {args.loop_episodes}")
+    if not args.loop_labels or args.requested_method is not None:
+        return
+    if method not in ("rl_f", "rl_b") or er_coef <= 0:
+        raise ValueError("--loop-labels needs an RL method with expert regularization (--er-coef above 0; "
+                         "--method cerl has 0.1): the loop rounds' labels reach the classifier through ER")
+    if args.loop_labels >= budget:
+        raise ValueError(f"--loop-labels {args.loop_labels} leaves no labels of the budget ({budget}) for the "
+                         "imitation phase")
+    iterations = _pick(args.iterations, task_values(args.task, args.profile).rl_iterations)
+    if merged.eval_interval >= iterations:
+        raise ValueError(f"--loop-labels needs an evaluation before the last PPO iteration (--eval-interval "
+                         f"{merged.eval_interval}, --iterations {iterations}): the rounds follow them")
 
 
 def task_mirror_queries(task: str, augment: str) -> dict[str, str] | None:

@@ -375,7 +375,9 @@ def run_settings(config: dict, image_size: int) -> dict:
             "bc_explore": config.get("bc_explore", 0.0), "sup_epochs": supervised.get("epochs"), "sup_class_weight": supervised.get("class_weight", "none"),
             "sup_augment": supervised.get("augment", "none"),
             "sup_patience_from": supervised.get("patience_from", "start"), "er_coef": config.get("er_coef"),
-            "init": config.get("init"), **_dagger_settings(config)}
+            "init": config.get("init"), **_dagger_settings(config),
+            **({"loop_labels": config["loop_labels"], "loop_episodes": config.get("loop_episodes")}
+               if config.get("loop_labels") else {})}
 
 
 def _dagger_settings(config: dict) -> dict:

@@ -80,6 +80,14 @@ dagger_repeats = click.option(
     help="DAgger: keep every labelled visit in the aggregate (keep, Algorithm 2's; the default) or each "
          "(image, query) pair once per episode (once: a learner stuck on one state adds it once, not once "
          "per step until the step limit).")
+loop_labels = click.option(
+    "--loop-labels", type=click.IntRange(0), default=0, show_default=True, metavar="N",
+    help="RL with ER: keep N labels of the budget for the states the greedy policy loops on. After each "
+         "evaluation but the last, it plays --loop-episodes training episodes; where an image repeats, the expert "
+         "labels the queries of the states of that cycle, and ER fits them.")
+loop_episodes = click.option(
+    "--loop-episodes", type=click.IntRange(1), default=50, show_default=True, metavar="E",
+    help="Greedy training episodes per loop round (--loop-labels).")
 tensorboard = click.option(
     "--tensorboard/--no-tensorboard", default=True, show_default=True,
     help="Also write TensorBoard event files to OUT/tensorboard (needs the tensorboard package: "
@@ -97,6 +105,6 @@ def rl_settings(fn):
 def supervised_settings(fn):
     """How the expert's labels are bought and learned (cerl-train, cerl-sweep): what to label, weights, augmentation."""
     for option in reversed((sup_class_weight, sup_augment, sup_patience_from, bc_labels, bc_explore, dagger_beta0,
-                            dagger_alpha, dagger_quota, dagger_repeats)):
+                            dagger_alpha, dagger_quota, dagger_repeats, loop_labels, loop_episodes)):
         fn = option(fn)
     return fn

@@ -44,17 +44,21 @@ DAGGER_OPTIONS = ("dagger_beta0", "dagger_alpha", "dagger_quota", "dagger_repeat
 RL_PHASE_OPTIONS = ("critic_warmup",)
 """Schedules of the RL phase: in a multi-row sweep they are the RL rows' (``cerl-train`` refuses them on BC
 and DAgger)."""
+LOOP_OPTIONS = ("loop_labels", "loop_episodes")
+"""The loop rounds (:mod:`training.loop_labels`): in a multi-row sweep they are the rows with RL and ER's."""
 
 
 def row_overrides(row: str, overrides: dict) -> dict:
-    """The overrides that ``row`` takes: all, less DAgger's schedule on a row that runs no DAgger and
-    the RL phase's on a row without one."""
+    """The overrides that ``row`` takes: all, less DAgger's schedule on a row that runs no DAgger, the
+    RL phase's on a row without one, and the loop rounds' on a row without RL and ER."""
     settings = ROWS[row]
     dropped = set()
     if "dagger" not in (settings.get("method"), settings.get("init")):
         dropped.update(DAGGER_OPTIONS)
     if settings["method"] in ("bc", "dagger"):
         dropped.update(RL_PHASE_OPTIONS)
+    if not (settings["method"] == "cerl" or settings.get("er_coef")):
+        dropped.update(LOOP_OPTIONS)
     return {k: v for k, v in overrides.items() if k not in dropped}
 
 

@@ -8,6 +8,8 @@ Each phase adds its seconds to one name, so a row of metrics says where its iter
 - ``time/update_s``: the PPO epochs, of which ``time/er_s`` is the ER batches' forward passes
   (their backward is part of the minibatch's one backward pass);
 - ``time/eval_s``: the greedy evaluation, on the iterations that have one;
+- ``time/loop_labels_s``: with ``--loop-labels``, the round of greedy episodes after an evaluation
+  (:mod:`training.loop_labels`);
 - ``time/iteration_s``: all of it.
 """
 
@@ -19,7 +21,10 @@ from contextlib import contextmanager
 from typing import Iterator
 
 PHASES = ("time/rollout_s", "time/rollout_model_s", "time/rollout_tree_s", "time/rollout_env_s",
-          "time/update_s", "time/er_s", "time/eval_s", "time/iteration_s")
+          "time/update_s", "time/er_s", "time/eval_s", "time/loop_labels_s", "time/iteration_s")
+
+OPTIONAL_PHASES = ("time/eval_s", "time/loop_labels_s")
+"""Phases of some iterations only; the breakdown leaves out the loop rounds of a run without them."""
 
 
 class PhaseTimer:
@@ -52,6 +57,8 @@ def breakdown_table(rows: list[dict]) -> str:
     lines = [f"time per PPO iteration (mean of {len(timed)}; evaluation on {sum('time/eval_s' in r for r in timed)})",
              f"  {'phase':<22} {'s / iteration':>14} {'share':>7}"]
     for name in PHASES:
+        if name in OPTIONAL_PHASES and not any(name in r for r in timed):
+            continue
         mean = sum(r.get(name, 0.0) for r in timed) / len(timed)
         indent = "    " if name in ("time/rollout_model_s", "time/rollout_tree_s", "time/rollout_env_s", "time/er_s") else "  "
         label = indent + name.removeprefix("time/").removesuffix("_s")

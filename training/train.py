@@ -10,6 +10,8 @@ Run folder (``--out``)::
                          (global_step: env steps; epochs for BC; see training.metric_views)
     init.pt              the model after the imitation phase (BC / DAgger), when there is one
     dsup.npz             the expert pairs kept by that phase (D_sup for ER), plain numpy arrays
+    loop_pairs.npz       with ``--loop-labels``: the pairs the loop rounds labelled (ER's besides
+                         D_sup), with the iteration of each (training.loop_labels)
     state.pt             the latest RL state (model + optimizer + iteration) for --resume
     model.pt             the final checkpoint (training.checkpoint format)
     report.json          the final metrics (``success_ci95``: the success rate's 95% Wilson interval;
@@ -38,7 +40,10 @@ Metric names (fixed), by ``phase``:
   ``rollout/episodes``, ``rollout/return``, ``rollout/length``, ``rollout/success_rate``, the
   iteration's wall seconds per phase (``training.timing``): ``time/rollout_s`` (with its parts
   ``time/rollout_model_s``, ``time/rollout_tree_s``, ``time/rollout_env_s``), ``time/update_s``
-  (with ``time/er_s``), ``time/eval_s`` (evaluation iterations), ``time/iteration_s``; the
+  (with ``time/er_s``), ``time/eval_s`` (evaluation iterations), ``time/loop_labels_s`` (loop
+  rounds), ``time/iteration_s``; with ``--loop-labels``, the rows of a loop round also
+  ``loop/episodes``, ``loop/looping_episodes`` (those whose image repeated), ``loop/labels_bought``,
+  ``loop/new_pairs`` and ``loop/pairs`` (all the rounds' so far); the
   evaluation iterations (and the iteration-0 row of an initialized run) also
   ``eval/success_rate``, ``eval/decision_accuracy``, ``eval/distinct_decision_accuracy`` (over
   distinct image-query pairs), ``eval/mean_return``, ``eval/mean_length``,
@@ -61,7 +66,8 @@ Resume: a finished imitation phase is loaded from ``init.pt`` and ``dsup.npz``; 
 is replayed with the same seeds, finding its labels in the store, so nothing is bought twice (a
 DAgger phase refits the learner on the labels in the store and continues from them). The RL
 phase restarts from ``state.pt``, and the metric rows a resumed phase writes again are removed
-first (``training.run_files``).
+first (``training.run_files``); the loop rounds' pairs up to that iteration come from
+``loop_pairs.npz``, and a round after it is played again, finding its labels in the store.
 Each PPO iteration draws its randomness from (seed, iteration), so a resumed run samples like an
 uninterrupted one, except that the envs are reset at the resume point.
 """
@@ -96,6 +102,7 @@ from cerl_deploy.experts import Expert
 from training.experts import LabelingSession
 from training.imitation import collect_expert_episodes, run_dagger
 from training.label_store import LabelStore
+from training.loop_labels import LoopLabels
 from training.metric_views import tensorboard_available
 from training.model import ClassifierConfig, ConditionClassifier, deployed_parameter_count, parameter_count
 from training.ppo import update_expanded, update_factorized
@@ -130,7 +137,7 @@ def changed_settings(before: dict, now: dict) -> list[str]:
 _BEFORE_ADDED = {"normalize_rewards": False, "value_loss": "mse", "stop_evals": 1, "device": "auto",
                  "vector_env": "sync", "bc_labels": "visited", "bc_explore": 0.0, "class_weight": "none",
                  "augment": "none", "critic_warmup": 0, "patience_from": "start", "repeats": "keep",
-                 "image_encoder": "table3"}
+                 "image_encoder": "table3", "loop_labels": 0, "loop_episodes": 50}
 
 
 def _differs(before: dict, now: dict, key: str) -> bool:
@@ -208,8 +215,10 @@ def train(args: TrainArgs, tree_path: str | Path | None = None, progress: bool =
         usage = _ExpertUsage(expert, out / "expert_usage.json", args.resume)
         resources.callback(usage.save)
         session = LabelingSession(expert, store, cfg.budget)
+        # --loop-labels: the imitation phase buys the budget less the labels the RL phase keeps for loops
+        imitation = LabelingSession(expert, store, cfg.budget - cfg.loop_labels) if cfg.loop_labels else session
         try:
-            expert_pairs = (_imitation_phase(cfg, spec, model, session, log, out, precision, progress)
+            expert_pairs = (_imitation_phase(cfg, spec, model, imitation, log, out, precision, progress)
                             if cfg.needs_labels else None)
         except ExpertUnavailable as exc:
             usage.save()
@@ -344,7 +353,7 @@ def _imitation_phase(cfg: TrainArgs, spec, model, session, log: MetricsLog, out:
     if not dagger:  # BC is replayed from its start (DAgger continues, so its rows stay)
         log.drop(lambda row: row.get("phase") == "bc")
     if dagger:
-        bar = tqdm(total=cfg.budget, initial=session.spent, desc="dagger labels", disable=None if progress else True,
+        bar = tqdm(total=session.budget, initial=session.spent, desc="dagger labels", disable=None if progress else True,
                    unit="label")
 
         def on_iteration(rec: dict) -> None:
@@ -359,7 +368,7 @@ def _imitation_phase(cfg: TrainArgs, spec, model, session, log: MetricsLog, out:
         # a VLM answers up to its concurrency at once: that many expert episodes run in lockstep
         parallel = cfg.vlm.concurrency if cfg.vlm is not None else 1
         # disable=None: no bar (and no carriage returns) when stderr is a log file, not a terminal
-        bar = tqdm(total=cfg.budget, initial=session.spent, desc="expert labels", unit="label",
+        bar = tqdm(total=session.budget, initial=session.spent, desc="expert labels", unit="label",
                    disable=None if progress else True, leave=False)
         session.on_bought = lambda spent: bar.update(spent - bar.n)
         try:
@@ -477,6 +486,11 @@ def _rl_phase(cfg: TrainArgs, spec, model, expert_pairs, session, log: MetricsLo
     er_pairs = expert_pairs if cfg.er_coef > 0 else None
     if cfg.er_coef > 0 and er_pairs is None:
         raise CerlError("expert regularization needs expert labels, but none were kept (budget 0?)")
+    loops = None
+    if cfg.loop_labels:
+        loops = LoopLabels(out / "loop_pairs.npz", cfg.budget, cfg.loop_labels, cfg.iterations, cfg.eval_interval,
+                           cfg.loop_episodes, cfg.seed, start)
+        er_pairs = _with_loop_pairs(expert_pairs, loops)
     bar = tqdm(total=cfg.iterations, initial=start, desc=f"{cfg.method} iterations",
                disable=None if progress else True)
     if start == 0 and cfg.init != "none":  # the starting point of the curve: the imitation policy
@@ -510,6 +524,11 @@ def _rl_phase(cfg: TrainArgs, spec, model, expert_pairs, session, log: MetricsLo
                 reason = stopping.update(iteration + 1, row["eval/success_rate"], row["eval/decision_accuracy"])
                 if reason is not None and iteration + 1 < cfg.iterations:
                     row.update({"stop/reason": reason, "stop/early": 1, "stop/best_iteration": stopping.best_iteration})
+                elif loops is not None and loops.due(iteration + 1):
+                    with timer.phase("time/loop_labels_s"):
+                        row.update(loops.run(model, cfg.task, spec, session, cfg.image_size, iteration + 1).metrics())
+                    er_pairs = _with_loop_pairs(expert_pairs, loops)
+                    row.update({"labels_spent": session.spent, "loop/pairs": len(loops)})
                 Checkpoint(model, spec.vocabulary, spec, cfg.task, cfg.requested_method,
                            extra={"optimizer": optimizer.state_dict(), "iteration": iteration + 1,
                                   "env_steps": env_steps, "evaluations": [list(e) for e in stopping.evaluations],
@@ -521,6 +540,12 @@ def _rl_phase(cfg: TrainArgs, spec, model, expert_pairs, session, log: MetricsLo
         bar.close()
         vec.close()
     return _stop_report(cfg, stopping, env_steps)
+
+
+def _with_loop_pairs(expert_pairs: LabeledPairs, loops: LoopLabels) -> LabeledPairs:
+    """ER's pairs: D_sup and the pairs the loop rounds kept so far."""
+    extra = loops.pairs()
+    return expert_pairs if extra is None else LabeledPairs.concat([expert_pairs, extra])
 
 
 def _stopping(cfg: TrainArgs) -> EvaluationStopping:

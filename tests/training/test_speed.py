@@ -10,7 +10,7 @@ from cerl_deploy.tasks.base import CerlEnv
 from cerl_deploy.tasks.frozenlake.env import RandomFrozenLakeEnv
 from training.checkpoint import Checkpoint
 from training.cli import main
-from training.timing import PHASES, PhaseTimer, breakdown_table
+from training.timing import OPTIONAL_PHASES, PHASES, PhaseTimer, breakdown_table
 
 TINY = ["--task", "frozenlake-4x4", "--method", "rl_f", "--image-size", "16", "--num-envs", "2", "--rollout-steps", "32",
         "--eval-episodes", "3", "--eval-interval", "2", "--iterations", "2", "--precision", "fp32", "--quiet",
@@ -28,7 +28,7 @@ def test_every_iteration_has_its_phase_times_and_the_breakdown_is_printed(tmp_pa
     rows = rl_rows(tmp_path / "run")
     assert [r["iteration"] for r in rows] == [1, 2]
     for row in rows:
-        assert set(PHASES) - {"time/eval_s"} <= set(row)
+        assert set(PHASES) - set(OPTIONAL_PHASES) <= set(row)
         parts = row["time/rollout_model_s"] + row["time/rollout_tree_s"] + row["time/rollout_env_s"]
         assert 0 < parts <= row["time/rollout_s"] + 1e-3
         assert row["time/rollout_s"] + row["time/update_s"] + row.get("time/eval_s", 0) <= row["time/iteration_s"] + 1e-3
@@ -37,6 +37,7 @@ def test_every_iteration_has_its_phase_times_and_the_breakdown_is_printed(tmp_pa
     assert "time per PPO iteration (mean of 2; evaluation on 1)" in result.output
     for name in ("rollout", "rollout_env", "update", "eval", "iteration"):
         assert f" {name} " in result.output
+    assert "loop_labels" not in result.output  # no --loop-labels: no line for its rounds
 
 
 def test_breakdown_table_means_and_shares():
