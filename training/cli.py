@@ -32,7 +32,7 @@ OPTION_GROUPS = [
     ("PPO", ("iterations", "rollout_steps", "num_envs", "lr", "minibatch_size", "num_minibatches",
              "normalize_rewards", "value_loss", "target_kl", "critic_warmup")),
     ("Supervised", ("sup_epochs", "sup_class_weight", "sup_augment", "sup_patience_from", "bc_labels", "bc_explore",
-                    "dagger_beta0", "dagger_alpha", "dagger_quota", "dagger_repeats", "loop_labels", "loop_episodes")),
+                    "dagger_beta0", "dagger_alpha", "dagger_quota", "dagger_repeats", "loop_labels", "loop_episodes", "loop_share")),
     ("Evaluation", ("eval_interval", "eval_episodes")),
     ("Stopping", ("stop_at_success", "stop_evals", "stop_patience")),
     ("Runtime", ("precision", "device", "threads", "vector_env", "env_workers")),

@@ -133,6 +133,9 @@ class TrainArgs:
     the pairs join ER's. 0: none, as in the paper (RL methods with ER only)."""
     loop_episodes: int = 50
     """Greedy training episodes per loop round (``loop_labels`` above 0)."""
+    loop_share: float = 0.5
+    """Share of every ER batch drawn from the loop rounds' pairs once there are any
+    (:class:`~training.supervised.SharedPairs`); the rest comes from D_sup."""
     precision: str = "auto"
     """``auto`` (bf16 where the CPU runs it natively), ``bf16`` or ``fp32``."""
     threads: int | None = None
@@ -306,6 +309,8 @@ def _check_loop_labels(method: str, er_coef: float, budget: int, merged: TrainAr
         raise ValueError(f"--loop-labels is a number of labels, 0 or more, got {args.loop_labels}")
     if args.loop_episodes < 1:
         raise ValueError(f"--loop-episodes is a number of episodes, 1 or more, got {args.loop_episodes}")
+    if not 0.0 < args.loop_share < 1.0:
+        raise ValueError(f"--loop-share is a share of the ER batch, above 0 and below 1, got {args.loop_share}")
     if not args.loop_labels or args.requested_method is not None:
         return
     if method not in ("rl_f", "rl_b") or er_coef <= 0:

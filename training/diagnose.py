@@ -376,7 +376,8 @@ def run_settings(config: dict, image_size: int) -> dict:
             "sup_augment": supervised.get("augment", "none"),
             "sup_patience_from": supervised.get("patience_from", "start"), "er_coef": config.get("er_coef"),
             "init": config.get("init"), **_dagger_settings(config),
-            **({"loop_labels": config["loop_labels"], "loop_episodes": config.get("loop_episodes")}
+            **({"loop_labels": config["loop_labels"], "loop_episodes": config.get("loop_episodes"),
+                "loop_share": config.get("loop_share")}
                if config.get("loop_labels") else {})}
 
 

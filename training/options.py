@@ -88,6 +88,9 @@ loop_labels = click.option(
 loop_episodes = click.option(
     "--loop-episodes", type=click.IntRange(1), default=50, show_default=True, metavar="E",
     help="Greedy training episodes per loop round (--loop-labels).")
+loop_share = click.option(
+    "--loop-share", type=click.FloatRange(0, 1, min_open=True, max_open=True), default=0.5, show_default=True,
+    metavar="F", help="Share of every ER batch drawn from the loop rounds' pairs once there are any (--loop-labels).")
 tensorboard = click.option(
     "--tensorboard/--no-tensorboard", default=True, show_default=True,
     help="Also write TensorBoard event files to OUT/tensorboard (needs the tensorboard package: "
@@ -105,6 +108,6 @@ def rl_settings(fn):
 def supervised_settings(fn):
     """How the expert's labels are bought and learned (cerl-train, cerl-sweep): what to label, weights, augmentation."""
     for option in reversed((sup_class_weight, sup_augment, sup_patience_from, bc_labels, bc_explore, dagger_beta0,
-                            dagger_alpha, dagger_quota, dagger_repeats, loop_labels, loop_episodes)):
+                            dagger_alpha, dagger_quota, dagger_repeats, loop_labels, loop_episodes, loop_share)):
         fn = option(fn)
     return fn

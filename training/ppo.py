@@ -23,7 +23,7 @@ from training.buffers import DecisionBatch, FactorizedBatch, frame_ids
 from training.device import device_of
 from training.model import ConditionClassifier
 from training.precision import autocast
-from training.supervised import LabeledPairs, pair_cross_entropy
+from training.supervised import LabeledPairs, SharedPairs, pair_cross_entropy
 from training.timing import PhaseTimer
 
 
@@ -95,11 +95,10 @@ def _value_loss(values: torch.Tensor, returns: torch.Tensor, kind: str) -> torch
     return 0.5 * (values - returns).pow(2).mean()
 
 
-def _er_term(model, expert: LabeledPairs | None, cfg: PPOConfig, rng: np.random.Generator) -> torch.Tensor:
+def _er_term(model, expert: LabeledPairs | SharedPairs | None, cfg: PPOConfig, rng: np.random.Generator) -> torch.Tensor:
     if expert is None or cfg.er_coef == 0 or len(expert) == 0:
         return torch.zeros((), device=device_of(model))
-    index = rng.integers(0, len(expert), size=min(cfg.er_batch_size, len(expert)))
-    return pair_cross_entropy(model, expert.take(index))
+    return pair_cross_entropy(model, expert.draw(rng, min(cfg.er_batch_size, len(expert))))
 
 
 def _step(model, optimizer, loss: torch.Tensor, cfg: PPOConfig) -> None:
@@ -155,7 +154,7 @@ def _critic_alone(model: ConditionClassifier):
 
 
 def _run_epochs(model, optimizer, batch, cfg: PPOConfig, rng: np.random.Generator, precision: str,
-                expert: LabeledPairs | None, forward, timer: PhaseTimer | None, critic_only: bool = False) -> dict[str, float]:
+                expert: LabeledPairs | SharedPairs | None, forward, timer: PhaseTimer | None, critic_only: bool = False) -> dict[str, float]:
     """The PPO epochs shared by both methods. ``forward(mb) -> (new_log_p, entropy, values)``;
     ``timer`` gets the ER batches' forward time as ``time/er_s``. ``critic_only`` (the critic's
     warm-up): the loss is the value loss alone, and only the critic's weights move; every loss is
@@ -204,7 +203,7 @@ METRICS = ("loss/policy", "loss/value", "loss/entropy", "loss/er", "ppo/approx_k
 
 def update_factorized(model: ConditionClassifier, optimizer: torch.optim.Optimizer, batch: FactorizedBatch,
                       cfg: PPOConfig, rng: np.random.Generator, precision: str,
-                      expert: LabeledPairs | None = None, timer: PhaseTimer | None = None,
+                      expert: LabeledPairs | SharedPairs | None = None, timer: PhaseTimer | None = None,
                       critic_only: bool = False) -> dict[str, float]:
     """RL_f: one rollout, ``cfg.epochs`` passes; the ratio is over the visited nodes of each step.
     ``critic_only``: fit the critic alone (:func:`_run_epochs`)."""
@@ -225,7 +224,7 @@ def update_factorized(model: ConditionClassifier, optimizer: torch.optim.Optimiz
 
 def update_expanded(model: ConditionClassifier, optimizer: torch.optim.Optimizer, batch: DecisionBatch,
                     cfg: PPOConfig, rng: np.random.Generator, precision: str,
-                    expert: LabeledPairs | None = None, timer: PhaseTimer | None = None,
+                    expert: LabeledPairs | SharedPairs | None = None, timer: PhaseTimer | None = None,
                     critic_only: bool = False) -> dict[str, float]:
     """RL_b: the same loss with one row per decision and the critic V(s, q)."""
 

@@ -33,6 +33,10 @@ class LabeledPairs:
     def take(self, index: np.ndarray) -> "LabeledPairs":
         return LabeledPairs(self.images[index], self.query_ids[index], self.labels[index])
 
+    def draw(self, rng: np.random.Generator, size: int) -> "LabeledPairs":
+        """``size`` rows drawn uniformly with replacement (an ER batch)."""
+        return self.take(rng.integers(0, len(self), size=size))
+
     @classmethod
     def from_rows(cls, rows: list[tuple[np.ndarray, int, bool]]) -> "LabeledPairs":
         """From ``(image, query id, label)`` tuples (at least one)."""
@@ -43,6 +47,24 @@ class LabeledPairs:
     def concat(cls, parts: list["LabeledPairs"]) -> "LabeledPairs":
         return cls(np.concatenate([p.images for p in parts]), np.concatenate([p.query_ids for p in parts]),
                    np.concatenate([p.labels for p in parts]))
+
+
+@dataclass
+class SharedPairs:
+    """ER's pairs in two parts, ``extra`` drawn for a fixed ``share`` of every batch (``--loop-share``):
+    a few hundred pairs of the learner's loops would otherwise be a few percent of a batch drawn
+    from thousands of D_sup's, and ER would not fit them (docs/results.md)."""
+
+    base: LabeledPairs
+    extra: LabeledPairs
+    share: float
+
+    def __len__(self) -> int:
+        return len(self.base) + len(self.extra)
+
+    def draw(self, rng: np.random.Generator, size: int) -> LabeledPairs:
+        from_extra = int(round(size * self.share))
+        return LabeledPairs.concat([self.base.draw(rng, size - from_extra), self.extra.draw(rng, from_extra)])
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ OPTION_GROUPS = [
     ("PPO", ("iterations", "rollout_steps", "num_envs", "minibatch_size", "num_minibatches", "normalize_rewards",
              "value_loss", "image_size", "image_encoder", "critic_warmup")),
     ("Supervised", ("sup_epochs", "sup_class_weight", "sup_augment", "sup_patience_from", "bc_labels", "bc_explore",
-                    "dagger_beta0", "dagger_alpha", "dagger_quota", "dagger_repeats", "loop_labels", "loop_episodes")),
+                    "dagger_beta0", "dagger_alpha", "dagger_quota", "dagger_repeats", "loop_labels", "loop_episodes", "loop_share")),
     ("Evaluation", ("eval_interval", "eval_episodes")),
     ("Ray", ("address", "num_cpus", "cpus_per_trial", "gpus_per_trial")),
     ("Output", ("out",)),

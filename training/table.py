@@ -44,7 +44,7 @@ DAGGER_OPTIONS = ("dagger_beta0", "dagger_alpha", "dagger_quota", "dagger_repeat
 RL_PHASE_OPTIONS = ("critic_warmup",)
 """Schedules of the RL phase: in a multi-row sweep they are the RL rows' (``cerl-train`` refuses them on BC
 and DAgger)."""
-LOOP_OPTIONS = ("loop_labels", "loop_episodes")
+LOOP_OPTIONS = ("loop_labels", "loop_episodes", "loop_share")
 """The loop rounds (:mod:`training.loop_labels`): in a multi-row sweep they are the rows with RL and ER's."""
 
 

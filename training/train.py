@@ -109,7 +109,7 @@ from training.ppo import update_expanded, update_factorized
 from training.precision import prepare_model, resolve_precision
 from training.rollout import RolloutRunner, make_vector_env
 from training.run_files import MetricsLog, read_json, read_metrics
-from training.supervised import MIRROR_AUGMENTS, LabeledPairs, fit_supervised
+from training.supervised import MIRROR_AUGMENTS, LabeledPairs, SharedPairs, fit_supervised
 
 def default_tree(task: str) -> Path:
     """The paper's tree for a task: package data of its task folder (works from any install)."""
@@ -137,7 +137,8 @@ def changed_settings(before: dict, now: dict) -> list[str]:
 _BEFORE_ADDED = {"normalize_rewards": False, "value_loss": "mse", "stop_evals": 1, "device": "auto",
                  "vector_env": "sync", "bc_labels": "visited", "bc_explore": 0.0, "class_weight": "none",
                  "augment": "none", "critic_warmup": 0, "patience_from": "start", "repeats": "keep",
-                 "image_encoder": "table3", "loop_labels": 0, "loop_episodes": 50}
+                 "image_encoder": "table3", "loop_labels": 0, "loop_episodes": 50,
+                 "loop_share": 0.5}
 
 
 def _differs(before: dict, now: dict, key: str) -> bool:
@@ -490,7 +491,7 @@ def _rl_phase(cfg: TrainArgs, spec, model, expert_pairs, session, log: MetricsLo
     if cfg.loop_labels:
         loops = LoopLabels(out / "loop_pairs.npz", cfg.budget, cfg.loop_labels, cfg.iterations, cfg.eval_interval,
                            cfg.loop_episodes, cfg.seed, start)
-        er_pairs = _with_loop_pairs(expert_pairs, loops)
+        er_pairs = _with_loop_pairs(expert_pairs, loops, cfg.loop_share)
     bar = tqdm(total=cfg.iterations, initial=start, desc=f"{cfg.method} iterations",
                disable=None if progress else True)
     if start == 0 and cfg.init != "none":  # the starting point of the curve: the imitation policy
@@ -527,7 +528,7 @@ def _rl_phase(cfg: TrainArgs, spec, model, expert_pairs, session, log: MetricsLo
                 elif loops is not None and loops.due(iteration + 1):
                     with timer.phase("time/loop_labels_s"):
                         row.update(loops.run(model, cfg.task, spec, session, cfg.image_size, iteration + 1).metrics())
-                    er_pairs = _with_loop_pairs(expert_pairs, loops)
+                    er_pairs = _with_loop_pairs(expert_pairs, loops, cfg.loop_share)
                     row.update({"labels_spent": session.spent, "loop/pairs": len(loops)})
                 Checkpoint(model, spec.vocabulary, spec, cfg.task, cfg.requested_method,
                            extra={"optimizer": optimizer.state_dict(), "iteration": iteration + 1,
@@ -542,10 +543,10 @@ def _rl_phase(cfg: TrainArgs, spec, model, expert_pairs, session, log: MetricsLo
     return _stop_report(cfg, stopping, env_steps)
 
 
-def _with_loop_pairs(expert_pairs: LabeledPairs, loops: LoopLabels) -> LabeledPairs:
-    """ER's pairs: D_sup and the pairs the loop rounds kept so far."""
+def _with_loop_pairs(expert_pairs: LabeledPairs, loops: LoopLabels, share: float) -> LabeledPairs | SharedPairs:
+    """ER's pairs: D_sup and, for ``share`` of every batch, the pairs the loop rounds kept so far."""
     extra = loops.pairs()
-    return expert_pairs if extra is None else LabeledPairs.concat([expert_pairs, extra])
+    return expert_pairs if extra is None else SharedPairs(expert_pairs, extra, share)
 
 
 def _stopping(cfg: TrainArgs) -> EvaluationStopping:

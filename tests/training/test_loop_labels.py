@@ -121,6 +121,7 @@ def test_a_damaged_pairs_file_is_one_line_naming_it(tmp_path):
     (dict(method="cerl", budget=50, loop_labels=50), "leaves no labels of the budget"),
     (dict(method="cerl", iterations=5, eval_interval=5), "needs an evaluation before the last PPO iteration"),
     (dict(method="cerl", loop_episodes=0), "--loop-episodes is a number of episodes"),
+    (dict(method="cerl", loop_share=1.0), "--loop-share is a share of the ER batch"),
 ])
 def test_loop_labels_are_refused_where_they_cannot_work(settings, message):
     settings = {"loop_labels": 10, **settings}
@@ -138,7 +139,7 @@ def test_a_sweep_gives_the_loop_options_to_the_rows_with_er_only():
 def test_cerl_train_holds_the_loop_labels_back_from_bc_and_spends_them_in_rounds(tmp_path):
     out = tmp_path / "run"
     result = CliRunner().invoke(main, [
-        "--env", "frozenlake-4x4", "--budget", "60", "--loop-labels", "20", "--loop-episodes", "8",
+        "--env", "frozenlake-4x4", "--budget", "60", "--loop-labels", "20", "--loop-episodes", "8", "--loop-share", "0.25",
         "--iterations", "4", "--eval-interval", "1", "--eval-episodes", "2", "--image-size", "16", "--num-envs", "2",
         "--rollout-steps", "32", "--sup-epochs", "2", "--precision", "fp32", "--threads", "1", "--quiet",
         "--no-tensorboard", "--out", str(out)])
@@ -157,6 +158,38 @@ def test_cerl_train_holds_the_loop_labels_back_from_bc_and_spends_them_in_rounds
     report = json.loads((out / "report.json").read_text())
     assert report["labels_spent"] == rounds[-1]["labels_spent"]
     config = json.loads((out / "config.json").read_text())
-    assert (config["loop_labels"], config["loop_episodes"]) == (20, 8)
+    assert (config["loop_labels"], config["loop_episodes"], config["loop_share"]) == (20, 8, 0.25)
     if rounds[-1]["loop/pairs"]:
         assert (out / "loop_pairs.npz").exists()
+
+
+def test_er_batches_draw_the_loop_pairs_for_their_share_and_d_sups_as_before():
+    from training.supervised import LabeledPairs, SharedPairs
+
+    def pairs(n, query):
+        return LabeledPairs(np.zeros((n, 2, 2, 3), np.uint8), np.full(n, query, np.int64), np.ones(n, bool))
+
+    base, extra = pairs(1000, 0), pairs(10, 1)
+    shared = SharedPairs(base, extra, 0.25)
+    assert len(shared) == 1010
+    batch = shared.draw(np.random.default_rng(0), 64)
+    assert len(batch) == 64 and (batch.query_ids == 1).sum() == 16  # a quarter from the 10 loop pairs
+    # D_sup alone draws the rows the ER term drew before loop pairs existed: one integers() call
+    index = np.random.default_rng(1).integers(0, 1000, size=64)
+    drawn = LabeledPairs(base.images, np.arange(1000), base.labels).draw(np.random.default_rng(1), 64)
+    assert np.array_equal(drawn.query_ids, index)
+
+
+def test_each_loop_pair_is_drawn_about_share_times_batch_over_pairs_per_batch():
+    """Drawn uniformly from 2,730 pairs a loop pair would come up 64 / 2730 times a batch; its share
+    makes that 0.5 * 64 / 30."""
+    from training.supervised import LabeledPairs, SharedPairs
+
+    base = LabeledPairs(np.zeros((2700, 1, 1, 3), np.uint8), np.zeros(2700, np.int64), np.ones(2700, bool))
+    extra = LabeledPairs(np.zeros((30, 1, 1, 3), np.uint8), np.arange(1, 31), np.zeros(30, bool))
+    rng = np.random.default_rng(0)
+    counts = np.zeros(31)
+    for _ in range(200):
+        np.add.at(counts, SharedPairs(base, extra, 0.5).draw(rng, 64).query_ids, 1)
+    assert 150 < counts[1:].mean() < 275  # 200 * 32 / 30 = 213 draws per loop pair
+    assert counts[0] == 200 * 32
