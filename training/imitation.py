@@ -267,7 +267,7 @@ def dagger_beta(cfg: DaggerConfig, iteration: int) -> float:
 
 
 @torch.no_grad()
-def _learner_probs(model: ConditionClassifier, obs: np.ndarray) -> np.ndarray:
+def learner_probs(model: ConditionClassifier, obs: np.ndarray) -> np.ndarray:
     """The learner's p(true) for every query on one observation (fp32, as deployed)."""
     model.eval()
     return model.probs(torch.from_numpy(obs[None]).to(device_of(model)))[0].cpu().numpy()
@@ -334,7 +334,7 @@ def _dagger_episode(env, executor, action_index, labeler: _EpisodeLabeler, model
             if rng.random() < beta:  # the expert's answers drive this tick
                 result = executor.tick(lambda q, obs=obs, step=step: labeler.label(obs, q, step))
             else:  # the learner drives; the expert labels every query it visited
-                result = executor.tick_probs(_learner_probs(model, obs))  # the runtime's greedy rule
+                result = executor.tick_probs(learner_probs(model, obs))  # the runtime's greedy rule
                 for v in result.visits:
                     labeler.label(obs, v.query_id, step)
             obs, _, terminated, truncated, _ = env.step(action_index[result.action])

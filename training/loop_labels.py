@@ -25,16 +25,14 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import torch
-
 from cerl_deploy.errors import CerlError
 from cerl_deploy.executor import Executor
 from cerl_deploy.experts.base import LabelRequest
 from cerl_deploy.tasks import make_env
 from cerl_deploy.tasks.episodes import EVAL_SEED_BASE
 from cerl_deploy.tree import TreeSpec
-from training.device import device_of
 from training.experts import LabelingSession
+from training.imitation import learner_probs
 from training.label_store import LabelStore
 from training.model import ConditionClassifier
 from training.precision import inference_threads
@@ -71,18 +69,9 @@ class LoopRound:
     rows: list[tuple[np.ndarray, int, bool]] | None = None
     """The new (image, query id, label) rows: pairs no earlier round kept."""
 
-    def pairs(self) -> LabeledPairs | None:
-        return LabeledPairs.from_rows(self.rows) if self.rows else None
-
     def metrics(self) -> dict[str, int]:
         return {"loop/episodes": self.episodes, "loop/looping_episodes": self.looping,
                 "loop/labels_bought": self.labels_bought, "loop/new_pairs": len(self.rows or ())}
-
-
-@torch.no_grad()
-def _greedy_probs(model: ConditionClassifier, obs: np.ndarray) -> np.ndarray:
-    """p(true) of every query on one observation, in fp32 as deployed."""
-    return model.probs(torch.from_numpy(obs[None]).to(device_of(model)))[0].cpu().numpy()
 
 
 def _cycle(env, executor: Executor, action_index: dict[str, int], model, vocabulary: tuple[str, ...],
@@ -97,7 +86,7 @@ def _cycle(env, executor: Executor, action_index: dict[str, int], model, vocabul
         if key in first_step:
             return [r for step in visited[first_step[key]:] for r in step]
         first_step[key] = len(visited)
-        result = executor.tick_probs(_greedy_probs(model, obs))
+        result = executor.tick_probs(learner_probs(model, obs))
         visited.append([LabelRequest.from_env(env, obs, vocabulary[v.query_id], episode=episode, step=len(visited))
                         for v in result.visits])
         obs, _, terminated, truncated, _ = env.step(action_index[result.action])

@@ -8,7 +8,8 @@ advantage A_t. Entropy is that of the node-level Bernoullis, averaged over visit
 RL_b (expanded baseline): one transition per decision, ratio per node, critic V(s, q).
 
 ER: each minibatch update adds ``er_coef`` times the mean cross-entropy on a minibatch drawn from
-the expert dataset D_sup.
+the expert dataset D_sup (with ``--loop-labels``, a share of it from the loop rounds' pairs:
+:class:`~training.supervised.SharedPairs`).
 """
 
 from __future__ import annotations

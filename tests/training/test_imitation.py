@@ -230,7 +230,7 @@ def test_a_learner_driven_dagger_labels_what_the_learners_traversal_visits(tmp_p
     from cerl_deploy.executor import Executor
 
     vocab = FROZENLAKE.vocabulary
-    monkeypatch.setattr(imitation, "_learner_probs", lambda model, obs: np.zeros(len(vocab)))
+    monkeypatch.setattr(imitation, "learner_probs", lambda model, obs: np.zeros(len(vocab)))
     all_false = {vocab[v.query_id] for v in Executor(FROZENLAKE).tick_probs(np.zeros(len(vocab))).visits}
     assert len(all_false) == 4 and all("non-hole" in q for q in all_false)
     bought = {}
@@ -254,7 +254,7 @@ def test_dagger_repeats_once_adds_a_stuck_learners_state_once_per_episode(tmp_pa
     import training.imitation as imitation
 
     vocab = FROZENLAKE.vocabulary
-    monkeypatch.setattr(imitation, "_learner_probs", lambda model, obs: np.zeros(len(vocab)))
+    monkeypatch.setattr(imitation, "learner_probs", lambda model, obs: np.zeros(len(vocab)))
     kept = {}
     for repeats in ("keep", "once"):
         model = ConditionClassifier(ClassifierConfig(vocab_size=len(vocab), image_size=16))
