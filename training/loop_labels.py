@@ -131,8 +131,9 @@ class LoopLabels:
     up to it (a round after it is played again and finds its labels in the store)."""
 
     def __init__(self, path, budget: int, loop_labels: int, iterations: int, eval_interval: int, episodes: int,
-                 seed: int, start: int = 0):
+                 seed: int, start: int = 0, vocab_size: int | None = None):
         self.path, self.budget, self.loop_labels, self.episodes, self.seed = path, budget, loop_labels, episodes, seed
+        self.vocab_size = vocab_size
         self.rounds = round_iterations(iterations, eval_interval)
         self.images, self.query_ids, self.labels, self.iterations = [], [], [], []
         if start and path.exists():
@@ -147,6 +148,8 @@ class LoopLabels:
                 iterations = data["iteration"][keep]
             if images.dtype != np.uint8 or images.ndim != 4 or not len(images) == len(query_ids) == len(labels):
                 raise ValueError(f"arrays of {images.dtype}{list(images.shape)}, {len(query_ids)} and {len(labels)}")
+            if len(query_ids) and self.vocab_size is not None and not 0 <= query_ids.min() <= query_ids.max() < self.vocab_size:
+                raise ValueError(f"query ids outside the tree's {self.vocab_size} queries")
         except Exception as exc:  # zip, pickle refusal, missing arrays, bad shapes: any damage is one line
             reason = (str(exc).splitlines() or [type(exc).__name__])[0][:200]
             raise CerlError(f"{self.path}: not a readable loop-labels file ({reason}); delete it and state.pt "

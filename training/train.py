@@ -490,7 +490,7 @@ def _rl_phase(cfg: TrainArgs, spec, model, expert_pairs, session, log: MetricsLo
     loops = None
     if cfg.loop_labels:
         loops = LoopLabels(out / "loop_pairs.npz", cfg.budget, cfg.loop_labels, cfg.iterations, cfg.eval_interval,
-                           cfg.loop_episodes, cfg.seed, start)
+                           cfg.loop_episodes, cfg.seed, start, vocab_size=len(spec.vocabulary))
         er_pairs = _with_loop_pairs(expert_pairs, loops, cfg.loop_share)
     bar = tqdm(total=cfg.iterations, initial=start, desc=f"{cfg.method} iterations",
                disable=None if progress else True)

@@ -113,6 +113,10 @@ def test_a_damaged_pairs_file_is_one_line_naming_it(tmp_path):
     path.write_bytes(b"not a zip")
     with pytest.raises(CerlError, match=r"loop_pairs.npz: not a readable loop-labels file .*delete it and state.pt"):
         LoopLabels(path, 40, 10, 6, 2, 3, 0, start=2)
+    np.savez(path, images=np.zeros((1, 2, 2, 3), np.uint8), query_ids=np.array([8]), labels=np.array([True]),
+             iteration=np.array([2]))
+    with pytest.raises(CerlError, match=r"query ids outside the tree's 8 queries"):
+        LoopLabels(path, 40, 10, 6, 2, 3, 0, start=2, vocab_size=8)
 
 
 @pytest.mark.parametrize("settings, message", [
