@@ -230,7 +230,8 @@ class TrainArgs:
                          **_given(beta0=self.dagger_beta0, alpha=self.dagger_alpha, quota=self.dagger_quota,
                                   repeats=self.dagger_repeats))
         _check_dagger_options(method, init, dagger, self)
-        _check_loop_labels(method, er, _pick(self.budget, values.budget), merged, self)
+        _check_loop_labels(method, er, _pick(self.budget, values.budget), _pick(self.iterations, values.rl_iterations),
+                           merged, self)
         return replace(
             merged, method=method, requested_method=self.requested_method or self.method, init=init, er_coef=er,
             budget=_pick(self.budget, values.budget), iterations=_pick(self.iterations, values.rl_iterations),
@@ -303,7 +304,8 @@ def _check_dagger_options(method: str, init: str, dagger: DaggerConfig, args: Tr
                          "dagger or --init dagger")
 
 
-def _check_loop_labels(method: str, er_coef: float, budget: int, merged: TrainArgs, args: TrainArgs) -> None:
+def _check_loop_labels(method: str, er_coef: float, budget: int, iterations: int, merged: TrainArgs,
+                       args: TrainArgs) -> None:
     """The loop rounds spend part of the budget during RL and reach the classifier through ER."""
     if args.loop_labels < 0:
         raise ValueError(f"--loop-labels is a number of labels, 0 or more, got {args.loop_labels}")
@@ -319,7 +321,6 @@ def _check_loop_labels(method: str, er_coef: float, budget: int, merged: TrainAr
     if args.loop_labels >= budget:
         raise ValueError(f"--loop-labels {args.loop_labels} leaves no labels of the budget ({budget}) for the "
                          "imitation phase")
-    iterations = _pick(args.iterations, task_values(args.task, args.profile).rl_iterations)
     if merged.eval_interval >= iterations:
         raise ValueError(f"--loop-labels needs an evaluation before the last PPO iteration (--eval-interval "
                          f"{merged.eval_interval}, --iterations {iterations}): the rounds follow them")

@@ -22,7 +22,7 @@ loops of the last policies get their share, and what a round leaves unspent carr
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from cerl_deploy.errors import CerlError
@@ -66,12 +66,12 @@ class LoopRound:
     looping: int = 0
     """Episodes whose image repeated before the episode ended."""
     labels_bought: int = 0
-    rows: list[tuple[np.ndarray, int, bool]] | None = None
+    rows: list[tuple[np.ndarray, int, bool]] = field(default_factory=list)
     """The new (image, query id, label) rows: pairs no earlier round kept."""
 
     def metrics(self) -> dict[str, int]:
         return {"loop/episodes": self.episodes, "loop/looping_episodes": self.looping,
-                "loop/labels_bought": self.labels_bought, "loop/new_pairs": len(self.rows or ())}
+                "loop/labels_bought": self.labels_bought, "loop/new_pairs": len(self.rows)}
 
 
 def _cycle(env, executor: Executor, action_index: dict[str, int], model, vocabulary: tuple[str, ...],
@@ -105,7 +105,7 @@ def label_loops(model: ConditionClassifier, task: str, spec: TreeSpec, session: 
     executor = Executor(spec)
     action_index = {label: env.action_index(label) for label in spec.actions}
     capped = LabelingSession(session.expert, session.store, min(limit, session.budget))  # spent counts the whole store
-    done, spent_before = LoopRound(rows=[]), session.spent
+    done, spent_before = LoopRound(), session.spent
     try:
         for episode, seed in enumerate(seeds):
             requests = _cycle(env, executor, action_index, model, spec.vocabulary, seed, episode)
@@ -185,7 +185,7 @@ class LoopLabels:
     def _save(self) -> None:
         if not self.labels:
             return
-        tmp = self.path.with_suffix(".tmp.npz")
-        np.savez(tmp, images=np.stack(self.images), query_ids=np.array(self.query_ids, np.int64),
-                 labels=np.array(self.labels, bool), iteration=np.array(self.iterations, np.int64))
+        pairs, tmp = self.pairs(), self.path.with_suffix(".tmp.npz")
+        np.savez(tmp, images=pairs.images, query_ids=pairs.query_ids, labels=pairs.labels,
+                 iteration=np.array(self.iterations, np.int64))
         tmp.replace(self.path)
