@@ -31,6 +31,8 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
+from training import receptive_fields
+
 
 MIN_IMAGE_SIZE = 9
 """The smallest side Table 3's encoder takes: its two 3x3 convolutions (the first of stride 3) leave one position."""
@@ -143,6 +145,10 @@ class ConditionClassifier(nn.Module):
         critic_in = config.image_dim if config.critic == "image" else joint
         self.critic = nn.Sequential(nn.Linear(critic_in, config.hidden_dim), nn.ReLU(), nn.Linear(config.hidden_dim, 1))
         self.register_buffer("query_ids", torch.arange(config.vocab_size), persistent=False)
+        # Run Table 3's convolutions once per distinct 9x9 window (training.receptive_fields): the
+        # same numbers for less arithmetic on tiled frames, on the CPU. Training turns it on
+        # (prepare_model); off by default, and never while a graph is traced for export.
+        self.distinct_windows = False
         self._init_orthogonal()
 
     def _init_orthogonal(self) -> None:
@@ -163,9 +169,13 @@ class ConditionClassifier(nn.Module):
         ``rows`` (int64 ``[R]``): return the features of ``images[rows]``, ``[R, image_dim]``, from
         one encoder pass per image: callers pass each distinct image once and ``rows`` repeats it.
         """
-        x = images.permute(0, 3, 1, 2).float().div(255.0)
-        x = x.contiguous(memory_format=torch.channels_last)
-        features = self.image_encoder(x)
+        features = None
+        if self.distinct_windows and self.config.image_encoder == "table3" and images.dtype == torch.uint8 \
+                and images.device.type == "cpu" and not (torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()):
+            features = receptive_fields.encode_table3(self.image_encoder, images)
+        if features is None:
+            x = images.permute(0, 3, 1, 2).float().div(255.0)
+            features = self.image_encoder(x.contiguous(memory_format=torch.channels_last))
         return features if rows is None else features[rows]
 
     def encode_queries(self, query_ids: torch.Tensor | None = None) -> torch.Tensor:

@@ -9,12 +9,16 @@ busy (OpenMP threads spin and wait for each other): rollouts and evaluation run 
 from __future__ import annotations
 
 import contextlib
+import os
 from functools import lru_cache
 from pathlib import Path
 
 import torch
 
 PRECISIONS = ("auto", "bf16", "fp32")
+PLAIN_ENCODER_SWITCH = "CERL_DISTINCT_WINDOWS"
+"""Set to ``0``, training runs Table 3's convolutions on whole images (the float order of versions
+before the distinct windows, for reproducing their runs digit for digit)."""
 
 
 @lru_cache(maxsize=1)
@@ -58,5 +62,8 @@ def inference_threads(n: int = 1):
 
 def prepare_model(model: torch.nn.Module, device: torch.device | None = None) -> torch.nn.Module:
     """On ``device`` (default: where it is), with channels_last conv weights: the layout oneDNN's
-    (and cuDNN's) fast conv kernels want."""
+    (and cuDNN's) fast conv kernels want, and Table 3's convolutions run once per distinct window
+    (``ConditionClassifier.distinct_windows``) unless the environment sets ``CERL_DISTINCT_WINDOWS=0``."""
+    if hasattr(model, "distinct_windows"):
+        model.distinct_windows = os.environ.get(PLAIN_ENCODER_SWITCH) != "0"
     return model.to(device, memory_format=torch.channels_last)

@@ -5,7 +5,10 @@ training settings were each written once.
 The BC run matches exactly. The CERL run's PPO rows match to 1e-5 relative (1e-6 absolute): since the update and
 the rollout encode each distinct frame once (``training.ppo.distinct_rows``,
 ``training.rollout.ForwardCache``), the same loss is summed in another float order; its
-evaluations and final model's episodes still match exactly.
+evaluations and final model's episodes still match exactly. Table 3's convolutions on distinct
+windows (``training.receptive_fields``) sum in yet another order, so these runs turn them off
+(``CERL_DISTINCT_WINDOWS=0``); tests/training/test_receptive_fields.py checks that they give the
+plain encoder's logits and gradients.
 
 The expected numbers were produced on an AMD EPYC in fp32 with one torch thread (the commands
 below); another CPU's float kernels may train another model, so a failure there is worth
@@ -39,7 +42,7 @@ def row_name(row: dict) -> str:
 @pytest.mark.parametrize("run", list(RUNS))
 def test_a_run_gives_the_metrics_of_bda000a(tmp_path, run):
     out = tmp_path / run
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "CERL_DISTINCT_WINDOWS": "0"}  # bda000a's whole-image float order
     proc = subprocess.run([sys.executable, "-m", "training.cli", *COMMON, *RUNS[run], "--out", str(out)],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stderr
