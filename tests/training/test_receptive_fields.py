@@ -136,3 +136,21 @@ def test_the_windowed_gradients_are_the_same_on_every_run():
     for _ in range(3):
         _, again = loss_and_grads(windowed, images)
         assert all(torch.equal(first[name], again[name]) for name in first)
+
+
+def test_the_benchmark_script_runs_both_variants_to_the_same_weights():
+    import importlib.util
+    import re
+    from pathlib import Path
+
+    from click.testing import CliRunner
+
+    path = Path(__file__).resolve().parents[2] / "examples" / "bench_distinct_windows.py"
+    spec = importlib.util.spec_from_file_location("bench_distinct_windows", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    result = CliRunner().invoke(bench.main, ["--batch", "24", "--image-size", "32", "--rounds", "1", "--steps", "1"])
+    assert result.exit_code == 0, result.output
+    assert re.search(r"round 1: whole images [\d.]+ s, windows [\d.]+ s per step, ratio [\d.]+x", result.output)
+    assert "24 frames of frozenlake-4x4 at 32x32: distinct windows" in result.output
+    assert float(re.search(r"largest weight difference after the same 2 steps: (\S+)", result.output)[1]) < 1e-5
