@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 PRECISIONS = ("auto", "bf16", "fp32")
-PLAIN_ENCODER_SWITCH = "CERL_DISTINCT_WINDOWS"
+DISTINCT_WINDOWS_SWITCH = "CERL_DISTINCT_WINDOWS"
 """Set to ``0``, training runs Table 3's convolutions on whole images (the float order of versions
 before the distinct windows, for reproducing their runs digit for digit)."""
 
@@ -65,5 +65,5 @@ def prepare_model(model: torch.nn.Module, device: torch.device | None = None) ->
     (and cuDNN's) fast conv kernels want, and Table 3's convolutions run once per distinct window
     (``ConditionClassifier.distinct_windows``) unless the environment sets ``CERL_DISTINCT_WINDOWS=0``."""
     if hasattr(model, "distinct_windows"):
-        model.distinct_windows = os.environ.get(PLAIN_ENCODER_SWITCH) != "0"
+        model.distinct_windows = os.environ.get(DISTINCT_WINDOWS_SWITCH) != "0"
     return model.to(device, memory_format=torch.channels_last)
