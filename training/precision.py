@@ -15,6 +15,8 @@ from pathlib import Path
 
 import torch
 
+from training.model import ConditionClassifier
+
 PRECISIONS = ("auto", "bf16", "fp32")
 DISTINCT_WINDOWS_SWITCH = "CERL_DISTINCT_WINDOWS"
 """Set to ``0``, training runs Table 3's convolutions on whole images (the float order of versions
@@ -60,10 +62,9 @@ def inference_threads(n: int = 1):
         torch.set_num_threads(before)
 
 
-def prepare_model(model: torch.nn.Module, device: torch.device | None = None) -> torch.nn.Module:
+def prepare_model(model: ConditionClassifier, device: torch.device | None = None) -> ConditionClassifier:
     """On ``device`` (default: where it is), with channels_last conv weights: the layout oneDNN's
     (and cuDNN's) fast conv kernels want, and Table 3's convolutions run once per distinct window
     (``ConditionClassifier.distinct_windows``) unless the environment sets ``CERL_DISTINCT_WINDOWS=0``."""
-    if hasattr(model, "distinct_windows"):
-        model.distinct_windows = os.environ.get(DISTINCT_WINDOWS_SWITCH) != "0"
+    model.distinct_windows = os.environ.get(DISTINCT_WINDOWS_SWITCH) != "0"
     return model.to(device, memory_format=torch.channels_last)

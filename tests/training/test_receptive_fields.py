@@ -154,3 +154,15 @@ def test_the_benchmark_script_runs_both_variants_to_the_same_weights():
     assert re.search(r"round 1: whole images [\d.]+ s, windows [\d.]+ s per step, ratio [\d.]+x", result.output)
     assert "24 frames of frozenlake-4x4 at 32x32: distinct windows" in result.output
     assert float(re.search(r"largest weight difference after the same 2 steps: (\S+)", result.output)[1]) < 1e-5
+
+
+def test_the_windows_run_under_bf16_autocast_as_training_does_on_bf16_cpus():
+    images = lake_frames(64)
+    plain, windowed = plain_and_windowed(ClassifierConfig(vocab_size=4, image_size=64))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        expected, _ = plain.logits_and_value(images)
+        logits, values = windowed.logits_and_value(images)
+        (logits.float().sum() + values.float().sum()).backward()
+    assert logits.dtype == torch.bfloat16
+    torch.testing.assert_close(logits.float(), expected.float(), rtol=2e-2, atol=2e-3)
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in windowed.image_encoder.parameters())
