@@ -30,7 +30,7 @@ OPTION_GROUPS = [
     ("Expert", ("expert", "expert_*", "budget")),
     ("VLM", ("vlm_*",)),
     ("PPO", ("iterations", "rollout_steps", "num_envs", "lr", "minibatch_size", "num_minibatches",
-             "normalize_rewards", "value_loss", "target_kl", "critic_warmup")),
+             "normalize_rewards", "value_loss", "target_kl", "critic_warmup", "revisit_penalty")),
     ("Supervised", ("sup_epochs", "sup_class_weight", "sup_augment", "sup_patience_from", "bc_labels", "bc_explore",
                     "dagger_beta0", "dagger_alpha", "dagger_quota", "dagger_repeats", "loop_labels", "loop_episodes", "loop_share")),
     ("Evaluation", ("eval_interval", "eval_episodes")),
@@ -72,6 +72,7 @@ OPTION_GROUPS = [
 @click.option("--target-kl", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Stop a PPO iteration's updates once approx-KL passes 1.5x this (default: never).")
 @options.critic_warmup
+@options.revisit_penalty
 @options.eval_interval
 @click.option("--eval-episodes", type=click.IntRange(min=1), default=None)
 @click.option("--stop-at-success", type=click.FloatRange(0, 100), default=None, metavar="PCT",

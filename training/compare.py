@@ -192,7 +192,7 @@ def _tail(curves: list[Curve], common: int) -> tuple[np.ndarray, np.ndarray, lis
 OPTION_GROUPS = [
     ("Runs", ("task", "rows", "seeds", "profile")),
     ("PPO", ("iterations", "num_envs", "minibatch_size", "num_minibatches", "normalize_rewards", "value_loss",
-             "image_size", "image_encoder", "critic_warmup")),
+             "image_size", "image_encoder", "critic_warmup", "revisit_penalty")),
     ("Evaluation", ("eval_interval",)),
     ("Runtime", ("threads",)),
     ("Output", ("out",)),

@@ -183,6 +183,11 @@ class TrainArgs:
     and the classifier keep the imitation phase's weights, so the first policy updates have a
     fitted value baseline and the new critic's errors do not reach the shared encoder. 0: none, as
     in the paper."""
+    revisit_penalty: float = 0.0
+    """Reward taken off a PPO step that leads to a frame already seen in its episode (RL methods;
+    :class:`~training.rollout.RevisitTracker`): the greedy policy loops forever where the sampled one
+    revisits a frame, so this charges the sampled policy for its greedy loops. In the task's reward
+    units; the reported returns stay the task's. 0: none, as in the paper."""
 
     def resolved(self) -> "TrainArgs":
         """The full settings: this instance's over its profile's, then the task's and the method's."""
@@ -215,6 +220,7 @@ class TrainArgs:
         if self.requested_method is None:  # the user's settings (a resolved instance was checked already)
             _check_stopping(method, merged)
             _check_critic_warmup(method, merged)
+            _check_revisit_penalty(method, merged)
         _check_bc_options(self)
         if self.image_encoder not in (None, *IMAGE_ENCODERS):
             raise ValueError(f"image_encoder must be one of {IMAGE_ENCODERS}, got {self.image_encoder!r}")
@@ -286,6 +292,14 @@ def _check_critic_warmup(method: str, merged: TrainArgs) -> None:
         raise ValueError(f"--critic-warmup is a number of PPO iterations, 0 or more, got {merged.critic_warmup}")
     if method in ("bc", "dagger") and merged.critic_warmup:
         raise ValueError(f"--critic-warmup applies to RL methods, not {method}")
+
+
+def _check_revisit_penalty(method: str, merged: TrainArgs) -> None:
+    """The penalty shapes the RL phase's reward."""
+    if not 0.0 <= merged.revisit_penalty < float("inf"):
+        raise ValueError(f"--revisit-penalty is a reward, 0 or more, got {merged.revisit_penalty}")
+    if method in ("bc", "dagger") and merged.revisit_penalty:
+        raise ValueError(f"--revisit-penalty applies to RL methods, not {method}")
 
 
 def _check_dagger_options(method: str, init: str, dagger: DaggerConfig, args: TrainArgs) -> None:

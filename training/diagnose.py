@@ -378,7 +378,8 @@ def run_settings(config: dict, image_size: int) -> dict:
             "init": config.get("init"), **_dagger_settings(config),
             **({"loop_labels": config["loop_labels"], "loop_episodes": config.get("loop_episodes"),
                 "loop_share": config.get("loop_share")}
-               if config.get("loop_labels") else {})}
+               if config.get("loop_labels") else {}),
+            **({"revisit_penalty": config["revisit_penalty"]} if config.get("revisit_penalty") else {})}
 
 
 def _dagger_settings(config: dict) -> dict:

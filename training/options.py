@@ -44,6 +44,10 @@ normalize_rewards = click.option(
 critic_warmup = click.option(
     "--critic-warmup", type=click.IntRange(min=0), default=None, metavar="N",
     help="Fit the critic alone for the first N PPO iterations, the classifier kept as imitation left it (default 0).")
+revisit_penalty = click.option(
+    "--revisit-penalty", type=click.FloatRange(min=0), default=None, metavar="R",
+    help="Take R off the reward of a PPO step onto a frame already seen in its episode: the greedy policy "
+         "would loop there until the step limit (default 0).")
 sup_class_weight = click.option(
     "--sup-class-weight", type=click.Choice(CLASS_WEIGHTS), default="none", show_default=True,
     help="balanced: weigh both answers of every query alike in the BC / DAgger loss.")
@@ -100,7 +104,7 @@ tensorboard = click.option(
 def rl_settings(fn):
     """The RL settings a multi-run driver (training.compare, cerl-sweep) passes to every run."""
     for option in reversed((iterations, image_size, image_encoder, num_envs, minibatch_size, minibatches, eval_interval,
-                            value_loss, normalize_rewards, critic_warmup)):
+                            value_loss, normalize_rewards, critic_warmup, revisit_penalty)):
         fn = option(fn)
     return fn
 

@@ -15,6 +15,9 @@ value, and only new frames are encoded, in one batch per step.
 With ``normalize_rewards`` the buffers get rewards divided by the running std of the discounted
 return (gymnasium's ``NormalizeReward``, done here so that the episode statistics stay in the
 env's own units). It is off by default (why: docs/results.md).
+
+With ``revisit_penalty`` a step onto a frame already seen in the episode costs that much reward
+(:class:`RevisitTracker`); the statistics keep the task's return and count the revisits.
 """
 
 from __future__ import annotations
@@ -98,12 +101,46 @@ class EpisodeStats:
     returns: list[float] = field(default_factory=list)
     lengths: list[int] = field(default_factory=list)
     successes: list[bool] = field(default_factory=list)
+    revisits: list[int] = field(default_factory=list)
 
     def summary(self) -> dict[str, float]:
         if not self.returns:
             return {"rollout/episodes": 0}
         return {"rollout/episodes": len(self.returns), "rollout/return": float(np.mean(self.returns)),
-                "rollout/length": float(np.mean(self.lengths)), "rollout/success_rate": float(np.mean(self.successes))}
+                "rollout/length": float(np.mean(self.lengths)), "rollout/success_rate": float(np.mean(self.successes)),
+                "rollout/revisits": float(np.mean(self.revisits))}
+
+
+class RevisitTracker:
+    """The frames each env's episode has shown, to find the steps that return to one.
+
+    Why it is worth a penalty (``--revisit-penalty``): the deployed policy is greedy and memoryless
+    and the built-in envs are deterministic, so a frame it meets twice in an episode starts a loop
+    that lasts until the step limit. The sampled training policy leaves such a loop after a tick or
+    two, so the task's reward barely charges for it (BabyAI: 0.009 per step) while the greedy policy
+    fails the episode. A revisit is judged on the frame the step leads to, which for a step that
+    ends the episode is its final observation.
+    """
+
+    def __init__(self, first_obs: np.ndarray):
+        self.seen = [{frame_key(image)} for image in first_obs]
+        self.counts = np.zeros(len(first_obs), dtype=np.int64)
+
+    def step(self, obs: np.ndarray, done: np.ndarray, final_obs) -> np.ndarray:
+        """``bool [N]``: which envs' step led to a frame their episode has shown before."""
+        revisited = np.zeros(len(obs), dtype=bool)
+        for i, seen in enumerate(self.seen):
+            key = frame_key(final_obs[i] if done[i] else obs[i])
+            revisited[i] = key in seen
+            seen.add(key)
+        self.counts += revisited
+        return revisited
+
+    def end_episode(self, i: int, first_obs: np.ndarray) -> int:
+        """Env ``i``'s revisits in the episode that ended; its next episode starts at ``first_obs``."""
+        count, self.counts[i] = int(self.counts[i]), 0
+        self.seen[i] = {frame_key(first_obs)}
+        return count
 
 
 class ForwardCache:
@@ -135,7 +172,7 @@ class RolloutRunner:
     """
 
     def __init__(self, vec: gym.vector.VectorEnv, spec: TreeSpec, seed: int, gamma: float,
-                 normalize_rewards: bool = False, env_seed: int | None = None):
+                 normalize_rewards: bool = False, env_seed: int | None = None, revisit_penalty: float = 0.0):
         self.vec = vec
         self.spec = spec
         self.num_envs = vec.num_envs
@@ -147,6 +184,8 @@ class RolloutRunner:
         self.obs, _ = vec.reset(seed=seed if env_seed is None else env_seed)
         self._returns = np.zeros(self.num_envs)
         self._lengths = np.zeros(self.num_envs, dtype=np.int64)
+        self.revisit_penalty = revisit_penalty
+        self.revisits = RevisitTracker(self.obs)
         # gymnasium's NormalizeReward, applied here so that the episode statistics stay in raw reward
         self.reward_rms = RunningMeanStd(shape=()) if normalize_rewards else None
         self._discounted = np.zeros(self.num_envs)
@@ -163,6 +202,7 @@ class RolloutRunner:
         with self.timer.phase("time/rollout_env_s"):
             obs, rewards, terminated, truncated, info = self.vec.step(actions)
         done = terminated | truncated
+        revisited = self.revisits.step(obs, done, info.get("final_obs"))
         self._returns += rewards
         self._lengths += 1
         # Only the step limit is a time limit. EZPoints' other truncation (GymCards' formula length
@@ -172,9 +212,12 @@ class RolloutRunner:
             stats.returns.append(float(self._returns[i]))
             stats.lengths.append(int(self._lengths[i]))
             stats.successes.append(bool(info["final_info"]["success"][i]))
+            stats.revisits.append(self.revisits.end_episode(i, obs[i]))
             self._returns[i], self._lengths[i] = 0.0, 0
         final_obs = np.stack([info["final_obs"][i] for i in np.flatnonzero(time_limited)]) if time_limited.any() else None
         self.obs = obs
+        if self.revisit_penalty:
+            rewards = rewards - self.revisit_penalty * revisited
         return self._scaled(rewards, terminated, done).astype(np.float32), done, time_limited, final_obs
 
     def state(self) -> dict:

@@ -13,7 +13,7 @@ from training.precision import PRECISIONS
 OPTION_GROUPS = [
     ("Runs", ("tasks", "rows", "seeds", "profile", "budgets", "precision")),
     ("PPO", ("iterations", "rollout_steps", "num_envs", "minibatch_size", "num_minibatches", "normalize_rewards",
-             "value_loss", "image_size", "image_encoder", "critic_warmup")),
+             "value_loss", "image_size", "image_encoder", "critic_warmup", "revisit_penalty")),
     ("Supervised", ("sup_epochs", "sup_class_weight", "sup_augment", "sup_patience_from", "bc_labels", "bc_explore",
                     "dagger_beta0", "dagger_alpha", "dagger_quota", "dagger_repeats", "loop_labels", "loop_episodes", "loop_share")),
     ("Evaluation", ("eval_interval", "eval_episodes")),

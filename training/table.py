@@ -41,7 +41,7 @@ ROWS: dict[str, dict] = {
 
 DAGGER_OPTIONS = ("dagger_beta0", "dagger_alpha", "dagger_quota", "dagger_repeats")
 """DAgger's schedule: in a multi-row sweep it is the DAgger rows' (``cerl-train`` refuses it elsewhere)."""
-RL_PHASE_OPTIONS = ("critic_warmup",)
+RL_PHASE_OPTIONS = ("critic_warmup", "revisit_penalty")
 """Schedules of the RL phase: in a multi-row sweep they are the RL rows' (``cerl-train`` refuses them on BC
 and DAgger)."""
 LOOP_OPTIONS = ("loop_labels", "loop_episodes", "loop_share")

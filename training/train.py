@@ -37,7 +37,8 @@ Metric names (fixed), by ``phase``:
   iteration), ``lr``, ``labels_spent``, ``loss/policy``, ``loss/value``, ``loss/entropy``,
   ``loss/er``, ``ppo/approx_kl``, ``ppo/clipfrac``, ``ppo/gradient_steps`` (optimizer steps of the
   iteration), ``ppo/early_stop`` (1 when ``--target-kl`` cut the iteration's updates short),
-  ``rollout/episodes``, ``rollout/return``, ``rollout/length``, ``rollout/success_rate``, the
+  ``rollout/episodes``, ``rollout/return``, ``rollout/length``, ``rollout/success_rate``,
+  ``rollout/revisits`` (steps onto a frame already seen in the episode, per episode), the
   iteration's wall seconds per phase (``training.timing``): ``time/rollout_s`` (with its parts
   ``time/rollout_model_s``, ``time/rollout_tree_s``, ``time/rollout_env_s``), ``time/update_s``
   (with ``time/er_s``), ``time/eval_s`` (evaluation iterations), ``time/loop_labels_s`` (loop
@@ -136,7 +137,7 @@ def changed_settings(before: dict, now: dict) -> list[str]:
 # Settings added after run folders were first written, with the behaviour of the versions before.
 _BEFORE_ADDED = {"normalize_rewards": False, "value_loss": "mse", "stop_evals": 1, "device": "auto",
                  "vector_env": "sync", "bc_labels": "visited", "bc_explore": 0.0, "class_weight": "none",
-                 "augment": "none", "critic_warmup": 0, "patience_from": "start", "repeats": "keep",
+                 "augment": "none", "critic_warmup": 0, "revisit_penalty": 0.0, "patience_from": "start", "repeats": "keep",
                  "image_encoder": "table3", "loop_labels": 0, "loop_episodes": 50,
                  "loop_share": 0.5}
 
@@ -473,7 +474,7 @@ def _rl_phase(cfg: TrainArgs, spec, model, expert_pairs, session, log: MetricsLo
     steps_per_env = max(1, cfg.rollout_steps // cfg.num_envs)
     vec = make_vector_env(cfg.task, cfg.num_envs, cfg.image_size, cfg.vector_env, cfg.env_workers)
     runner = RolloutRunner(vec, spec, seed=cfg.seed * 1_000_003 + start, gamma=cfg.gamma,
-                           normalize_rewards=cfg.normalize_rewards,
+                           normalize_rewards=cfg.normalize_rewards, revisit_penalty=cfg.revisit_penalty,
                            env_seed=rl_env_seed(cfg.seed, start, cfg.num_envs))
     if start:
         try:

@@ -99,3 +99,55 @@ def test_the_forward_cache_encodes_each_distinct_frame_once_per_rollout():
             torch.testing.assert_close(logits, plain_logits)
             torch.testing.assert_close(values, plain_values)
     assert sum(encoded) == 4  # every frame once, however often it came back
+
+
+def _frame_revisits(frames):
+    """Which step of an episode led back to a frame it had shown: the answer found by comparing arrays."""
+    return [any(np.array_equal(frame, seen) for seen in frames[:t]) for t, frame in enumerate(frames)][1:]
+
+
+def test_revisit_penalty_charges_exactly_the_steps_back_onto_a_frame_and_keeps_the_tasks_return():
+    # FrozenLake 4x4 (deterministic): random moves bump into the edges and walk back and forth.
+    spec = TreeSpec.load(default_tree("frozenlake-4x4"))
+    shaped = RolloutRunner(make_vector_env("frozenlake-4x4", 2, 16), spec, seed=5, gamma=0.99, revisit_penalty=0.25)
+    plain = RolloutRunner(make_vector_env("frozenlake-4x4", 2, 16), spec, seed=5, gamma=0.99)
+    infos, env_step = [], shaped.vec.step
+
+    def recording_step(actions):  # keeps the final frames of the episodes that end
+        out = env_step(actions)
+        infos.append(out[4])
+        return out
+
+    shaped.vec.step = recording_step
+    rng = np.random.default_rng(3)
+    episodes, shaped_stats, plain_stats = [[obs] for obs in shaped.obs], EpisodeStats(), EpisodeStats()
+    expected, charged, per_episode = [], [], []
+    for _ in range(80):
+        actions = rng.integers(0, 4, 2)
+        rewards, done, _, _ = shaped._step_envs(actions, shaped_stats)
+        plain_rewards, *_ = plain._step_envs(actions, plain_stats)
+        for i in range(2):
+            episodes[i].append(infos[-1]["final_obs"][i] if done[i] else shaped.obs[i])
+            expected.append(_frame_revisits(episodes[i])[-1])
+            charged.append(bool(np.isclose(plain_rewards[i] - rewards[i], 0.25)))
+            assert np.isclose(plain_rewards[i] - rewards[i], 0.25 * expected[-1])
+            if done[i]:
+                per_episode.append(sum(_frame_revisits(episodes[i])))
+                episodes[i] = [shaped.obs[i]]
+    assert charged == expected and 10 < sum(expected) < len(expected)
+    assert sorted(shaped_stats.revisits) == sorted(per_episode) and len(per_episode) >= 4
+    assert shaped_stats.returns == plain_stats.returns  # the task's units
+    assert shaped_stats.revisits == plain_stats.revisits  # counted with or without the penalty
+    assert shaped_stats.summary()["rollout/revisits"] == np.mean(per_episode)
+
+
+def test_an_episode_stuck_at_an_edge_until_the_step_limit_is_charged_at_every_step_including_the_last():
+    spec = TreeSpec.load(default_tree("frozenlake-4x4"))
+    vec = make_vector_env("frozenlake-4x4", 1, 16)
+    vec.envs[0].unwrapped.max_steps = 6
+    runner = RolloutRunner(vec, spec, seed=0, gamma=0.99, revisit_penalty=0.5)
+    stats, left = EpisodeStats(), vec.envs[0].unwrapped.action_names.index("LEFT")
+    steps = [runner._step_envs(np.array([left]), stats) for _ in range(6)]  # the start is the top-left corner
+    assert [bool(done[0]) for _, done, _, _ in steps] == [False] * 5 + [True]
+    assert all(rewards[0] == -0.5 for rewards, *_ in steps) and steps[-1][2][0]  # the last one: the time limit
+    assert stats.revisits == [6] and stats.returns == [0.0]

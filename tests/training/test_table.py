@@ -1,3 +1,5 @@
+import pytest
+
 from training.table import markdown_table
 
 
@@ -68,10 +70,11 @@ def test_a_sweeps_dagger_schedule_reaches_the_dagger_rows_and_no_other():
     assert all(row_overrides(row, schedule)["iterations"] == 3 for row in ROWS)
 
 
-def test_a_sweeps_critic_warmup_reaches_the_rl_rows_and_no_other():
+@pytest.mark.parametrize("option, value", [("critic_warmup", 2), ("revisit_penalty", 0.1)])
+def test_a_sweeps_rl_phase_option_reaches_the_rl_rows_and_no_other(option, value):
     from training.config import TrainArgs
     from training.table import ROWS, row_overrides
 
-    warmups = {row: TrainArgs(task="frozenlake-4x4", **ROWS[row], **row_overrides(row, {"critic_warmup": 2}))
-               .resolved().critic_warmup for row in ROWS}  # BC and DAgger would refuse it
-    assert {row for row, warmup in warmups.items() if warmup == 2} == set(ROWS) - {"BC", "DAgger"}
+    values = {row: getattr(TrainArgs(task="frozenlake-4x4", **ROWS[row], **row_overrides(row, {option: value}))
+                           .resolved(), option) for row in ROWS}  # BC and DAgger would refuse it
+    assert {row for row, got in values.items() if got == value} == set(ROWS) - {"BC", "DAgger"}

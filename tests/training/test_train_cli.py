@@ -48,6 +48,27 @@ def test_a_critic_warmup_as_long_as_the_rl_phase_leaves_the_classifier_as_bc_lef
                      "--critic-warmup applies to RL methods, not bc")
 
 
+def test_the_revisit_penalty_changes_the_update_and_not_the_first_rollouts_task_statistics(tmp_path):
+    runs = {}
+    for name, extra in (("plain", ()), ("penalty", ("--revisit-penalty", "0.5"))):
+        result = train(tmp_path / name, "--env", "numberline", "--method", "cerl", "--budget", "40",
+                       "--iterations", "1", "--seed", "3", *extra)
+        assert result.exit_code == 0, result.output
+        rows = [json.loads(l) for l in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
+        runs[name] = ([r for r in rows if r.get("iteration") == 1][0],
+                      Checkpoint.load(tmp_path / name / "model.pt").model.state_dict())
+    (plain, plain_weights), (penalty, penalty_weights) = runs["plain"], runs["penalty"]
+    for key in ("rollout/return", "rollout/success_rate", "rollout/revisits"):  # the same first rollout
+        assert plain[key] == penalty[key], key
+    assert penalty["rollout/revisits"] > 0  # NumberLine's random walk comes back to its frames
+    assert any(not torch.equal(plain_weights[k], penalty_weights[k]) for k in plain_weights)
+    assert json.loads((tmp_path / "penalty" / "config.json").read_text())["revisit_penalty"] == 0.5
+    _one_line_exit_2(train(tmp_path / "bc", "--env", "numberline", "--method", "bc", "--revisit-penalty", "0.1"),
+                     "--revisit-penalty applies to RL methods, not bc")
+    _one_line_exit_2(train(tmp_path / "neg", "--env", "numberline", "--revisit-penalty", "-1"),
+                     "Invalid value for '--revisit-penalty'")
+
+
 def test_every_metric_name_written_is_one_the_module_documents(tmp_path):
     import re
 
