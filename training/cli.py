@@ -30,9 +30,10 @@ OPTION_GROUPS = [
     ("Expert", ("expert", "expert_*", "budget")),
     ("VLM", ("vlm_*",)),
     ("PPO", ("iterations", "rollout_steps", "num_envs", "lr", "minibatch_size", "num_minibatches",
-             "normalize_rewards", "value_loss", "target_kl", "critic_warmup", "revisit_penalty")),
+             "normalize_rewards", "value_loss", "target_kl", "entropy_coef", "critic_warmup", "revisit_penalty")),
     ("Supervised", ("sup_epochs", "sup_class_weight", "sup_augment", "sup_patience_from", "bc_labels", "bc_explore",
-                    "dagger_beta0", "dagger_alpha", "dagger_quota", "dagger_repeats", "loop_labels", "loop_episodes", "loop_share")),
+                    "bc_unvisited", "dagger_beta0", "dagger_alpha", "dagger_quota", "dagger_repeats", "loop_labels",
+                    "loop_episodes", "loop_share")),
     ("Evaluation", ("eval_interval", "eval_episodes")),
     ("Stopping", ("stop_at_success", "stop_evals", "stop_patience")),
     ("Runtime", ("precision", "device", "threads", "vector_env", "env_workers")),
@@ -71,6 +72,8 @@ OPTION_GROUPS = [
 @options.value_loss
 @click.option("--target-kl", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Stop a PPO iteration's updates once approx-KL passes 1.5x this (default: never).")
+@click.option("--entropy-coef", type=click.FloatRange(min=0), default=None,
+              help="Weight of the PPO entropy bonus of the visited nodes (default: the profile's, Table 5's 0.05).")
 @options.critic_warmup
 @options.revisit_penalty
 @options.eval_interval

@@ -126,6 +126,11 @@ class TrainArgs:
     """Probability that a step of BC's expert episodes takes a random action of the tree's instead of
     the expert's (the labels stay the expert's answers on the states reached; every episode is then
     kept). 0 is the paper's BC. Also the BC initialisation of CERL."""
+    bc_unvisited: float = 0.0
+    """Probability that a query the expert's traversal does not visit on a state of BC's episodes is
+    labelled too (each such answer a label of the budget): the answers its own path never needs
+    ("the step ahead is blocked" on a path that is always clear) at a share of the budget. 0 is the
+    paper's BC; 1 is ``bc_labels="all"``."""
     loop_labels: int = 0
     """Labels of the budget kept from the imitation phase for the RL phase's loop rounds
     (:mod:`training.loop_labels`): after each evaluation but the last, the greedy policy plays
@@ -165,6 +170,8 @@ class TrainArgs:
     """``mse`` or ``huber`` (:class:`~training.ppo.PPOConfig`): sets ``ppo.value_loss``."""
     target_kl: float | None = None
     """Stop an iteration's PPO minibatches past 1.5x this approx-KL: sets ``ppo.target_kl``."""
+    entropy_coef: float | None = None
+    """Weight of the node-level entropy bonus (None: the profile's, Table 5's 0.05): sets ``ppo.entropy_coef``."""
     sup_epochs: int | None = None
     """Maximum supervised epochs (BC, DAgger updates): sets ``supervised.epochs``."""
     resume: bool = False
@@ -229,7 +236,8 @@ class TrainArgs:
         values = task_values(self.task, self.profile)
         ppo = replace(merged.ppo, er_coef=er, **_given(minibatch_size=self.minibatch_size,
                                                        num_minibatches=self.num_minibatches,
-                                                       target_kl=self.target_kl, value_loss=self.value_loss))
+                                                       target_kl=self.target_kl, value_loss=self.value_loss,
+                                                       entropy_coef=self.entropy_coef))
         supervised = replace(merged.supervised, class_weight=self.sup_class_weight, augment=self.sup_augment,
                              patience_from=self.sup_patience_from, **_given(epochs=self.sup_epochs))
         dagger = replace(_pick(self.dagger, DaggerConfig(quota=values.dagger_quota)),
@@ -246,7 +254,8 @@ class TrainArgs:
             dagger_quota=dagger.quota, dagger_repeats=dagger.repeats,
             expert_noise_query=tuple((str(q), float(r)) for q, r in self.expert_noise_query),
             minibatch_size=ppo.minibatch_size, num_minibatches=ppo.num_minibatches, value_loss=ppo.value_loss,
-            target_kl=ppo.target_kl, sup_epochs=supervised.epochs, stop_evals=_pick(merged.stop_evals, 1),
+            target_kl=ppo.target_kl, entropy_coef=ppo.entropy_coef, sup_epochs=supervised.epochs,
+            stop_evals=_pick(merged.stop_evals, 1),
             vector_env="async" if self.env_workers is not None else merged.vector_env)
 
     @property
@@ -267,8 +276,8 @@ class TrainArgs:
         return {k: v for k, v in asdict(self).items() if k not in NESTED_SHORTHANDS}
 
 
-NESTED_SHORTHANDS = ("minibatch_size", "num_minibatches", "value_loss", "target_kl", "sup_epochs", "sup_class_weight",
-                     "sup_augment", "sup_patience_from", "dagger_beta0", "dagger_alpha", "dagger_quota",
+NESTED_SHORTHANDS = ("minibatch_size", "num_minibatches", "value_loss", "target_kl", "entropy_coef", "sup_epochs",
+                     "sup_class_weight", "sup_augment", "sup_patience_from", "dagger_beta0", "dagger_alpha", "dagger_quota",
                      "dagger_repeats", "resume")
 """Fields that set a nested setting (or how to run, ``resume``): not keys of ``config.json``."""
 NOT_OPTIONS = ("requested_method", "anneal_lr", "gamma", "gae_lambda", "ppo", "supervised", "dagger", "vlm")
@@ -355,6 +364,10 @@ def _check_bc_options(args: TrainArgs) -> None:
         raise ValueError(f"bc_labels must be one of {BC_LABELS}, got {args.bc_labels!r}")
     if not 0.0 <= args.bc_explore < 1.0:
         raise ValueError(f"--bc-explore is a probability from 0 to below 1, got {args.bc_explore}")
+    if not 0.0 <= args.bc_unvisited <= 1.0:
+        raise ValueError(f"--bc-unvisited is a probability from 0 to 1, got {args.bc_unvisited}")
+    if args.bc_unvisited and args.bc_labels == "all":
+        raise ValueError("--bc-unvisited samples the queries --bc-labels all labels on every state: give one of them")
     if args.sup_class_weight not in CLASS_WEIGHTS:
         raise ValueError(f"sup_class_weight must be one of {CLASS_WEIGHTS}, got {args.sup_class_weight!r}")
     if args.sup_patience_from not in PATIENCE_FROM:

@@ -372,7 +372,8 @@ def run_settings(config: dict, image_size: int) -> dict:
     supervised = config.get("supervised") if isinstance(config.get("supervised"), dict) else {}
     return {"seed": config.get("seed"), "image_size": image_size, "image_encoder": config.get("image_encoder", "table3"),
             "bc_labels": config.get("bc_labels", "visited"),
-            "bc_explore": config.get("bc_explore", 0.0), "sup_epochs": supervised.get("epochs"), "sup_class_weight": supervised.get("class_weight", "none"),
+            "bc_explore": config.get("bc_explore", 0.0), **({"bc_unvisited": config["bc_unvisited"]}
+                                                             if config.get("bc_unvisited") else {}), "sup_epochs": supervised.get("epochs"), "sup_class_weight": supervised.get("class_weight", "none"),
             "sup_augment": supervised.get("augment", "none"),
             "sup_patience_from": supervised.get("patience_from", "start"), "er_coef": config.get("er_coef"),
             "init": config.get("init"), **_dagger_settings(config),

@@ -23,7 +23,7 @@ import torch
 
 from cerl_deploy.tasks import make_env
 from cerl_deploy.tasks.episodes import training_episode_seeds
-from cerl_deploy.executor import Executor
+from cerl_deploy.executor import Executor, TickResult
 from cerl_deploy.tree import TreeSpec
 from cerl_deploy.experts.base import LabelRequest
 from training.device import device_of
@@ -100,12 +100,14 @@ class _Unanswered(Exception):
 class _ExpertEpisode:
     """One env playing expert-driven episodes; a tick is replayed until every label it needs is known."""
 
-    def __init__(self, task: str, spec: TreeSpec, image_size: int, label_all: bool = False, explore: float = 0.0):
+    def __init__(self, task: str, spec: TreeSpec, image_size: int, label_all: bool = False, explore: float = 0.0,
+                 unvisited: float = 0.0):
         self.env = make_env(task, image_size=image_size)
         self.executor = Executor(spec)
         self.vocabulary = spec.vocabulary
         self.label_all = label_all  # every query of the vocabulary on each state, not only the visited ones
         self.explore = explore  # probability of a random action of the tree's instead of the expert's
+        self.unvisited = unvisited  # probability of labelling a query the traversal did not visit
         self.tree_actions = sorted({self.env.action_index(label) for label in spec.actions})
 
     def start(self, episode: int, seed: int) -> None:
@@ -113,6 +115,7 @@ class _ExpertEpisode:
         self.obs, _ = self.env.reset(seed=seed)
         self.rng = np.random.default_rng([seed, EXPLORE_STREAM])  # the episode's seed: replays draw the same
         self.answers: dict[int, bool] = {}  # labels of this step's queries so far
+        self.extra: list[int] | None = None  # this step's unvisited queries drawn for a label (``unvisited``)
         self.rows: list[tuple[np.ndarray, int, bool]] = []  # one per visited condition, in order
 
     def _answer(self, query_id: int) -> bool:
@@ -134,17 +137,33 @@ class _ExpertEpisode:
                 result = self.executor.tick(self._answer)
             except _Unanswered as missing:
                 return missing.query_id
+            extra = self._extra_queries(result)
+            unlabelled = [q for q in extra if q not in self.answers]
+            if unlabelled:
+                return unlabelled[0]
             if self.label_all:
                 self.rows += [(self.obs, q, label) for q, label in sorted(self.answers.items())]
             else:
                 self.rows += [(self.obs, v.query_id, v.decision) for v in result.visits]
+                self.rows += [(self.obs, q, self.answers[q]) for q in extra]
             action = action_index[result.action]
             if self.explore and self.rng.random() < self.explore:
                 action = int(self.rng.choice(self.tree_actions))
             self.obs, _, terminated, truncated, info = self.env.step(action)
-            self.answers, self.step = {}, self.step + 1
+            self.answers, self.extra, self.step = {}, None, self.step + 1
             self.done, self.success = terminated or truncated, bool(info.get("success"))
         return None
+
+    def _extra_queries(self, result: TickResult) -> list[int]:
+        """The queries this step labels besides the visited ones: each unvisited query with probability
+        ``unvisited``, drawn once per step from the episode's stream (the tick's replays keep them)."""
+        if not self.unvisited or self.label_all:
+            return []
+        if self.extra is None:
+            visited = {v.query_id for v in result.visits}
+            self.extra = [q for q in range(len(self.vocabulary))
+                          if q not in visited and self.rng.random() < self.unvisited]
+        return self.extra
 
     def pairs(self) -> LabeledPairs:
         return LabeledPairs.from_rows(self.rows)
@@ -167,12 +186,14 @@ def _episodes_at_once(parallel: int, left: int, asked: int, finished: int) -> in
 
 def collect_expert_episodes(task: str, spec: TreeSpec, session: LabelingSession, image_size: int, seed: int,
                             max_idle_episodes: int = 50, parallel: int = 1, label_all: bool = False,
-                            explore: float = 0.0) -> tuple[LabeledPairs | None, CollectStats]:
+                            explore: float = 0.0, unvisited: float = 0.0) -> tuple[LabeledPairs | None, CollectStats]:
     """BC data: expert-driven episodes until the budget is spent; only successful episodes are kept.
 
     ``label_all``: the expert answers every query of the tree on each state the traversal passes
     through, not only the ones it visits (each answer is a label of the budget): the queries the
     expert's own path rarely reaches, and their rare answers, are then labelled too, on fewer states.
+    ``unvisited``: each query the traversal does not visit on a state is labelled with this
+    probability (1 is ``label_all``), so those answers cost a share of the budget instead of most of it.
 
     ``explore``: at each step, with this probability, the env takes a random action of the tree's
     instead of the expert's (DART-style noise injection, Laskey et al. 2017). The labels stay the
@@ -192,7 +213,7 @@ def collect_expert_episodes(task: str, spec: TreeSpec, session: LabelingSession,
     after ``max_idle_episodes`` finished episodes in a row that asked nothing new.
     """
     seeds = training_episode_seeds(seed)
-    players = [_ExpertEpisode(task, spec, image_size, label_all, explore) for _ in range(max(1, parallel))]
+    players = [_ExpertEpisode(task, spec, image_size, label_all, explore, unvisited) for _ in range(max(1, parallel))]
     action_index = {label: players[0].env.action_index(label) for label in spec.actions}
     stats, kept, idle, seen, spent_before = CollectStats(), [], 0, set(), session.spent
     asked: set[tuple[str, int]] = set()  # distinct (image, query) pairs asked for so far

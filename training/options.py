@@ -67,6 +67,10 @@ bc_explore = click.option(
     "--bc-explore", type=click.FloatRange(0, 1, max_open=True), default=0.0, show_default=True, metavar="P",
     help="BC's expert episodes take a random action of the tree's with probability P at each step "
          "(labels stay the expert's; every episode is kept).")
+bc_unvisited = click.option(
+    "--bc-unvisited", type=click.FloatRange(0, 1), default=0.0, show_default=True, metavar="P",
+    help="BC's expert episodes also label each query their traversal does not visit on a state with "
+         "probability P (each a label; 1 is --bc-labels all).")
 dagger_beta0 = click.option(
     "--dagger-beta0", type=click.FloatRange(0, 1), default=None, metavar="B",
     help="DAgger: probability that the expert, not the learner, acts at a tick in the first iteration "
@@ -111,7 +115,8 @@ def rl_settings(fn):
 
 def supervised_settings(fn):
     """How the expert's labels are bought and learned (cerl-train, cerl-sweep): what to label, weights, augmentation."""
-    for option in reversed((sup_class_weight, sup_augment, sup_patience_from, bc_labels, bc_explore, dagger_beta0,
-                            dagger_alpha, dagger_quota, dagger_repeats, loop_labels, loop_episodes, loop_share)):
+    for option in reversed((sup_class_weight, sup_augment, sup_patience_from, bc_labels, bc_explore, bc_unvisited,
+                            dagger_beta0, dagger_alpha, dagger_quota, dagger_repeats, loop_labels, loop_episodes,
+                            loop_share)):
         fn = option(fn)
     return fn

@@ -136,7 +136,7 @@ def changed_settings(before: dict, now: dict) -> list[str]:
 
 # Settings added after run folders were first written, with the behaviour of the versions before.
 _BEFORE_ADDED = {"normalize_rewards": False, "value_loss": "mse", "stop_evals": 1, "device": "auto",
-                 "vector_env": "sync", "bc_labels": "visited", "bc_explore": 0.0, "class_weight": "none",
+                 "vector_env": "sync", "bc_labels": "visited", "bc_explore": 0.0, "bc_unvisited": 0.0, "class_weight": "none",
                  "augment": "none", "critic_warmup": 0, "revisit_penalty": 0.0, "patience_from": "start", "repeats": "keep",
                  "image_encoder": "table3", "loop_labels": 0, "loop_episodes": 50,
                  "loop_share": 0.5}
@@ -375,7 +375,8 @@ def _imitation_phase(cfg: TrainArgs, spec, model, session, log: MetricsLog, out:
         session.on_bought = lambda spent: bar.update(spent - bar.n)
         try:
             pairs, stats = collect_expert_episodes(cfg.task, spec, session, cfg.image_size, cfg.seed, parallel=parallel,
-                                                   label_all=cfg.bc_labels == "all", explore=cfg.bc_explore)
+                                                   label_all=cfg.bc_labels == "all", explore=cfg.bc_explore,
+                                                   unvisited=cfg.bc_unvisited)
         finally:
             session.on_bought = None
             bar.close()

@@ -62,6 +62,36 @@ def test_bc_explore_leaves_the_experts_path_keeps_every_episode_and_replays_exac
     assert keys[0.3] - keys[0.0]  # states the expert's own path does not reach
 
 
+def _queries_per_state(pairs):
+    per_state = {}
+    for image, q in zip(pairs.images, pairs.query_ids):
+        per_state.setdefault(LabelStore.image_key(image), set()).add(int(q))
+    return per_state
+
+
+def test_bc_unvisited_labels_a_share_of_the_unvisited_queries_besides_the_visited_and_replays_exactly(tmp_path):
+    spec = TreeSpec.load(default_tree("frozenlake-4x4"))
+    session, store = _session(tmp_path / "visited", 400)
+    visited = _queries_per_state(collect_expert_episodes("frozenlake-4x4", spec, session, 16, seed=0)[0])
+    store.close()
+    session, store = _session(tmp_path / "half", 400)
+    pairs, stats = collect_expert_episodes("frozenlake-4x4", spec, session, 16, seed=0, unvisited=0.5)
+    assert session.spent == 400 and stats.pairs_kept == len(pairs)
+    sampled = _queries_per_state(pairs)
+    common = visited.keys() & sampled.keys()  # the first episodes: the same expert path, the same states
+    assert len(common) > 30 and len(sampled) < len(visited)  # the extra labels cost states
+    extra = unvisited = 0
+    for key in common:
+        assert visited[key] <= sampled[key]  # every visited query keeps its label
+        extra += len(sampled[key] - visited[key])
+        unvisited += len(spec.vocabulary) - len(visited[key])
+    assert 0.35 < extra / unvisited < 0.65  # each unvisited query with probability 0.5
+    again, _ = collect_expert_episodes("frozenlake-4x4", spec, session, 16, seed=0, unvisited=0.5)
+    assert session.spent == 400  # the replay drew the same queries and found every label in the store
+    assert np.array_equal(again.images, pairs.images) and np.array_equal(again.query_ids, pairs.query_ids)
+    store.close()
+
+
 def test_balanced_weights_make_both_answers_of_a_query_weigh_alike():
     pairs = LabeledPairs(np.zeros((6, 8, 8, 3), np.uint8), np.array([0, 0, 0, 0, 1, 1]),
                          np.array([True, True, True, False, True, True]))
@@ -259,6 +289,10 @@ def test_the_options_are_validated_and_resolved():
         "above-base-rate"
     with pytest.raises(ValueError, match="--bc-explore is a probability from 0 to below 1, got 1.0"):
         TrainArgs(task="numberline", bc_explore=1.0).resolved()
+    with pytest.raises(ValueError, match="--bc-unvisited is a probability from 0 to 1, got 1.5"):
+        TrainArgs(task="numberline", bc_unvisited=1.5).resolved()
+    with pytest.raises(ValueError, match="give one of them"):
+        TrainArgs(task="numberline", bc_unvisited=0.2, bc_labels="all").resolved()
 
 
 def test_cerl_train_with_the_dihedral_augmentation_records_the_mirror(tmp_path):
@@ -271,10 +305,11 @@ def test_cerl_train_with_the_dihedral_augmentation_records_the_mirror(tmp_path):
     out = tmp_path / "run"
     result = CliRunner().invoke(main, ["--env", "babyai-goto", "--method", "bc", "--budget", "40", "--image-size", "16",
                                        "--sup-epochs", "2", "--eval-episodes", "2", "--sup-augment", "dihedral",
-                                       "--bc-explore", "0.2", "--precision", "fp32", "--quiet", "--no-tensorboard",
+                                       "--bc-explore", "0.2", "--bc-unvisited", "0.1", "--precision", "fp32", "--quiet", "--no-tensorboard",
                                        "--out", str(out)])
     assert result.exit_code == 0, result.output
     config = json.loads((out / "config.json").read_text())
     spec = TreeSpec.load(default_tree("babyai-goto"))
     assert config["supervised"]["augment"] == "dihedral" and config["bc_explore"] == 0.2
+    assert config["bc_unvisited"] == 0.1
     assert config["supervised"]["query_mirror"][spec.vocabulary.index(TARGET_LEFT)] == spec.vocabulary.index(TARGET_RIGHT)

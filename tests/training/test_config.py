@@ -66,6 +66,14 @@ def test_profiles_are_partial_trainargs_and_the_user_wins():
     assert cfg.resolved() == cfg
 
 
+def test_the_entropy_coefficient_defaults_to_table_5s_and_the_flag_sets_ppos():
+    assert TrainArgs(task="babyai-pickup").resolved().ppo.entropy_coef == 0.05
+    assert TrainArgs(task="babyai-pickup", profile="paper").resolved().ppo.entropy_coef == 0.05
+    cfg = TrainArgs(task="babyai-pickup", entropy_coef=0.01).resolved()
+    assert cfg.ppo.entropy_coef == cfg.entropy_coef == 0.01 and cfg.to_dict()["ppo"]["entropy_coef"] == 0.01
+    assert cfg.resolved() == cfg
+
+
 def test_config_json_keys_are_the_settings_less_the_nested_shorthands():
     import dataclasses
 
