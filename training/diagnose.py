@@ -46,6 +46,7 @@ from cerl_deploy.tree import TreeSpec
 from training.checkpoint import Checkpoint
 from training.imitation import DaggerConfig
 from training.model import ConditionClassifier
+from training.ppo import PPOConfig
 from training.precision import inference_threads
 from training.run_files import read_json
 
@@ -370,17 +371,24 @@ def diagnose(run_dir: str | Path, episodes: int | None = None, make: Callable = 
 def run_settings(config: dict, image_size: int) -> dict:
     """What of ``config.json`` shapes the labels and the fit (absent keys: the defaults of older runs)."""
     supervised = config.get("supervised") if isinstance(config.get("supervised"), dict) else {}
-    return {"seed": config.get("seed"), "image_size": image_size, "image_encoder": config.get("image_encoder", "table3"),
-            "bc_labels": config.get("bc_labels", "visited"),
-            "bc_explore": config.get("bc_explore", 0.0), **({"bc_unvisited": config["bc_unvisited"]}
-                                                             if config.get("bc_unvisited") else {}), "sup_epochs": supervised.get("epochs"), "sup_class_weight": supervised.get("class_weight", "none"),
-            "sup_augment": supervised.get("augment", "none"),
-            "sup_patience_from": supervised.get("patience_from", "start"), "er_coef": config.get("er_coef"),
-            "init": config.get("init"), **_dagger_settings(config),
-            **({"loop_labels": config["loop_labels"], "loop_episodes": config.get("loop_episodes"),
-                "loop_share": config.get("loop_share")}
-               if config.get("loop_labels") else {}),
-            **({"revisit_penalty": config["revisit_penalty"]} if config.get("revisit_penalty") else {})}
+    ppo = config.get("ppo") if isinstance(config.get("ppo"), dict) else {}
+    settings = {"seed": config.get("seed"), "image_size": image_size, "image_encoder": config.get("image_encoder", "table3"),
+                "bc_labels": config.get("bc_labels", "visited"), "bc_explore": config.get("bc_explore", 0.0),
+                "sup_epochs": supervised.get("epochs"), "sup_class_weight": supervised.get("class_weight", "none"),
+                "sup_augment": supervised.get("augment", "none"),
+                "sup_patience_from": supervised.get("patience_from", "start"), "er_coef": config.get("er_coef"),
+                "init": config.get("init"), **_dagger_settings(config)}
+    # Options off by default are named only where a run turned them on.
+    if config.get("bc_unvisited"):
+        settings["bc_unvisited"] = config["bc_unvisited"]
+    if config.get("loop_labels"):
+        settings.update(loop_labels=config["loop_labels"], loop_episodes=config.get("loop_episodes"),
+                        loop_share=config.get("loop_share"))
+    if config.get("revisit_penalty"):
+        settings["revisit_penalty"] = config["revisit_penalty"]
+    if ppo.get("entropy_coef", PPOConfig.entropy_coef) != PPOConfig.entropy_coef:
+        settings["entropy_coef"] = ppo["entropy_coef"]
+    return settings
 
 
 def _dagger_settings(config: dict) -> dict:

@@ -208,3 +208,16 @@ def test_the_report_names_daggers_mixture_schedule_for_dagger_runs_only():
     assert [settings[f"dagger_{k}"] for k in ("beta0", "alpha", "quota", "repeats")] == [0.5, 0.95, 100, "once"]
     bc = TrainArgs(task="frozenlake-4x4", method="cerl").resolved().to_dict()
     assert "dagger_beta0" not in run_settings(bc, 64)
+
+
+def test_the_report_names_the_options_a_run_turned_on_and_only_those():
+    from training.config import TrainArgs
+    from training.diagnose import run_settings
+
+    default = run_settings(TrainArgs(task="babyai-pickup", method="cerl").resolved().to_dict(), 64)
+    assert not {"bc_unvisited", "loop_labels", "revisit_penalty", "entropy_coef"} & default.keys()
+    tuned = TrainArgs(task="babyai-pickup", method="cerl", bc_unvisited=0.2, loop_labels=300, revisit_penalty=0.1,
+                      entropy_coef=0.01).resolved().to_dict()
+    settings = run_settings(tuned, 64)
+    assert (settings["bc_unvisited"], settings["loop_labels"], settings["revisit_penalty"], settings["entropy_coef"]) == \
+        (0.2, 300, 0.1, 0.01)
