@@ -378,6 +378,8 @@ def run_settings(config: dict, image_size: int) -> dict:
                 "sup_augment": supervised.get("augment", "none"),
                 "sup_patience_from": supervised.get("patience_from", "start"), "er_coef": config.get("er_coef"),
                 "init": config.get("init"), **_dagger_settings(config)}
+    if config.get("method") in ("rl_f", "rl_b"):  # the profile's count or --iterations: the RL phase's length
+        settings["iterations"] = config.get("iterations")
     # Options off by default are named only where a run turned them on.
     if config.get("bc_unvisited"):
         settings["bc_unvisited"] = config["bc_unvisited"]

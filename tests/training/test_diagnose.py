@@ -210,6 +210,15 @@ def test_the_report_names_daggers_mixture_schedule_for_dagger_runs_only():
     assert "dagger_beta0" not in run_settings(bc, 64)
 
 
+def test_the_report_names_the_rl_phases_length_for_runs_with_one():
+    from training.config import TrainArgs
+    from training.diagnose import run_settings
+
+    assert run_settings(TrainArgs(task="babyai-pickup", method="cerl", iterations=160).resolved().to_dict(), 64)["iterations"] == 160
+    assert run_settings(TrainArgs(task="babyai-pickup", method="cerl").resolved().to_dict(), 64)["iterations"] == 80
+    assert "iterations" not in run_settings(TrainArgs(task="babyai-pickup", method="bc").resolved().to_dict(), 64)
+
+
 def test_the_report_names_the_options_a_run_turned_on_and_only_those():
     from training.config import TrainArgs
     from training.diagnose import run_settings
