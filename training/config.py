@@ -36,6 +36,8 @@ from training.supervised import (AUGMENTS, CLASS_WEIGHTS, MIRROR_AUGMENTS, MIRRO
                                  ROTATION_INVARIANT_TASKS, SupervisedConfig)
 
 METHODS = ("bc", "dagger", "rl_f", "rl_b", "cerl")
+RL_METHODS = ("rl_f", "rl_b")
+"""The resolved methods with an RL phase (``cerl`` resolves to ``rl_f``)."""
 BC_LABELS = ("visited", "all")
 INITS = ("none", "bc", "dagger")
 
@@ -264,7 +266,7 @@ class TrainArgs:
 
     @property
     def uses_rl(self) -> bool:
-        return self.method in ("rl_f", "rl_b")
+        return self.method in RL_METHODS
 
     @property
     def needs_labels(self) -> bool:
@@ -338,7 +340,7 @@ def _check_loop_labels(method: str, er_coef: float, budget: int, iterations: int
         raise ValueError(f"--loop-share is a share of the ER batch, above 0 and below 1, got {args.loop_share}")
     if not args.loop_labels or args.requested_method is not None:
         return
-    if method not in ("rl_f", "rl_b") or er_coef <= 0:
+    if method not in RL_METHODS or er_coef <= 0:
         raise ValueError("--loop-labels needs an RL method with expert regularization (--er-coef above 0; "
                          "--method cerl has 0.1): the loop rounds' labels reach the classifier through ER")
     if args.loop_labels >= budget:

@@ -44,6 +44,7 @@ from cerl_deploy.tasks.episodes import EVAL_SEED_BASE, image_digest
 from cerl_deploy.executor import Executor
 from cerl_deploy.tree import TreeSpec
 from training.checkpoint import Checkpoint
+from training.config import RL_METHODS
 from training.imitation import DaggerConfig
 from training.model import ConditionClassifier
 from training.ppo import PPOConfig
@@ -378,7 +379,7 @@ def run_settings(config: dict, image_size: int) -> dict:
                 "sup_augment": supervised.get("augment", "none"),
                 "sup_patience_from": supervised.get("patience_from", "start"), "er_coef": config.get("er_coef"),
                 "init": config.get("init"), **_dagger_settings(config)}
-    if config.get("method") in ("rl_f", "rl_b"):  # the profile's count or --iterations: the RL phase's length
+    if config.get("method") in RL_METHODS:  # the profile's count or --iterations: the RL phase's length
         settings["iterations"] = config.get("iterations")
     # Options off by default are named only where a run turned them on.
     if config.get("bc_unvisited"):
